@@ -1,0 +1,17 @@
+"""Plants (delay differential equations, batched over robots) and reference generators."""
+
+from .base import DelaySystem
+from .linear import LinearSystem, VamvoudakisLewis2010
+from .references import ConstantReference, FunctionReference, Reference, SinusoidReference
+from .wmr import WheeledMobileRobot
+
+__all__ = [
+    "DelaySystem",
+    "WheeledMobileRobot",
+    "LinearSystem",
+    "VamvoudakisLewis2010",
+    "Reference",
+    "SinusoidReference",
+    "ConstantReference",
+    "FunctionReference",
+]

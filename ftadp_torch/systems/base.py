@@ -1,0 +1,113 @@
+"""The base of every plant: a batched nonlinear system with a constant state delay, eq. (1)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+
+class DelaySystem(nn.Module):
+    r"""A batched delay differential equation, the plant of eq. (1):
+
+    .. math:: x'(t) = f(t, x(t), x(t - t_1), u(t))
+
+    Shapes: the integrated state ``x`` is ``[B, N]`` with the ``state_dim = n`` controlled
+    states first (what a controller sees, ``output(x)``, ``[B, n]``) and ``N - n`` auxiliary
+    physical states after them (heading, position, wheel angles, ...), which the plant
+    integrates but does not expose.  Only the controlled states are delayed:
+    ``x_delayed`` is ``[B, n]``.  The input ``u`` is ``[B, m]``.
+
+    A subclass sets ``state_names``/``state_units`` (length ``N``) and implements
+    :meth:`f`; plants with an input-affine structure also implement
+    :meth:`input_matrix` (``g(t, x)`` of eq. (1), ``[B, n, m]``) so that a controller can
+    use them as its nominal model.
+
+    Parameters
+    ----------
+    state_dim: n, the number of controlled (and delayed) states.
+    input_dim: m, the number of inputs.
+    delay: t1 >= 0 in seconds, the true state delay, known to the plant only.
+    aux_dim: N - n, the number of extra integrated states (default 0).
+    """
+
+    state_names: tuple[str, ...] = ()
+    state_units: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+    input_units: tuple[str, ...] = ()
+
+    def __init__(self, state_dim: int, input_dim: int, delay: float = 0.0, aux_dim: int = 0):
+        super().__init__()
+        if int(state_dim) < 1:
+            raise ValueError(f"state_dim must be >= 1, got {state_dim}")
+        if int(input_dim) < 1:
+            raise ValueError(f"input_dim must be >= 1, got {input_dim}")
+        if int(aux_dim) < 0:
+            raise ValueError(f"aux_dim must be >= 0, got {aux_dim}")
+        delay = float(delay)
+        if not math.isfinite(delay) or delay < 0:
+            raise ValueError(f"delay must be a finite number >= 0 (seconds), got {delay}")
+        self.state_dim = int(state_dim)
+        self.input_dim = int(input_dim)
+        self.aux_dim = int(aux_dim)
+        self.delay = delay
+        if not self.state_names:
+            self.state_names = tuple(f"x{i + 1}" for i in range(self.integrated_dim))
+        if not self.state_units:
+            self.state_units = ("",) * self.integrated_dim
+        if not self.input_names:
+            self.input_names = tuple(f"u{i + 1}" for i in range(self.input_dim))
+        if not self.input_units:
+            self.input_units = ("",) * self.input_dim
+
+    @property
+    def integrated_dim(self) -> int:
+        """N = n + aux_dim, the width of the integrated state."""
+        return self.state_dim + self.aux_dim
+
+    def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
+        """Right-hand side ``x'`` of eq. (1): ``[B, N]`` from ``x [B, N]``,
+        ``x_delayed [B, n]`` (the controlled states at ``t - delay``), ``u [B, m]``."""
+        raise NotImplementedError
+
+    def input_matrix(self, t: float, x: Tensor) -> Tensor:
+        """``g(t, x)`` of eq. (1), ``[B, n, m]``, for input-affine plants; ``x`` is ``[B, n]``."""
+        raise NotImplementedError(f"{type(self).__name__} does not define an input matrix")
+
+    #: whether :meth:`input_matrix` is independent of t and x (a controller may cache it)
+    constant_input_matrix: bool = False
+
+    def output(self, x: Tensor) -> Tensor:
+        """The controlled states ``[B, n]`` of an integrated state ``[B, N]``."""
+        return x[..., : self.state_dim]
+
+    def initial_aux(self, batch: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+        """Initial auxiliary states ``[B, N - n]`` (zeros unless a plant says otherwise)."""
+        return torch.zeros(batch, self.aux_dim, dtype=dtype, device=device)
+
+    def zero_input(self, batch: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+        return torch.zeros(batch, self.input_dim, dtype=dtype, device=device)
+
+    def extra_repr(self) -> str:
+        n, m, N = self.state_dim, self.input_dim, self.integrated_dim
+        return f"n={n}, m={m}, N={N}, delay={self.delay}"
+
+
+def as_matrix(value: float | Sequence | Tensor, rows: int, cols: int, name: str) -> Tensor:
+    """A ``[rows, cols]`` float64 tensor from a scalar (times identity, square only), a
+    flat list of the diagonal, or a nested list; a wrong shape raises ``ValueError``
+    naming ``name``."""
+    t = torch.as_tensor(value, dtype=torch.float64)
+    if t.ndim == 0:
+        if rows != cols:
+            raise ValueError(f"{name}: a scalar needs a square matrix, got {rows}x{cols}")
+        return t * torch.eye(rows, dtype=torch.float64)
+    if t.ndim == 1 and rows == cols and t.numel() == rows and not (rows == 1 and cols == 1):
+        return torch.diag(t)
+    if t.ndim == 1 and t.numel() == rows * cols:
+        return t.reshape(rows, cols)
+    if tuple(t.shape) != (rows, cols):
+        raise ValueError(f"{name} must be {rows}x{cols}, got shape {list(t.shape)}")
+    return t

@@ -1,0 +1,87 @@
+"""Linear delay plants and the closed-form benchmark plant of SPEC section 9."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from .base import DelaySystem, as_matrix
+
+
+class LinearSystem(DelaySystem):
+    r"""``x' = A x + A_d x(t - delay) + B u`` with ``A, A_d`` ``[n, n]`` and ``B`` ``[n, m]``.
+
+    With ``delay = 0`` (the default) and no ``A_delay`` it is the plain LTI plant of the
+    discounted-LQR check (SPEC section 9). Units are the user's.
+    """
+
+    constant_input_matrix = True
+
+    def __init__(
+        self,
+        A: Sequence | Tensor,
+        B: Sequence | Tensor,
+        delay: float = 0.0,
+        A_delay: Sequence | Tensor | None = None,
+    ):
+        A_t = torch.as_tensor(A, dtype=torch.float64)
+        if A_t.ndim != 2 or A_t.shape[0] != A_t.shape[1]:
+            raise ValueError(f"A must be a square matrix, got shape {list(A_t.shape)}")
+        n = A_t.shape[0]
+        B_t = torch.as_tensor(B, dtype=torch.float64)
+        if B_t.ndim == 1 and B_t.numel() == n:
+            B_t = B_t.reshape(n, 1)
+        if B_t.ndim != 2 or B_t.shape[0] != n:
+            raise ValueError(f"B must be {n}xm to match A ({n}x{n}), got shape {list(B_t.shape)}")
+        super().__init__(state_dim=n, input_dim=B_t.shape[1], delay=delay)
+        self.register_buffer("A", A_t)
+        self.register_buffer("B", B_t)
+        Ad = torch.zeros(n, n, dtype=torch.float64) if A_delay is None else as_matrix(
+            A_delay, n, n, "A_delay")
+        self.register_buffer("A_delay", Ad)
+        self.has_delayed_term = A_delay is not None
+
+    def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
+        out = x @ self.A.T + u @ self.B.T
+        if self.has_delayed_term:
+            out = out + x_delayed @ self.A_delay.T
+        return out
+
+    def input_matrix(self, t: float, x: Tensor) -> Tensor:
+        return self.B.expand(x.shape[0], *self.B.shape)
+
+
+class VamvoudakisLewis2010(DelaySystem):
+    r"""The nonlinear benchmark of Vamvoudakis & Lewis (Automatica 2010), SPEC section 9.
+
+    .. math::
+        x_1' = -x_1 + x_2, \qquad
+        x_2' = -\tfrac12 x_1 - \tfrac12 x_2 \big(1 - (\cos 2x_1 + 2)^2\big) + (\cos 2x_1 + 2) u
+
+    With ``Q = I``, ``R = 1`` and no discount, ``V*(x) = x_1^2/2 + x_2^2`` and
+    ``u* = -(cos 2x_1 + 2) x_2``: with the basis ``[x1^2, x1 x2, x2^2]`` the optimal
+    weights are ``[0.5, 0, 1]``.  Dimensionless; undelayed.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(state_dim=2, input_dim=1, delay=0.0)
+
+    def _g(self, x: Tensor) -> Tensor:
+        return torch.cos(2 * x[:, 0]) + 2
+
+    def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
+        x1, x2 = x[:, 0], x[:, 1]
+        g = self._g(x)
+        dx1 = -x1 + x2
+        dx2 = -0.5 * x1 - 0.5 * x2 * (1 - g * g) + g * u[:, 0]
+        return torch.stack((dx1, dx2), dim=-1)
+
+    def input_matrix(self, t: float, x: Tensor) -> Tensor:
+        g = self._g(x)
+        return torch.stack((torch.zeros_like(g), g), dim=-1).unsqueeze(-1)
+
+    @staticmethod
+    def optimal_weights() -> list[float]:
+        return [0.5, 0.0, 1.0]

@@ -1,0 +1,102 @@
+"""Reference (command) generators ``x_d' = l(x_d)`` of Assumption 3, eq. (6)."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor, nn
+
+
+class Reference(nn.Module):
+    """A desired trajectory ``x_d(t)`` in the units of the controlled states.
+
+    ``forward(t)`` returns ``[1, n]`` (broadcast over the batch); ``rate(t)`` is ``x_d'``.
+    """
+
+    dim: int
+
+    def forward(self, t: float) -> Tensor:
+        raise NotImplementedError
+
+    def rate(self, t: float) -> Tensor:
+        raise NotImplementedError
+
+
+class SinusoidReference(Reference):
+    r"""``x_d,i(t) = offset_i + amplitude_i sin(frequency t + phase_i)``.
+
+    The default is the paper's: ``x_d1 = 1.2 + 0.5 sin(0.05 t)`` (m/s) and
+    ``x_d2 = 0.5 cos(0.05 t)`` (rad/s).  It is the solution of the autonomous command
+    generator (6) ``s' = w c, c' = -w s`` with ``x_d = offset + amplitude * (s, c)``
+    rotated by the phases, evaluated in closed form (exact at every t).
+    ``frequency`` in rad/s.
+    """
+
+    def __init__(
+        self,
+        offset: Sequence[float] = (1.2, 0.0),
+        amplitude: Sequence[float] = (0.5, 0.5),
+        frequency: float = 0.05,
+        phase: Sequence[float] = (0.0, 1.5707963267948966),
+    ):
+        super().__init__()
+        off = torch.as_tensor(offset, dtype=torch.float64).reshape(1, -1)
+        amp = torch.as_tensor(amplitude, dtype=torch.float64).reshape(1, -1)
+        ph = torch.as_tensor(phase, dtype=torch.float64).reshape(1, -1)
+        if not (off.shape == amp.shape == ph.shape):
+            raise ValueError(
+                "offset, amplitude and phase must have one value per state, got "
+                f"{off.shape[1]}, {amp.shape[1]}, {ph.shape[1]}"
+            )
+        self.dim = off.shape[1]
+        self.frequency = float(frequency)
+        self.register_buffer("offset", off)
+        self.register_buffer("amplitude", amp)
+        self.register_buffer("phase", ph)
+
+    def forward(self, t: float) -> Tensor:
+        return self.offset + self.amplitude * torch.sin(self.phase + self.frequency * t)
+
+    def rate(self, t: float) -> Tensor:
+        return self.amplitude * self.frequency * torch.cos(self.phase + self.frequency * t)
+
+
+class ConstantReference(Reference):
+    """``x_d(t) = value`` (``l = 0``); ``value`` a list, one entry per state. Zero is regulation."""
+
+    def __init__(self, value: Sequence[float] = (0.0, 0.0)):
+        super().__init__()
+        v = torch.as_tensor(value, dtype=torch.float64).reshape(1, -1)
+        self.dim = v.shape[1]
+        self.register_buffer("value", v)
+
+    def forward(self, t: float) -> Tensor:
+        return self.value
+
+    def rate(self, t: float) -> Tensor:
+        return torch.zeros_like(self.value)
+
+
+class FunctionReference(Reference):
+    """A user function ``t -> sequence of n floats`` (or a dotted import path to one)."""
+
+    def __init__(self, fn: Callable[[float], Sequence[float]] | str, dim: int, eps: float = 1e-6):
+        super().__init__()
+        if isinstance(fn, str):
+            module, _, name = fn.rpartition(".")
+            if not module:
+                raise ValueError(f"fn must be a dotted path 'package.module.function', got {fn!r}")
+            fn = getattr(importlib.import_module(module), name)
+        self.fn = fn
+        self.dim = int(dim)
+        self.eps = float(eps)
+        self.register_buffer("_proto", torch.zeros(1, self.dim, dtype=torch.float64))
+
+    def forward(self, t: float) -> Tensor:
+        val = torch.as_tensor(self.fn(t), dtype=self._proto.dtype, device=self._proto.device)
+        return val.reshape(1, self.dim)
+
+    def rate(self, t: float) -> Tensor:
+        return (self.forward(t + self.eps) - self.forward(t - self.eps)) / (2 * self.eps)

@@ -1,0 +1,195 @@
+"""The wheeled mobile robot of the paper's simulation, eqs. (102)-(104)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from .base import DelaySystem, as_matrix
+
+
+class WheeledMobileRobot(DelaySystem):
+    r"""A differential-drive wheeled mobile robot with a delayed velocity coupling.
+
+    Dynamics (103), solved for the accelerations as in (104):
+
+    .. math::
+        M \dot v + V v + G = B(\tau - T_{De}) - F_R
+        \;\Longrightarrow\;
+        \dot v = M^{-1}\big(B\tau - V v - G - B T_{De} - F_R\big) + h(v(t - t_1)) + w_{ext}(t)
+
+    with ``v = [v, omega]``, ``M = [[m cos b_w, 0], [0, I]]``,
+    ``V = [[-m b_w' sin b_w, m d_w omega], [0, 0]]``, ``G = [m g0 sin(theta_s) cos(o), 0]``,
+    ``B = (1/r_s) [[1, 1], [-d1, d2]]``, ``F_R = [f_DP, tau_R]`` and the rolling-resistance
+    torques ``T_De,i = (RC0_i + k_i s_i + A_i cos(n_L vartheta_i - xi_i)) F_N,i``.
+
+    Deviation from the paper (SPEC section 1): (104) prints the lumped resistance as
+    ``M^-1 (B T_De + F_R - G)``; the signs here are the ones that follow from (103).
+    The paper gives no delayed term for the robot: ``h(v) = D tanh(v)`` with a
+    configurable matrix ``D`` (units 1/s^2 on the speed row, rad/s^2 on the yaw row; the
+    argument of tanh is the numerical value of v in SI units).  The paper gives no
+    parameter values either; the defaults are those of a small field robot.
+
+    States (``N = 7``; the controller sees the first two)
+
+    ====  ==========  =======  ==============================================
+    idx   name        unit     meaning
+    ====  ==========  =======  ==============================================
+    0     v           m/s      forward speed
+    1     omega       rad/s    yaw rate
+    2     X           m        position, world frame (X' = v cos phi)
+    3     Y           m        position, world frame (Y' = v sin phi)
+    4     phi         rad      heading (phi' = omega)
+    5     vartheta1   rad      rotation angle of the left wheel (at +d1)
+    6     vartheta2   rad      rotation angle of the right wheel (at -d2)
+    ====  ==========  =======  ==============================================
+
+    Inputs: ``tau = [tau1, tau2]`` wheel torques in N m (left, right).
+
+    Parameters (SI units)
+    ----------
+    mass: m, kg.          inertia: I, yaw inertia about the centre of motion, kg m^2.
+    wheel_radius: r_s, m. half_track_left/right: d1, d2, m.
+    com_offset: d_w, offset of the centre of mass ahead of the axle, m.
+    slip_angle: b_w, rad (constant; its rate b_w' is ``slip_angle_rate``, rad/s).
+    slope: theta_s, rad.  slope_direction: o, rad.   gravity: g0, m/s^2.
+    drawbar_resistance: f_DP, N.  yaw_resistance: tau_R, N m.
+    rolling_coeff: RC0_i, m (lever arm of the rolling resistance; torque = lever * load).
+    slip_coeff: k_i, m per unit slip.  slip: s_i, dimensionless.
+    ripple_amplitude: A_i, m.  ripple_lugs: n_L, lugs per wheel turn.  ripple_phase: xi_i, rad.
+    normal_load: F_N,i, N (None = m g0 cos(theta_s) / 2 per wheel).
+    delay: t1, s.   D: 2x2 delayed-coupling matrix of h (see above).
+    disturbance: optional callable ``t -> [B, 2] or [2]``, extra acceleration w_ext in
+    m/s^2 and rad/s^2.
+    """
+
+    state_names = ("v", "omega", "X", "Y", "phi", "vartheta1", "vartheta2")
+    state_units = ("m/s", "rad/s", "m", "m", "rad", "rad", "rad")
+    input_names = ("tau1", "tau2")
+    input_units = ("N m", "N m")
+    constant_input_matrix = True
+
+    def __init__(
+        self,
+        mass: float = 20.0,
+        inertia: float = 1.0,
+        wheel_radius: float = 0.1,
+        half_track_left: float = 0.25,
+        half_track_right: float = 0.25,
+        com_offset: float = 0.05,
+        slip_angle: float = 0.0,
+        slip_angle_rate: float = 0.0,
+        slope: float = 0.05,
+        slope_direction: float = 0.0,
+        gravity: float = 9.81,
+        drawbar_resistance: float = 2.0,
+        yaw_resistance: float = 0.5,
+        rolling_coeff: Sequence[float] = (0.005, 0.005),
+        slip_coeff: Sequence[float] = (0.02, 0.02),
+        slip: Sequence[float] = (0.02, 0.02),
+        ripple_amplitude: Sequence[float] = (0.001, 0.001),
+        ripple_lugs: float = 4.0,
+        ripple_phase: Sequence[float] = (0.0, 0.0),
+        normal_load: Sequence[float] | None = None,
+        delay: float = 0.5,
+        D: Sequence | float = ((-0.2, 0.0), (0.0, -0.2)),
+        disturbance=None,
+    ):
+        super().__init__(state_dim=2, input_dim=2, delay=delay, aux_dim=5)
+        positive = {
+            "mass": mass,
+            "inertia": inertia,
+            "wheel_radius": wheel_radius,
+            "half_track_left": half_track_left,
+            "half_track_right": half_track_right,
+            "gravity": gravity,
+        }
+        for key, val in positive.items():
+            if not float(val) > 0:
+                raise ValueError(f"{key} must be > 0, got {val}")
+        if abs(float(slip_angle)) >= torch.pi / 2:
+            raise ValueError(f"slip_angle must be in (-pi/2, pi/2) rad, got {slip_angle}")
+        self.params = dict(
+            mass=float(mass), inertia=float(inertia), wheel_radius=float(wheel_radius),
+            half_track_left=float(half_track_left), half_track_right=float(half_track_right),
+            com_offset=float(com_offset), slip_angle=float(slip_angle),
+            slip_angle_rate=float(slip_angle_rate), slope=float(slope),
+            slope_direction=float(slope_direction), gravity=float(gravity),
+            drawbar_resistance=float(drawbar_resistance), yaw_resistance=float(yaw_resistance),
+        )
+        m, inertia_, r = float(mass), float(inertia), float(wheel_radius)
+        d1, d2 = float(half_track_left), float(half_track_right)
+        bw, bw_rate = float(slip_angle), float(slip_angle_rate)
+        f64 = torch.float64
+        cos_bw = torch.cos(torch.tensor(bw, dtype=f64))
+        sin_bw = torch.sin(torch.tensor(bw, dtype=f64))
+        M = torch.tensor([[m * float(cos_bw), 0.0], [0.0, inertia_]], dtype=f64)
+        Bmat = torch.tensor([[1.0, 1.0], [-d1, d2]], dtype=f64) / r
+        Minv = torch.linalg.inv(M)
+        self.register_buffer("M", M)
+        self.register_buffer("B_in", Bmat)
+        self.register_buffer("Minv_B", Minv @ Bmat)  # g of (104), [2, 2]
+        self.register_buffer("Minv", Minv)
+        # V v = [-m b_w' sin(b_w) v + m d_w omega^2, 0]: the two coefficients
+        self.v_coeff = -m * bw_rate * float(sin_bw)
+        self.omega2_coeff = m * float(com_offset)
+        grav = m * float(gravity) * float(torch.sin(torch.tensor(float(slope))))
+        grav *= float(torch.cos(torch.tensor(float(slope_direction))))
+        self.register_buffer("G_vec", torch.tensor([grav, 0.0], dtype=f64))
+        self.register_buffer(
+            "F_R", torch.tensor([float(drawbar_resistance), float(yaw_resistance)], dtype=f64)
+        )
+        if normal_load is None:
+            load = m * float(gravity) * float(torch.cos(torch.tensor(float(slope)))) / 2.0
+            normal_load = (load, load)
+        pair = {
+            "rolling_coeff": rolling_coeff, "slip_coeff": slip_coeff, "slip": slip,
+            "ripple_amplitude": ripple_amplitude, "ripple_phase": ripple_phase,
+            "normal_load": normal_load,
+        }
+        for key, val in pair.items():
+            t = torch.as_tensor(val, dtype=f64).reshape(-1)
+            if t.numel() != 2:
+                raise ValueError(f"{key} needs one value per wheel (2), got {list(val)}")
+            self.register_buffer(key, t)
+        self.ripple_lugs = float(ripple_lugs)
+        # constant part of T_De and its ripple amplitude, per wheel [2] (N m)
+        self.register_buffer("T_const", (self.rolling_coeff + self.slip_coeff * self.slip)
+                             * self.normal_load)
+        self.register_buffer("T_ripple", self.ripple_amplitude * self.normal_load)
+        self.register_buffer("D", as_matrix(D, 2, 2, "D"))
+        self.register_buffer(
+            "wheel_rate", torch.tensor([[1.0, 1.0], [-d1, d2]], dtype=f64) / r
+        )  # [v, omega] @ wheel_rate = [vartheta1', vartheta2'] (rad/s)
+        self.disturbance = disturbance
+
+    def rolling_torque(self, wheel_angles: Tensor) -> Tensor:
+        """``T_De`` of (103) in N m, ``[B, 2]`` from the wheel angles ``[B, 2]`` (rad)."""
+        return self.T_const + self.T_ripple * torch.cos(
+            self.ripple_lugs * wheel_angles - self.ripple_phase
+        )
+
+    def resistance(self, x: Tensor) -> Tensor:
+        """The lumped drift ``-M^-1 (V v + G + B T_De + F_R)`` in m/s^2, rad/s^2, ``[B, 2]``."""
+        v, omega = x[:, 0], x[:, 1]
+        vv = torch.stack(
+            (self.v_coeff * v + self.omega2_coeff * omega * omega, torch.zeros_like(v)), dim=-1
+        )
+        forces = vv + self.G_vec + self.rolling_torque(x[:, 5:7]) @ self.B_in.T + self.F_R
+        return -forces @ self.Minv.T
+
+    def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
+        """(104) for ``v = x[:, :2]`` plus the kinematics; ``[B, 7]``."""
+        acc = self.resistance(x) + u @ self.Minv_B.T + torch.tanh(x_delayed) @ self.D.T
+        if self.disturbance is not None:
+            acc = acc + self.disturbance(t)
+        v, omega, phi = x[:, 0], x[:, 1], x[:, 4]
+        kin = torch.stack((v * torch.cos(phi), v * torch.sin(phi), omega), dim=-1)
+        wheels = x[:, :2] @ self.wheel_rate
+        return torch.cat((acc, kin, wheels), dim=-1)
+
+    def input_matrix(self, t: float, x: Tensor) -> Tensor:
+        """``g = M^-1 B`` of (104), ``[B, 2, 2]`` (1/(kg m) and 1/(kg m^2) blocks)."""
+        return self.Minv_B.expand(x.shape[0], 2, 2)

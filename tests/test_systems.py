@@ -1,0 +1,133 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ftadp_torch.sim import simulate
+from ftadp_torch.systems import (
+    ConstantReference,
+    FunctionReference,
+    LinearSystem,
+    SinusoidReference,
+    VamvoudakisLewis2010,
+    WheeledMobileRobot,
+)
+
+FRICTIONLESS = dict(
+    com_offset=0.0, slope=0.0, drawbar_resistance=0.0, yaw_resistance=0.0,
+    rolling_coeff=(0.0, 0.0), slip_coeff=(0.0, 0.0), ripple_amplitude=(0.0, 0.0),
+    D=0.0, delay=0.0,
+)
+
+
+@pytest.mark.parametrize("v,omega", [(1.0, 0.0), (0.8, 0.5), (1.5, -0.3)])
+def test_kinematics_line_and_circle(v, omega):
+    robot = WheeledMobileRobot(**FRICTIONLESS)
+    traj = simulate(robot, 4.0, 0.01, history=torch.tensor([[v, omega]]))
+    t = traj.t
+    phi = omega * t
+    if omega == 0.0:
+        X, Y = v * t, torch.zeros_like(t)
+    else:
+        X, Y = v / omega * torch.sin(phi), v / omega * (1 - torch.cos(phi))
+    assert torch.allclose(traj["v"][:, 0], torch.full_like(t, v), atol=1e-14)
+    assert torch.allclose(traj["phi"][:, 0], phi, atol=1e-12)
+    assert torch.allclose(traj["X"][:, 0], X, atol=1e-9)
+    assert torch.allclose(traj["Y"][:, 0], Y, atol=1e-9)
+    r, d = 0.1, 0.25
+    assert torch.allclose(traj["vartheta1"][:, 0], (v - d * omega) * t / r, atol=1e-11)
+    assert torch.allclose(traj["vartheta2"][:, 0], (v + d * omega) * t / r, atol=1e-11)
+
+
+def spec_rhs(p: dict, x: np.ndarray, xdel: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """SPEC section 1 written out: M v' + V v + G = B (tau - T_De) - F_R, plus h = D tanh."""
+    m, I, r = p["mass"], p["inertia"], p["wheel_radius"]
+    d1, d2, dw = p["d1"], p["d2"], p["com_offset"]
+    bw, bwr = p["slip_angle"], p["slip_angle_rate"]
+    v, om, X, Y, phi, th1, th2 = x
+    M = np.array([[m * math.cos(bw), 0], [0, I]])
+    V = np.array([[-m * bwr * math.sin(bw), m * dw * om], [0, 0]])
+    G = np.array([m * p["gravity"] * math.sin(p["slope"]) * math.cos(p["slope_direction"]), 0])
+    B = np.array([[1, 1], [-d1, d2]]) / r
+    F_R = np.array([p["f_DP"], p["tau_R"]])
+    FN = m * p["gravity"] * math.cos(p["slope"]) / 2
+    T_De = np.array([
+        (p["RC0"][i] + p["k"][i] * p["s"][i]
+         + p["A"][i] * math.cos(p["n_L"] * (th1, th2)[i] - p["xi"][i])) * FN
+        for i in range(2)
+    ])
+    acc = np.linalg.solve(M, B @ (tau - T_De) - F_R - G - V @ np.array([v, om]))
+    acc = acc + p["D"] @ np.tanh(xdel)
+    return np.array([
+        *acc, v * math.cos(phi), v * math.sin(phi), om, (v - d1 * om) / r, (v + d2 * om) / r
+    ])
+
+
+def test_dynamics_match_spec_equations():
+    p = dict(mass=23.0, inertia=1.7, wheel_radius=0.12, d1=0.21, d2=0.27, com_offset=0.07,
+             slip_angle=0.1, slip_angle_rate=0.3, gravity=9.81, slope=0.08,
+             slope_direction=0.4, f_DP=3.0, tau_R=0.7, RC0=(0.004, 0.006), k=(0.02, 0.03),
+             s=(0.05, 0.01), A=(0.002, 0.001), n_L=5.0, xi=(0.1, -0.2),
+             D=np.array([[-0.3, 0.1], [0.05, -0.2]]))
+    robot = WheeledMobileRobot(
+        mass=p["mass"], inertia=p["inertia"], wheel_radius=p["wheel_radius"],
+        half_track_left=p["d1"], half_track_right=p["d2"], com_offset=p["com_offset"],
+        slip_angle=p["slip_angle"], slip_angle_rate=p["slip_angle_rate"], slope=p["slope"],
+        slope_direction=p["slope_direction"], drawbar_resistance=p["f_DP"],
+        yaw_resistance=p["tau_R"], rolling_coeff=p["RC0"], slip_coeff=p["k"], slip=p["s"],
+        ripple_amplitude=p["A"], ripple_lugs=p["n_L"], ripple_phase=p["xi"],
+        D=p["D"].tolist(), delay=0.3,
+    )
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x = rng.normal(size=7)
+        xdel = rng.normal(size=2)
+        tau = rng.normal(size=2) * 3
+        got = robot.f(0.0, torch.tensor(x)[None], torch.tensor(xdel)[None],
+                      torch.tensor(tau)[None])[0].numpy()
+        np.testing.assert_allclose(got, spec_rhs(p, x, xdel, tau), rtol=1e-12, atol=1e-12)
+    g = robot.input_matrix(0.0, torch.zeros(3, 2))
+    M = np.diag([p["mass"] * math.cos(p["slip_angle"]), p["inertia"]])
+    B = np.array([[1, 1], [-p["d1"], p["d2"]]]) / p["wheel_radius"]
+    np.testing.assert_allclose(g[2].numpy(), np.linalg.solve(M, B), rtol=1e-13)
+
+
+def test_robot_validates_parameters():
+    with pytest.raises(ValueError, match="mass must be > 0"):
+        WheeledMobileRobot(mass=-1)
+    with pytest.raises(ValueError, match="delay must be"):
+        WheeledMobileRobot(delay=-0.1)
+    with pytest.raises(ValueError, match="one value per wheel"):
+        WheeledMobileRobot(slip=(0.1, 0.2, 0.3))
+
+
+def test_linear_shapes_checked():
+    with pytest.raises(ValueError, match="B must be 2xm"):
+        LinearSystem([[0, 1], [0, 0]], [[1, 0, 0]])
+
+
+def test_vamvoudakis_lewis_optimal_policy_satisfies_hjb():
+    # V* = x1^2/2 + x2^2: the HJB residual x'Qx + u*^2 + dV*/dx (f + g u*) vanishes
+    plant = VamvoudakisLewis2010()
+    x = torch.randn(50, 2)
+    g = plant.input_matrix(0.0, x)[:, :, 0]
+    u = -(g[:, 1] * x[:, 1]).unsqueeze(-1)
+    dx = plant.f(0.0, x, x, u)
+    dV = torch.stack((x[:, 0], 2 * x[:, 1]), dim=-1)
+    hjb = (x * x).sum(-1) + u[:, 0] ** 2 + (dV * dx).sum(-1)
+    assert hjb.abs().max() < 1e-12
+
+
+def test_references():
+    ref = SinusoidReference()
+    for t in (0.0, 3.0, 40.0):
+        xd = ref(t)[0]
+        assert xd[0].item() == pytest.approx(1.2 + 0.5 * math.sin(0.05 * t))
+        assert xd[1].item() == pytest.approx(0.5 * math.cos(0.05 * t))
+        eps = 1e-6
+        fd = (ref(t + eps) - ref(t - eps)) / (2 * eps)
+        assert torch.allclose(ref.rate(t), fd, atol=1e-8)
+    assert torch.equal(ConstantReference([1.0, 2.0])(5.0), torch.tensor([[1.0, 2.0]]))
+    f = FunctionReference(lambda t: [t, t * t], dim=2)
+    assert torch.allclose(f.rate(2.0), torch.tensor([[1.0, 4.0]]), atol=1e-6)
