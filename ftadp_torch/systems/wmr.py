@@ -164,6 +164,21 @@ class WheeledMobileRobot(DelaySystem):
             "wheel_rate", torch.tensor([[1.0, 1.0], [-d1, d2]], dtype=f64) / r
         )  # [v, omega] @ wheel_rate = [vartheta1', vartheta2'] (rad/s)
         self.disturbance = disturbance
+        self._fold_constants()
+
+    def _apply(self, fn, recurse=True):
+        out = super()._apply(fn, recurse)
+        self._fold_constants()
+        return out
+
+    def _fold_constants(self) -> None:
+        """Fold (104) into ``acc = c + u g^T + cos(n_L theta - xi) P^T + tanh(v_del) D^T``
+        minus the ``V v`` row; a pure re-arrangement, evaluated once."""
+        self._acc_const = -(self.G_vec + self.T_const @ self.B_in.T + self.F_R) @ self.Minv.T
+        self._g_T = self.Minv_B.T.contiguous()
+        self._ripple_T = (-(self.Minv_B * self.T_ripple)).T.contiguous()
+        self._D_T = self.D.T.contiguous()
+        self._minv0 = float(self.Minv[0, 0])
 
     def rolling_torque(self, wheel_angles: Tensor) -> Tensor:
         """``T_De`` of (103) in N m, ``[B, 2]`` from the wheel angles ``[B, 2]`` (rad)."""
@@ -181,14 +196,23 @@ class WheeledMobileRobot(DelaySystem):
         return -forces @ self.Minv.T
 
     def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
-        """(104) for ``v = x[:, :2]`` plus the kinematics; ``[B, 7]``."""
-        acc = self.resistance(x) + u @ self.Minv_B.T + torch.tanh(x_delayed) @ self.D.T
+        """(104) for ``v = x[:, :2]`` plus the kinematics; ``[B, 7]``.
+
+        Evaluated in the folded form of :meth:`_fold_constants` (M is diagonal, so the
+        ``V v`` term acts on the speed row only); :meth:`resistance` is the term-by-term
+        form of the same drift."""
+        v, omega, phi = x[:, 0:1], x[:, 1:2], x[:, 4:5]
+        ripple = torch.cos(x[:, 5:7] * self.ripple_lugs - self.ripple_phase)
+        acc = torch.addmm(self._acc_const, u, self._g_T)
+        acc.addmm_(ripple, self._ripple_T).addmm_(torch.tanh(x_delayed), self._D_T)
+        drag = v * self.v_coeff + omega * omega * self.omega2_coeff
+        acc[:, 0:1].sub_(drag, alpha=self._minv0)
         if self.disturbance is not None:
             acc = acc + self.disturbance(t)
-        v, omega, phi = x[:, 0], x[:, 1], x[:, 4]
-        kin = torch.stack((v * torch.cos(phi), v * torch.sin(phi), omega), dim=-1)
-        wheels = x[:, :2] @ self.wheel_rate
-        return torch.cat((acc, kin, wheels), dim=-1)
+        return torch.cat(
+            (acc, v * torch.cos(phi), v * torch.sin(phi), omega, x[:, :2] @ self.wheel_rate),
+            dim=-1,
+        )
 
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         """``g = M^-1 B`` of (104), ``[B, 2, 2]`` (1/(kg m) and 1/(kg m^2) blocks)."""

@@ -1,0 +1,352 @@
+r"""The finite-time ADP controller: Gamma from its own history, the control (62), the
+residuals (63) and (66), and the two laws (65), (68) (SPEC sections 3-6)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .cost import quadratic, resolve_kappa, saturation_cost, window_weights
+from .networks import Actor, Critic
+from .optim import ActorLaw, CriticIRL, actor_gradient
+from .sim.history import HistoryBuffer
+from .systems.base import DelaySystem, as_matrix
+from .systems.references import Reference
+
+
+def sig(z: Tensor, p: float) -> Tensor:
+    r"""``sig(z)^p = sign(z) |z|^p`` elementwise, ``p > 0``.
+
+    For ``p < 1`` the derivative is infinite at ``z = 0``; the value there is 0 and the
+    autograd gradient is taken as 0 (no NaN or inf reaches a weight or a gradient).
+    """
+    if p == 1.0:
+        return z
+    a = z.abs()
+    nz = a > 0
+    safe = torch.where(nz, a, torch.ones_like(a))
+    return torch.where(nz, torch.sign(z) * safe.pow(p), torch.zeros_like(z))
+
+
+def max_preactivation(dtype: torch.dtype) -> float:
+    """The largest ``|a|`` with ``tanh(a) < 1`` in ``dtype``: clamping the argument of the
+    control there keeps ``|u| < eps`` strictly (then ``atanh(u/eps)`` stays finite)."""
+    return math.atanh(1.0 - 4.0 * torch.finfo(dtype).eps)
+
+
+class ProbingNoise(nn.Module):
+    r"""Excitation for the IRL regression: ``e(t) = amplitude * sum_k sin(w_k t + phi_{b,i,k})
+    / sqrt(K)``, in input units, on for ``t < t_off`` and faded by ``exp(-t/decay)`` if
+    ``decay`` is set.  Each robot has its own phases (seed + robot index), so runs resume
+    exactly and a batch equals its robots run one by one.  The noise enters inside the
+    saturation (``u = -eps tanh(A - e/eps)``), so ``|u| < eps`` holds with it.
+    """
+
+    def __init__(
+        self,
+        amplitude: float = 0.0,
+        frequencies: Sequence[float] = (1.0, 3.7, 7.3, 11.1),
+        t_off: float = math.inf,
+        decay: float | None = None,
+        seed: int = 0,
+    ):
+        super().__init__()
+        if amplitude < 0:
+            raise ValueError(f"probing amplitude must be >= 0, got {amplitude}")
+        self.amplitude, self.t_off, self.decay, self.seed = float(amplitude), float(t_off), decay, seed
+        self.register_buffer("freqs", torch.as_tensor(frequencies, dtype=torch.float64))
+        self.register_buffer("phases", torch.zeros(1, 1, len(frequencies), dtype=torch.float64))
+
+    def reset(self, batch: int, m: int) -> None:
+        rows = []
+        for i in range(batch):
+            gen = torch.Generator().manual_seed(int(self.seed) + 7919 * i + 1)
+            rows.append(2 * math.pi * torch.rand(m, self.freqs.numel(), generator=gen,
+                                                 dtype=torch.float64))
+        self.phases = torch.stack(rows).to(self.freqs)
+
+    def active(self, t: float) -> bool:
+        return self.amplitude > 0 and t < self.t_off
+
+    def forward(self, t: float) -> Tensor:
+        amp = self.amplitude / math.sqrt(self.freqs.numel())
+        if self.decay:
+            amp *= math.exp(-t / self.decay)
+        return amp * torch.sin(self.phases + self.freqs * t).sum(-1)
+
+
+class FTADPController(nn.Module):
+    r"""The adaptive finite-time neural optimal tracking controller.
+
+    At each grid time ``t_n`` (``__call__(t, y)``, ``y = x [B, n]`` measured):
+
+    1. ``z = x - x_d``, ``psi = [z, x_d]`` (4), (7); ``Gamma = [psi(t), psi(t - t1hat)]``
+       with ``t1hat`` the controller's delay estimate (its own buffer of psi, linear
+       interpolation off the grid; before ``t1hat`` has passed, the first psi).
+    2. The control (62), SPEC section 5:
+       ``u_hat = -eps tanh(A(w_a))``, ``A(w) = Xi (grad_z L_w(Gamma) + l1 sig(z)^{2b-1})``,
+       ``Xi = R^-1 G_hat^T / (2 eps kappa)``.  ``l1`` is a scalar as in the paper or one
+       gain per state (a diagonal gain: the robot's speed and yaw channels differ in
+       their input gain by the ratio of mass to inertia).  Deviation from the paper: the paper adds
+       ``l1 psi^{2b-1}`` outside Xi; psi has 2n entries and the input m, so that does not
+       type-check for the robot; passed through Xi it acts like the gradient of a
+       ``|z|^{2b}`` value term and equals the paper's for scalar g.  The argument of tanh
+       is clamped where tanh < 1 in the dtype, so ``|u| < eps`` always.
+    3. The utility ``r = z^T Q1 z + z_del^T Q2 z_del + U(u)`` of the applied input (8), (9).
+    4. The IRL residual (63) over the window ``[t - T, t]`` (``T = window_steps * dt``):
+       ``z_B = kappa int e^{-chi(tau - t + T)} r dtau + w_c^T Delta_phi``,
+       ``Delta_phi = e^{-chi T} phi_c(Gamma(t)) - phi_c(Gamma(t - T))`` (47); (63) in the
+       paper has no kappa, but (43) and (46) do: it is kept here so that the critic learns
+       the same L as (44).  The critic law (65) steps every dt (``mode="sliding"``) or
+       once per window with span T (``"sampled"``), once the window has filled.
+    5. The input error (66) ``z_u = u_hat - u_1``, ``u_1 = -eps tanh(A(w_c))`` (61), and
+       the actor law (68).
+
+    The controller never sees the plant's true delay or drift: only ``nominal``'s input
+    matrix ``G_hat`` (SPEC section 5), which may differ from the plant's.
+    Shapes: ``y [B, n]``, ``u [B, m]``, weights ``[B, l]``.  Units: those of the plant.
+    """
+
+    def __init__(
+        self,
+        nominal: DelaySystem,
+        reference: Reference,
+        critic: Critic,
+        actor: Actor,
+        *,
+        dt: float,
+        eps: float,
+        Q: float | Sequence = 1.0,
+        Q_delay: float | Sequence = 0.0,
+        R: float | Sequence = 1.0,
+        chi: float = 0.1,
+        t0: float = 1.0,
+        kappa: float | None = None,
+        b: float = 0.75,
+        l1: float = 1.0,
+        window: float = 0.05,
+        delay_estimate: float | None = None,
+        alpha_c: float = 0.13,
+        alpha_a: float = 0.12,
+        eta: float = 0.0,
+        mode: str = "sliding",
+        probing: ProbingNoise | None = None,
+        n_lkf: int = 10,
+        Q3: float = 1.0,
+        learn_critic: bool = True,
+        learn_actor: bool = True,
+    ):
+        super().__init__()
+        n, m = nominal.state_dim, nominal.input_dim
+        if reference.dim != n:
+            raise ValueError(f"reference has {reference.dim} states, the plant {n}")
+        if not eps > 0:
+            raise ValueError(f"eps must be > 0, got {eps}")
+        if not 0.5 < b <= 1.0:
+            raise ValueError(f"b must be in (1/2, 1], got {b}")
+        if mode not in ("sliding", "sampled"):
+            raise ValueError(f"mode must be 'sliding' or 'sampled', got {mode!r}")
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        steps = round(window / dt)
+        if steps < 1 or abs(steps * dt - window) > 1e-9 * max(1.0, window):
+            raise ValueError(f"the IRL window T={window} must be a positive multiple of dt={dt}")
+        self.nominal, self.reference, self.critic, self.actor = nominal, reference, critic, actor
+        self.n, self.m, self.dt = n, m, float(dt)
+        self.eps, self.b, self.chi = float(eps), float(b), float(chi)
+        l1_t = torch.as_tensor(l1, dtype=torch.float64).reshape(-1)
+        if l1_t.numel() not in (1, n) or bool((l1_t < 0).any()):
+            raise ValueError(f"l1 must be >= 0, a scalar or one value per state ({n}), got {l1}")
+        self.register_buffer("l1", l1_t.expand(n).clone())
+        self.kappa = resolve_kappa(float(chi), float(t0), kappa)
+        self.window_steps, self.window = steps, steps * float(dt)
+        self.delay_estimate = float(nominal.delay if delay_estimate is None else delay_estimate)
+        if self.delay_estimate < 0:
+            raise ValueError(f"delay_estimate must be >= 0, got {delay_estimate}")
+        self.mode, self.probing, self.n_lkf, self.Q3 = mode, probing, int(n_lkf), float(Q3)
+        self.learn_critic, self.learn_actor = bool(learn_critic), bool(learn_actor)
+        R_m = as_matrix(R, m, m, "R")
+        if not torch.equal(R_m, torch.diag(torch.diagonal(R_m))) or bool((torch.diagonal(R_m) <= 0).any()):
+            raise ValueError(f"R must be diagonal with positive entries (the closed form of (9) is per input), got {R_m.tolist()}")
+        Q1, Q2 = as_matrix(Q, n, n, "Q"), as_matrix(Q_delay, n, n, "Q_delay")
+        for name, M_ in (("Q", Q1), ("Q_delay", Q2)):
+            if not torch.allclose(M_, M_.T) or float(torch.linalg.eigvalsh(M_).min()) < -1e-12:
+                raise ValueError(f"{name} must be symmetric positive semidefinite, got {M_.tolist()}")
+        self.register_buffer("R", R_m)
+        self.register_buffer("Rinv", torch.linalg.inv(R_m))
+        self.register_buffer("Q1", Q1)
+        self.register_buffer("Q2", Q2)
+        self.register_buffer("window_c", window_weights(steps, self.dt, self.chi))
+        self.discount_T = math.exp(-self.chi * self.window)
+        self.share_basis = actor.basis is critic.basis and actor.inputs == critic.inputs
+        self.critic_opt = CriticIRL([critic.weight], lr=alpha_c,
+                                    dt=self.dt if mode == "sliding" else self.window)
+        self.actor_opt = ActorLaw([actor.weight], lr=alpha_a, dt=self.dt, eta=eta)
+        self.alpha_a = float(alpha_a)
+        self.basis_opt: torch.optim.Optimizer | None = None
+        self.batch = 0
+        self.diverged_mask: Tensor | None = None
+
+    # ----------------------------------------------------------------- set-up
+    def set_basis_optimizer(self, opt: torch.optim.Optimizer) -> None:
+        """Train a trainable basis (e.g. ``MLPBasis(trainable=True)``) on ``mean(Z_B)``."""
+        self.basis_opt = opt
+
+    def reset(self, batch: int, t_start: float = 0.0) -> None:
+        """Allocate the buffers for ``batch`` robots, starting at ``t_start``."""
+        if self.critic.weight.shape[0] != batch or self.actor.weight.shape[0] != batch:
+            raise ValueError(
+                f"the critic/actor hold {self.critic.weight.shape[0]}/"
+                f"{self.actor.weight.shape[0]} learners, the plant batch is {batch}"
+            )
+        ref = self.R
+        dtype, device = ref.dtype, ref.device
+        self.batch, self.t_start, self.count = batch, float(t_start), 0
+        self.a_max = max_preactivation(dtype)
+        lag = max(self.delay_estimate, 0.0)
+        self.psi_buf = HistoryBuffer(batch, 2 * self.n, self.dt,
+                                     HistoryBuffer.capacity_for(lag, self.dt),
+                                     derivatives=False, t_start=t_start, dtype=dtype, device=device)
+        M = self.window_steps
+        self.gamma_buf = HistoryBuffer(batch, 4 * self.n, self.dt, M + 1, derivatives=False,
+                                       t_start=t_start, dtype=dtype, device=device)
+        self.r_buf = HistoryBuffer(batch, 1, self.dt, M + 1, derivatives=False,
+                                   t_start=t_start, dtype=dtype, device=device)
+        # W[s] weights the ring slots when the newest sample sits in slot s
+        idx = torch.arange(M + 1)
+        table = torch.empty(M + 1, M + 1, dtype=dtype, device=device)
+        for s in range(M + 1):
+            lagj = (s - idx) % (M + 1)  # lag of each slot behind the newest
+            table[s] = self.window_c.flip(0)[lagj]
+        self.window_table = table
+        if self.nominal.constant_input_matrix:
+            G = self.nominal.input_matrix(t_start, torch.zeros(1, self.n, dtype=dtype, device=device))
+            self.Xi_const = self._xi(G)
+        else:
+            self.Xi_const = None
+        if self.probing is not None:
+            self.probing.reset(batch, self.m)
+        self.diverged_mask = None
+        self.last: dict[str, Tensor] = {}
+
+    def _xi(self, G: Tensor) -> Tensor:
+        """``Xi = R^-1 G_hat^T / (2 eps kappa)``, ``[B, m, n]`` from ``G_hat [B, n, m]``."""
+        return torch.matmul(self.Rinv, G.transpose(1, 2)) / (2 * self.eps * self.kappa)
+
+    # ----------------------------------------------------------------- the step
+    def preactivation(self, Xi: Tensor, grad_z: Tensor, ft_term: Tensor) -> Tensor:
+        """``A = Xi (grad_z L + l1 sig(z)^{2b-1})``, ``[B, m]``, clamped (see the class doc)."""
+        A = torch.matmul(Xi, (grad_z + ft_term).unsqueeze(-1)).squeeze(-1)
+        return A.clamp_(-self.a_max, self.a_max)
+
+    def gamma(self, t: float, y: Tensor) -> tuple[Tensor, Tensor]:
+        """Push psi(t) and return ``(Gamma [B, 4n], z [B, n])``."""
+        xd = self.reference(t)
+        z = y - xd
+        psi = torch.cat((z, xd.expand_as(z)), dim=-1)
+        self.psi_buf.push(psi)
+        psi_del = psi if self.delay_estimate == 0 else self.psi_buf(t - self.delay_estimate)
+        return torch.cat((psi, psi_del), dim=-1), z
+
+    def __call__(self, t: float, y: Tensor) -> Tensor:  # type: ignore[override]
+        G, z = self.gamma(t, y)
+        n = self.n
+        z_del = G[:, 2 * n : 3 * n]
+        Xi = self.Xi_const if self.Xi_const is not None else self._xi(
+            self.nominal.input_matrix(t, y))
+        phi_c, J_c = self.critic.features_and_jacobian(G)
+        Jz_c = self.critic.z_jacobian(J_c)
+        if self.share_basis:
+            Jz_a = Jz_c
+        else:
+            Jz_a = self.actor.z_jacobian(self.actor.features_and_jacobian(G)[1])
+        w_c, w_a = self.critic.weight, self.actor.weight
+        grad_c = torch.bmm(w_c.unsqueeze(1), Jz_c).squeeze(1)
+        grad_a = torch.bmm(w_a.unsqueeze(1), Jz_a).squeeze(1)
+        ft = sig(z, 2 * self.b - 1) * self.l1
+        A_a = self.preactivation(Xi, grad_a, ft)
+        A_c = self.preactivation(Xi, grad_c, ft)
+        tanh_a = torch.tanh(A_a)
+        u_hat = tanh_a * (-self.eps)
+        if self.probing is not None and self.probing.active(t):
+            pre = (A_a - self.probing(t) / self.eps).clamp_(-self.a_max, self.a_max)
+            u = torch.tanh(pre) * (-self.eps)
+        else:
+            u = u_hat
+        r = quadratic(z, self.Q1) + saturation_cost(u, self.eps, self.R)
+        if self.Q2.any():
+            r = r + quadratic(z_del, self.Q2)
+        self.gamma_buf.push(G)
+        self.r_buf.push(r.unsqueeze(-1))
+        mask = self.diverged_mask
+        M = self.window_steps
+        if self.learn_critic and self.count >= M and (
+            self.mode == "sliding" or (self.count - M) % M == 0
+        ):
+            slot = (self.r_buf.count - 1) % (M + 1)
+            integral = torch.matmul(self.window_table[slot], self.r_buf.values[..., 0])
+            phi_old = self.critic.features(self.gamma_buf.lag(M))
+            delta_phi = phi_c * self.discount_T - phi_old
+            z_B = integral * self.kappa + (w_c * delta_phi).sum(-1)
+            if self.basis_opt is not None:
+                self._train_basis(G, self.gamma_buf.lag(M), integral)
+            self.critic_opt.step(delta_phi, z_B, mask)
+            self.last["z_B"] = z_B
+        if self.learn_actor:
+            z_u = u_hat - torch.tanh(A_c) * (-self.eps)
+            sech2 = 1 - tanh_a * tanh_a
+            grad = actor_gradient(Jz_a, Xi, sech2, self.R, z_u, self.eps)
+            self.actor_opt.step(grad, mask)
+            self.last["z_u"] = z_u
+        self.last["u"], self.last["r"], self.last["z"] = u, r, z
+        self.last["value"] = (w_c * phi_c).sum(-1)
+        self.count += 1
+        return u
+
+    def _train_basis(self, G_now: Tensor, G_old: Tensor, integral: Tensor) -> None:
+        """One step of the basis optimizer on the batch mean of ``Z_B = z_B^2 / 2`` (51)."""
+        with torch.enable_grad():
+            dphi = self.critic.features(G_now) * self.discount_T - self.critic.features(G_old)
+            z_B = integral * self.kappa + (self.critic.weight.detach() * dphi).sum(-1)
+            loss = 0.5 * (z_B * z_B).mean()
+            self.basis_opt.zero_grad()
+            loss.backward()
+        self.basis_opt.step()
+
+    # ----------------------------------------------------------------- diagnostics
+    def lkf(self) -> Tensor:
+        r"""The Lyapunov-Krasovskii term (70): ``L2 = sum_theta dpsi^T Q3 dpsi``,
+        ``dpsi_theta = psi(t - (theta-1) Dt) - psi(t - theta Dt)``, ``Dt = t1hat / n_LKF``;
+        ``[B]`` (zero without a delay estimate)."""
+        t = self.psi_buf.t_newest
+        if self.delay_estimate == 0 or self.psi_buf.count == 0:
+            return torch.zeros(self.batch, dtype=self.R.dtype, device=self.R.device)
+        step = self.delay_estimate / self.n_lkf
+        pts = [self.psi_buf(t - k * step) for k in range(self.n_lkf + 1)]
+        return sum(((pts[k] - pts[k + 1]) ** 2).sum(-1) for k in range(self.n_lkf)) * self.Q3
+
+    def diagnostics(self) -> dict[str, Tensor]:
+        """The computable parts of (69): ``L_hat_1``, ``L2`` (70), ``|w_a - w_c|^2/alpha_a``."""
+        dw = self.actor.weight - self.critic.weight
+        out = {"L1_hat": self.last.get("value"), "L2": self.lkf()}
+        if self.alpha_a > 0:
+            out["L4"] = (dw * dw).sum(-1) / self.alpha_a
+        return out
+
+    # ----------------------------------------------------------------- checkpoints
+    def buffers_state(self) -> dict:
+        return {
+            "count": self.count,
+            "psi": self.psi_buf.state_dict(),
+            "gamma": self.gamma_buf.state_dict(),
+            "r": self.r_buf.state_dict(),
+        }
+
+    def load_buffers_state(self, state: dict) -> None:
+        self.count = int(state["count"])
+        self.psi_buf.load_state_dict(state["psi"])
+        self.gamma_buf.load_state_dict(state["gamma"])
+        self.r_buf.load_state_dict(state["r"])

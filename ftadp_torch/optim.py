@@ -1,0 +1,113 @@
+r"""The weight laws as ``torch.optim.Optimizer`` s: the critic's IRL law (52)/(65) and the
+actor's law (68).  Both are continuous-time flows; ``step`` integrates them over ``dt``
+(forward Euler).  The maths are the pure functions beside the classes."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import torch
+from torch import Tensor
+from torch.optim import Optimizer
+
+
+def critic_irl_rate(delta_phi: Tensor, residual: Tensor, alpha_c: float) -> Tensor:
+    r"""The critic flow (52)/(65), normalised gradient descent on ``Z_B = z_B^2 / 2`` (51):
+
+    .. math:: \dot w_c = -\alpha_c\, \frac{\Delta\varphi\, \hat z_B}{(1 + \Delta\varphi^T\Delta\varphi)^2}
+
+    ``delta_phi [B, l]``, ``residual`` ``z_B [B]``; returns ``[B, l]``.
+
+    Deviation from the paper (SPEC section 4): (52) prints
+    ``+alpha_c Delta_phi Delta_phi^T z_B / ||1 + Delta_phi^T Delta_phi||^2``, a matrix
+    times a scalar with the ascent sign; the text says gradient descent on (51), and
+    ``dZ_B/dw_c = z_B Delta_phi``, which is the form above.
+    """
+    norm = 1.0 + (delta_phi * delta_phi).sum(-1, keepdim=True)
+    return (-alpha_c) * delta_phi * (residual.unsqueeze(-1) / (norm * norm))
+
+
+def actor_gradient(
+    Jz: Tensor, Xi: Tensor, sech2: Tensor, R: Tensor, z_u: Tensor, eps: float
+) -> Tensor:
+    r"""``d(Z_u / 2)/d w_a`` of (67), ``[B, l]``, written out:
+
+    with ``A_a = Xi (Jz^T w_a + l1 sig(z)^{2b-1})`` and ``u_hat = -eps tanh(A_a)``,
+
+    .. math:: \frac{\partial (\tfrac12 z_u^T R z_u)}{\partial w_a}
+              = -\varepsilon\, J_z\, \Xi^T \big(\mathrm{sech}^2(A_a) \odot R z_u\big)
+
+    ``Jz = d phi_a / d z`` ``[B, l, n]``, ``Xi`` ``[B or 1, m, n]``, ``sech2 [B, m]``,
+    ``R [m, m]``, ``z_u [B, m]``.  This is (68)'s ``Xi' dphi_a/dGamma sech^2(.) z_u``
+    with ``Xi' = R Xi`` (SPEC section 5), with the factor ``-eps`` that the paper drops
+    (the derivative of ``-eps tanh``; it also fixes the sign, as in (52)).
+    """
+    v = sech2 * (z_u @ R.T)  # [B, m]
+    xi_t_v = torch.matmul(v.unsqueeze(1), Xi).squeeze(1)  # [B, n] = (Xi^T v)^T
+    return (-eps) * torch.bmm(Jz, xi_t_v.unsqueeze(-1)).squeeze(-1)
+
+
+def actor_rate(grad: Tensor, w_a: Tensor, alpha_a: float, eta: float) -> Tensor:
+    r"""The actor flow (68): ``w_a' = -alpha_a (d(Z_u/2)/d w_a + eta w_a)``, ``[B, l]``."""
+    return (-alpha_a) * (grad + eta * w_a) if eta else (-alpha_a) * grad
+
+
+def _check(name: str, value: float, low: float = 0.0, strict: bool = False) -> float:
+    value = float(value)
+    ok = value > low if strict else value >= low
+    if not ok or value != value or value == float("inf"):
+        rel = ">" if strict else ">="
+        raise ValueError(f"{name} must be a finite number {rel} {low}, got {value}")
+    return value
+
+
+class CriticIRL(Optimizer):
+    r"""The critic's IRL law (52)/(65):
+    ``w_c <- w_c + dt * (-lr Delta_phi z_B / (1 + Delta_phi^T Delta_phi)^2)``.
+
+    ``lr`` is ``alpha_c``; ``dt`` the span the flow is integrated over per ``step``: the
+    simulation step in the sliding-window mode, the window T in the sampled mode.
+    ``step(delta_phi, residual, mask=None)`` takes ``Delta_phi [B, l]`` (47) and
+    ``z_B [B]`` (63); ``mask [B]`` (bool) freezes the learners where it is False.
+    """
+
+    def __init__(self, params: Iterable[Tensor], lr: float, dt: float):
+        defaults = dict(lr=_check("alpha_c", lr), dt=_check("dt", dt, strict=True))
+        super().__init__(params, defaults)
+
+    @torch.no_grad()
+    def step(self, delta_phi: Tensor, residual: Tensor, mask: Tensor | None = None):  # type: ignore[override]
+        for group in self.param_groups:
+            for p in group["params"]:
+                rate = critic_irl_rate(delta_phi, residual, group["lr"])
+                if mask is not None:
+                    rate = rate * mask.unsqueeze(-1)
+                p.add_(rate, alpha=group["dt"])
+        return None
+
+
+class ActorLaw(Optimizer):
+    r"""The actor's law (68): ``w_a <- w_a + dt * (-lr (grad + eta w_a))``.
+
+    ``lr`` is ``alpha_a``, ``eta >= 0`` the leakage.  ``grad`` is
+    ``d(Z_u/2)/d w_a`` ``[B, l]``: given explicitly (the closed form
+    :func:`actor_gradient`), or taken from ``p.grad`` after an autograd backward pass.
+    """
+
+    def __init__(self, params: Iterable[Tensor], lr: float, dt: float, eta: float = 0.0):
+        defaults = dict(lr=_check("alpha_a", lr), dt=_check("dt", dt, strict=True),
+                        eta=_check("eta", eta))
+        super().__init__(params, defaults)
+
+    @torch.no_grad()
+    def step(self, grad: Tensor | None = None, mask: Tensor | None = None):  # type: ignore[override]
+        for group in self.param_groups:
+            for p in group["params"]:
+                g = grad if grad is not None else p.grad
+                if g is None:
+                    raise ValueError("ActorLaw.step needs grad= or p.grad set by backward()")
+                rate = actor_rate(g, p, group["lr"], group["eta"])
+                if mask is not None:
+                    rate = rate * mask.unsqueeze(-1)
+                p.add_(rate, alpha=group["dt"])
+        return None
