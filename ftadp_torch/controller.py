@@ -102,6 +102,12 @@ class FTADPController(nn.Module):
        paper has no kappa, but (43) and (46) do: it is kept here so that the critic learns
        the same L as (44).  The critic law (65) steps every dt (``mode="sliding"``) or
        once per window with span T (``"sampled"``), once the window has filled.
+       With probing noise ``e = u - u_hat`` (an extension: the paper has none), the
+       utility is that of ``u_hat`` as in (64), and the regressor gains the term that the
+       noise adds to the flow of L along the trajectory:
+       ``Delta_phi <- Delta_phi - int e^{-chi(tau - t + T)} (dphi_c/dz) G_hat e dtau``.
+       Then ``z_B = 0`` holds exactly for the value of the actor's policy (the Lyapunov
+       equation of u_hat), so the excitation biases nothing; with ``e = 0`` it is (63).
     5. The input error (66) ``z_u = u_hat - u_1``, ``u_1 = -eps tanh(A(w_c))`` (61), and
        the actor law (68).
 
@@ -138,6 +144,8 @@ class FTADPController(nn.Module):
         Q3: float = 1.0,
         learn_critic: bool = True,
         learn_actor: bool = True,
+        actor_leak_target: str = "zero",
+        probing_correction: bool = True,
     ):
         super().__init__()
         n, m = nominal.state_dim, nominal.input_dim
@@ -168,6 +176,10 @@ class FTADPController(nn.Module):
             raise ValueError(f"delay_estimate must be >= 0, got {delay_estimate}")
         self.mode, self.probing, self.n_lkf, self.Q3 = mode, probing, int(n_lkf), float(Q3)
         self.learn_critic, self.learn_actor = bool(learn_critic), bool(learn_actor)
+        if actor_leak_target not in ("zero", "critic"):
+            raise ValueError(f"actor_leak_target must be 'zero' or 'critic', got {actor_leak_target!r}")
+        self.leak_to_critic = actor_leak_target == "critic"
+        self.probing_correction = bool(probing_correction)
         R_m = as_matrix(R, m, m, "R")
         if not torch.equal(R_m, torch.diag(torch.diagonal(R_m))) or bool((torch.diagonal(R_m) <= 0).any()):
             raise ValueError(f"R must be diagonal with positive entries (the closed form of (9) is per input), got {R_m.tolist()}")
@@ -224,9 +236,15 @@ class FTADPController(nn.Module):
         self.window_table = table
         if self.nominal.constant_input_matrix:
             G = self.nominal.input_matrix(t_start, torch.zeros(1, self.n, dtype=dtype, device=device))
-            self.Xi_const = self._xi(G)
+            self.G_const, self.Xi_const = G, self._xi(G)
         else:
-            self.Xi_const = None
+            self.G_const = self.Xi_const = None
+        self.q_buf = None
+        if (self.probing is not None and self.probing.amplitude > 0 and self.learn_critic
+                and self.probing_correction):
+            self.q_buf = HistoryBuffer(batch, self.critic.n_features, self.dt, M + 1,
+                                       derivatives=False, t_start=t_start, dtype=dtype,
+                                       device=device)
         if self.probing is not None:
             self.probing.reset(batch, self.m)
         self.diverged_mask = None
@@ -276,11 +294,16 @@ class FTADPController(nn.Module):
             u = torch.tanh(pre) * (-self.eps)
         else:
             u = u_hat
-        r = quadratic(z, self.Q1) + saturation_cost(u, self.eps, self.R)
+        # the utility of the actor's input u_hat, as (64) has it (not of the probed u)
+        r = quadratic(z, self.Q1) + saturation_cost(u_hat, self.eps, self.R)
         if self.Q2.any():
             r = r + quadratic(z_del, self.Q2)
         self.gamma_buf.push(G)
         self.r_buf.push(r.unsqueeze(-1))
+        if self.q_buf is not None:  # probing correction: dphi/dz G_hat (u - u_hat), [B, l]
+            Gh = self.G_const if self.G_const is not None else self.nominal.input_matrix(t, y)
+            Ge = torch.matmul(Gh, (u - u_hat).unsqueeze(-1))  # [B, n, 1]
+            self.q_buf.push(torch.bmm(Jz_c, Ge).squeeze(-1))
         mask = self.diverged_mask
         M = self.window_steps
         if self.learn_critic and self.count >= M and (
@@ -290,6 +313,10 @@ class FTADPController(nn.Module):
             integral = torch.matmul(self.window_table[slot], self.r_buf.values[..., 0])
             phi_old = self.critic.features(self.gamma_buf.lag(M))
             delta_phi = phi_c * self.discount_T - phi_old
+            if self.q_buf is not None:
+                delta_phi = delta_phi - torch.matmul(
+                    self.window_table[slot], self.q_buf.values.reshape(M + 1, -1)
+                ).reshape_as(delta_phi)
             z_B = integral * self.kappa + (w_c * delta_phi).sum(-1)
             if self.basis_opt is not None:
                 self._train_basis(G, self.gamma_buf.lag(M), integral)
@@ -299,7 +326,7 @@ class FTADPController(nn.Module):
             z_u = u_hat - torch.tanh(A_c) * (-self.eps)
             sech2 = 1 - tanh_a * tanh_a
             grad = actor_gradient(Jz_a, Xi, sech2, self.R, z_u, self.eps)
-            self.actor_opt.step(grad, mask)
+            self.actor_opt.step(grad, mask, w_c if self.leak_to_critic else None)
             self.last["z_u"] = z_u
         self.last["u"], self.last["r"], self.last["z"] = u, r, z
         self.last["value"] = (w_c * phi_c).sum(-1)
@@ -339,6 +366,7 @@ class FTADPController(nn.Module):
     # ----------------------------------------------------------------- checkpoints
     def buffers_state(self) -> dict:
         return {
+            "q": None if self.q_buf is None else self.q_buf.state_dict(),
             "count": self.count,
             "psi": self.psi_buf.state_dict(),
             "gamma": self.gamma_buf.state_dict(),
@@ -350,3 +378,5 @@ class FTADPController(nn.Module):
         self.psi_buf.load_state_dict(state["psi"])
         self.gamma_buf.load_state_dict(state["gamma"])
         self.r_buf.load_state_dict(state["r"])
+        if self.q_buf is not None:
+            self.q_buf.load_state_dict(state["q"])

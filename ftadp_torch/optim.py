@@ -47,9 +47,15 @@ def actor_gradient(
     return (-eps) * torch.bmm(Jz, xi_t_v.unsqueeze(-1)).squeeze(-1)
 
 
-def actor_rate(grad: Tensor, w_a: Tensor, alpha_a: float, eta: float) -> Tensor:
-    r"""The actor flow (68): ``w_a' = -alpha_a (d(Z_u/2)/d w_a + eta w_a)``, ``[B, l]``."""
-    return (-alpha_a) * (grad + eta * w_a) if eta else (-alpha_a) * grad
+def actor_rate(
+    grad: Tensor, w_a: Tensor, alpha_a: float, eta: float, target: Tensor | None = None
+) -> Tensor:
+    r"""The actor flow (68): ``w_a' = -alpha_a (d(Z_u/2)/d w_a + eta (w_a - target))``,
+    ``[B, l]``.  ``target = None`` is the paper's leakage towards zero."""
+    if not eta:
+        return (-alpha_a) * grad
+    leak = w_a if target is None else w_a - target
+    return (-alpha_a) * (grad + eta * leak)
 
 
 def _check(name: str, value: float, low: float = 0.0, strict: bool = False) -> float:
@@ -89,7 +95,12 @@ class CriticIRL(Optimizer):
 class ActorLaw(Optimizer):
     r"""The actor's law (68): ``w_a <- w_a + dt * (-lr (grad + eta w_a))``.
 
-    ``lr`` is ``alpha_a``, ``eta >= 0`` the leakage.  ``grad`` is
+    ``lr`` is ``alpha_a``, ``eta >= 0`` the leakage.  ``step(grad, mask, target)``:
+    with ``target`` (e.g. the critic's weights) the leakage pulls towards it instead of
+    towards zero (an option beyond the paper: (68) only moves the directions of w_a that
+    change u, and its leakage to zero biases the fixed point; leaking to the critic makes
+    ``w_a = w_c`` the fixed point and settles the directions that u does not see).
+    ``grad`` is
     ``d(Z_u/2)/d w_a`` ``[B, l]``: given explicitly (the closed form
     :func:`actor_gradient`), or taken from ``p.grad`` after an autograd backward pass.
     """
@@ -100,13 +111,15 @@ class ActorLaw(Optimizer):
         super().__init__(params, defaults)
 
     @torch.no_grad()
-    def step(self, grad: Tensor | None = None, mask: Tensor | None = None):  # type: ignore[override]
+    def step(  # type: ignore[override]
+        self, grad: Tensor | None = None, mask: Tensor | None = None, target: Tensor | None = None
+    ):
         for group in self.param_groups:
             for p in group["params"]:
                 g = grad if grad is not None else p.grad
                 if g is None:
                     raise ValueError("ActorLaw.step needs grad= or p.grad set by backward()")
-                rate = actor_rate(g, p, group["lr"], group["eta"])
+                rate = actor_rate(g, p, group["lr"], group["eta"], target)
                 if mask is not None:
                     rate = rate * mask.unsqueeze(-1)
                 p.add_(rate, alpha=group["dt"])

@@ -1,0 +1,71 @@
+import itertools
+
+import pytest
+import torch
+
+from ftadp_torch.bases import BASES, MLPBasis, PolynomialBasis, RBFBasis, make_basis
+from ftadp_torch.networks import Actor, Critic, gamma_columns
+
+CASES = [
+    ("poly2", lambda: PolynomialBasis(4, 2)),
+    ("poly1-3", lambda: PolynomialBasis(3, 3, min_degree=1)),
+    ("rbf-grid", lambda: RBFBasis(2, centers="grid", per_dim=3, width=0.7)),
+    ("rbf-sample", lambda: RBFBasis(3, centers="sample", n_centers=7, width=[0.5] * 7)),
+    ("mlp-tanh", lambda: MLPBasis(3, hidden=(5, 4), activation="tanh")),
+    ("mlp-softplus", lambda: MLPBasis(3, hidden=(6,), activation="softplus")),
+    ("mlp-sigmoid", lambda: MLPBasis(2, hidden=(3, 3), activation="sigmoid")),
+]
+
+
+@pytest.mark.parametrize("name,make", CASES, ids=[c[0] for c in CASES])
+def test_jacobian_matches_autograd(name, make):
+    basis = make()
+    G = torch.randn(5, basis.in_features, dtype=torch.float64, requires_grad=True)
+    phi, J = basis.features_and_jacobian(G)
+    assert phi.shape == (5, basis.n_features) and J.shape == (5, basis.n_features, basis.in_features)
+    assert torch.allclose(phi, basis(G))
+    # gradcheck of the forward map (float64) and of the analytic Jacobian itself
+    assert torch.autograd.gradcheck(basis, (G,))
+    auto = torch.func.vmap(torch.func.jacrev(lambda g: basis(g.unsqueeze(0))[0]))(G.detach())
+    assert torch.allclose(J, auto, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda g: basis.features_and_jacobian(g)[1], (G,))
+
+
+def test_polynomial_order_and_matrix_map():
+    basis = PolynomialBasis(3, 2)
+    assert basis.monomials == list(itertools.combinations_with_replacement(range(3), 2))
+    x = torch.tensor([[2.0, 3.0, 5.0]])
+    assert basis(x).tolist() == [[4.0, 6.0, 10.0, 9.0, 15.0, 25.0]]
+    w = torch.randn(2, 6)
+    P = basis.weights_to_matrix(w)
+    xs = torch.randn(2, 3)
+    assert torch.allclose((w * basis(xs)).sum(-1), torch.einsum("bi,bij,bj->b", xs, P, xs))
+    assert torch.allclose(basis.matrix_to_weights(P), w)
+
+
+def test_registry_lists_names():
+    assert BASES.names() == ["mlp", "polynomial", "rbf"]
+    assert isinstance(make_basis("rbf", 2, per_dim=2), RBFBasis)
+    with pytest.raises(KeyError, match="valid: mlp, polynomial, rbf"):
+        BASES["fourier"]
+
+
+def test_network_blocks_and_gradients():
+    n = 2
+    basis = PolynomialBasis(4, 2)
+    critic = Critic(basis, n, inputs=("z", "z_delayed"), batch_size=3, seed=5)
+    assert gamma_columns(("z", "z_delayed"), n) == [0, 1, 4, 5]
+    G = torch.randn(3, 4 * n, requires_grad=True)
+    v = critic.value(G)
+    (auto,) = torch.autograd.grad(v.sum(), G)
+    assert torch.allclose(critic.grad(G), auto)
+    assert torch.allclose(critic.grad_z(G), auto[:, :n])
+    # robot i's initial weights depend only on seed + i
+    single = Critic(basis, n, inputs=("z", "z_delayed"), batch_size=1, seed=7)
+    assert torch.equal(critic.weight[2], single.weight[0])
+    with pytest.raises(ValueError, match="must include 'z'"):
+        Actor(PolynomialBasis(2, 2), n, inputs=("xd",))
+    with pytest.raises(ValueError, match="unknown Gamma block"):
+        Actor(PolynomialBasis(2, 2), n, inputs=("z", "y"))
+    with pytest.raises(ValueError, match="basis takes 3 inputs"):
+        Actor(PolynomialBasis(3, 2), n, inputs=("z",))

@@ -1,0 +1,140 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from helpers import wmr_controller
+from scipy.linalg import solve_continuous_are
+
+from ftadp_torch.bases import PolynomialBasis
+from ftadp_torch.controller import FTADPController, ProbingNoise, sig
+from ftadp_torch.cost import saturation_cost
+from ftadp_torch.networks import Actor, Critic
+from ftadp_torch.sim import Simulator, simulate
+from ftadp_torch.systems import ConstantReference, LinearSystem
+
+
+def test_sig_finite_at_zero():
+    z = torch.tensor([-2.0, -1e-300, 0.0, 1e-300, 3.0], requires_grad=True)
+    y = sig(z, 0.5)
+    assert torch.equal(y[2], torch.tensor(0.0))
+    assert torch.allclose(y[[0, 4]], torch.tensor([-math.sqrt(2), math.sqrt(3)]))
+    (g,) = torch.autograd.grad(y.sum(), z)
+    assert torch.isfinite(g).all() and g[2] == 0
+
+
+def test_zero_error_and_huge_error_are_finite_and_bounded():
+    plant, ctrl = wmr_controller(batch=3)
+    ctrl.reset(3, 0.0)
+    xd = ctrl.reference(0.0)
+    for y in (xd.expand(3, 2).clone(), torch.full((3, 2), 1e6), torch.full((3, 2), -1e9)):
+        for _ in range(60):  # past the IRL window: both laws act
+            u = ctrl(0.0, y)
+            assert torch.isfinite(u).all() and (u.abs() < ctrl.eps).all()
+            assert torch.isfinite(ctrl.critic.weight).all()
+            assert torch.isfinite(ctrl.actor.weight).all()
+        if "z_B" in ctrl.last:
+            assert torch.isfinite(ctrl.last["z_B"]).all()
+
+
+def test_batch_of_learners_equals_learners_one_by_one():
+    B = 4
+    x0 = torch.tensor([[0.0, 0.0], [0.3, -0.2], [1.0, 0.4], [-0.2, 0.1]])
+    plant, ctrl = wmr_controller(batch=B, seed=3)
+    batched = simulate(plant, 0.3, 1e-3, history=x0, controller=ctrl, record_every=10)
+    wc, wa = ctrl.critic.weight.clone(), ctrl.actor.weight.clone()
+    for i in range(B):
+        plant, c1 = wmr_controller(batch=1, seed=3 + i)
+        single = simulate(plant, 0.3, 1e-3, history=x0[i : i + 1], controller=c1,
+                          record_every=10)
+        assert torch.allclose(batched.x[:, i], single.x[:, 0], rtol=1e-11, atol=1e-12)
+        assert torch.allclose(wc[i], c1.critic.weight[0], rtol=1e-11, atol=1e-12)
+        assert torch.allclose(wa[i], c1.actor.weight[0], rtol=1e-11, atol=1e-12)
+
+
+def test_residual_and_window_bookkeeping_by_hand():
+    # record Gamma, u_hat and the weights each step with learning off, then rebuild z_B (63)
+    plant, ctrl = wmr_controller(batch=2, alpha_c=0.0, alpha_a=0.0, delay=0.013)
+    sim = Simulator(plant, 1e-3, history=torch.tensor([[0.1, 0.0], [0.5, 0.2]]),
+                    controller=ctrl)
+    Gs, rs = [], []
+    for _ in range(120):
+        sim.step()
+        G = ctrl.gamma_buf.lag(0).clone()
+        z, zd = G[:, :2], G[:, 4:6]
+        Gs.append(G)
+        rs.append((z * z).sum(-1) + saturation_cost(ctrl.last["u"], ctrl.eps, 1.0))
+        assert torch.allclose(rs[-1], ctrl.last["r"])
+        del zd
+    M, dt, chi, kappa = ctrl.window_steps, ctrl.dt, ctrl.chi, ctrl.kappa
+    assert M == 50
+    c = dt * torch.exp(-chi * dt * torch.arange(M + 1.0))
+    c[0] /= 2
+    c[-1] /= 2
+    r_win = torch.stack(rs[-M - 1 :])  # oldest first
+    integral = (c.unsqueeze(-1) * r_win).sum(0)
+    w = ctrl.critic.weight
+    dphi = math.exp(-chi * M * dt) * ctrl.critic.features(Gs[-1]) - ctrl.critic.features(Gs[-M - 1])
+    z_B = kappa * integral + (w * dphi).sum(-1)
+    assert torch.allclose(ctrl.last["z_B"], z_B, rtol=1e-12)
+    # the delayed block is psi(t - t1hat), interpolated from the controller's own buffer
+    t_now = sim.t - dt
+    lag = 0.013 / dt  # 13 steps exactly
+    assert torch.allclose(Gs[-1][:, 4:8], Gs[-1 - round(lag)][:, 0:4])
+    del t_now
+
+
+def lqr_setup(alpha_c=500.0, alpha_a=20.0, amplitude=2.0, decay=30.0, seed=0, dt=0.01,
+              correction=True):
+    A = np.array([[0.0, 1.0], [-1.0, -2.0]])
+    Bm = np.array([[0.0], [1.0]])
+    plant = LinearSystem(A, Bm)
+    basis = PolynomialBasis(2, 2)
+    critic = Critic(basis, 2, inputs=("z",), seed=seed)
+    actor = Actor(basis, 2, inputs=("z",), seed=seed + 100)
+    ctrl = FTADPController(
+        plant, ConstantReference([0.0, 0.0]), critic, actor, dt=dt, eps=100.0, b=1.0, l1=0.0,
+        chi=0.0, kappa=1.0, window=0.5, alpha_c=alpha_c, alpha_a=alpha_a, eta=1.0,
+        actor_leak_target="critic", delay_estimate=0.0, probing_correction=correction,
+        probing=ProbingNoise(amplitude=amplitude, decay=decay, seed=seed),
+    )
+    P = solve_continuous_are(A, Bm, np.eye(2), np.eye(1))
+    return plant, ctrl, torch.tensor([P[0, 0], 2 * P[0, 1], P[1, 1]])
+
+
+def mean_relative_residual(dt, correction):
+    """sum |z_B| / sum (window reward) at the optimal weights under strong probing noise."""
+    plant, ctrl, w_star = lqr_setup(alpha_c=0.0, alpha_a=0.0, decay=None, dt=dt,
+                                    correction=correction)
+    ctrl.critic.weight.data[:] = w_star
+    ctrl.actor.weight.data[:] = w_star
+    sim = Simulator(plant, dt, history=torch.tensor([[1.0, -1.0]]), controller=ctrl)
+    residual, reward = 0.0, 0.0
+    for k in range(round(15 / dt)):
+        sim.step()
+        if k >= round(2 / dt):
+            slot = (ctrl.r_buf.count - 1) % (ctrl.window_steps + 1)
+            reward += (ctrl.window_table[slot] @ ctrl.r_buf.values[..., 0]).item()
+            residual += ctrl.last["z_B"].abs().item()
+    return residual / reward
+
+
+def test_probing_correction_leaves_the_true_value_unbiased():
+    # With the noise term, z_B = 0 holds for the value of the actor's policy up to the
+    # zero-order hold and trapezoid errors, which are first order in dt: halving dt
+    # halves the residual.  Without it the residual carries int e^T R e, of the order
+    # of the reward itself.
+    coarse, fine = mean_relative_residual(0.01, True), mean_relative_residual(0.005, True)
+    assert coarse < 0.05
+    assert 0.4 < fine / coarse < 0.6, (coarse, fine)
+    assert mean_relative_residual(0.01, False) > 0.5
+
+
+@pytest.mark.slow
+def test_linear_case_learns_the_riccati_solution():
+    plant, ctrl, w_star = lqr_setup()
+    simulate(plant, 100.0, 0.01, history=torch.tensor([[1.0, -1.0]]), controller=ctrl,
+             record_every=100)
+    for w in (ctrl.critic.weight[0], ctrl.actor.weight[0]):
+        rel = (w - w_star).norm() / w_star.norm()
+        assert rel < 0.02, (w, w_star, rel)
