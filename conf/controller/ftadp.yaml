@@ -1,0 +1,33 @@
+# Finite-time ADP controller, SPEC sections 3-6
+_target_: ftadp_torch.controller.FTADPController
+b: 0.75               # 1/2 < b <= 1; b < 1 is the finite-time term sig(z)^(2b-1)
+l1: [100.0, 5.0]      # finite-time gain, scalar or one per state (speed, yaw)
+eps: 10.0             # saturation bound of each input, N m
+Q: 1.0                # Q1 on z: scalar, diagonal or matrix (1/(m/s)^2, 1/(rad/s)^2)
+Q_delay: 0.0          # Q2 on z(t - t1hat)
+R: 1.0                # diagonal input weight, 1/(N m)^2
+chi: 0.1              # discount, 1/s (the paper's gamma = 0.10)
+t0: 10.0              # horizon of (8), s; kappa = 1 - exp(-chi t0)
+kappa: null           # null = derived from chi and t0
+window: 0.05          # IRL window T, s (the paper's lambda = 0.05)
+delay_estimate: null  # t1hat, s; null = the plant's true delay
+alpha_c: 0.13         # critic learning rate (52)
+alpha_a: 0.12         # actor learning rate (68)
+eta: 0.0              # actor leakage, 1/s
+mode: sliding         # sliding (law every dt) | sampled (once per window)
+actor_leak_target: zero   # zero (paper) | critic
+probing_correction: true  # the noise term of the IRL residual (see FTADPController)
+n_lkf: 10             # pieces of the Lyapunov-Krasovskii functional (70)
+Q3: 1.0
+learn_critic: true
+learn_actor: true
+probing:
+  amplitude: 0.0      # input units, N m
+  frequencies: [1.0, 3.7, 7.3, 11.1]  # rad/s
+  t_off: .inf         # s
+  decay: null         # s
+  seed: 0
+critic_init: {init: uniform, low: 0.0, high: 1.0}  # the paper's rand(1, l)
+actor_init: {init: uniform, low: 0.0, high: 1.0}
+nominal: {}           # overrides of the system config for the controller's model G_hat
+basis_lr: 0.001       # Adam step of a trainable basis

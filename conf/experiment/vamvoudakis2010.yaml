@@ -1,0 +1,30 @@
+# @package _global_
+# SPEC section 9: the Vamvoudakis-Lewis (2010) plant; optimum [0.5, 0, 1].
+# u = 0 is unstable for this plant: the initial weights U(0.5, 1.5) give a stabilising
+# initial policy.
+defaults:
+  - override /system: vamvoudakis2010
+  - override /reference: constant
+check:
+  optimum: [0.5, 0.0, 1.0]
+critic_basis:
+  inputs: [z]
+controller:
+  b: 1.0
+  l1: 0.0
+  eps: 100.0
+  chi: 0.0
+  kappa: 1.0
+  window: 0.25
+  delay_estimate: 0.0
+  alpha_c: 500.0
+  alpha_a: 5.0
+  eta: 1.0
+  actor_leak_target: critic
+  probing: {amplitude: 2.0, decay: 60.0}
+  critic_init: {init: uniform, low: 0.5, high: 1.5}
+  actor_init: {init: uniform, low: 0.5, high: 1.5}
+trainer:
+  t_final: 150.0
+  dt: 0.01
+  x0: [1.0, -1.0]

@@ -1,0 +1,7 @@
+run:
+  dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+sweep:
+  dir: runs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  subdir: ${hydra.job.num}
+job:
+  chdir: false

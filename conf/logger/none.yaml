@@ -1,0 +1,3 @@
+tensorboard: false
+histograms_every: 0
+robots_logged: 4

@@ -1,0 +1,18 @@
+t_final: 15.0        # s
+dt: 0.001            # s
+method: rk4          # rk4 | euler
+batch_size: 1        # robots in one batch
+seed: 0
+device: cpu          # cpu | cuda[:k]
+dtype: float64       # float64 | float32
+log_every: 100       # steps between TensorBoard scalars (and the divergence check)
+record_every: 10     # steps between trajectory samples
+checkpoint_every: 0  # steps, 0 = only at the end
+resume: null         # a run directory to continue
+x0: null             # initial controlled state, null = zeros (units of the plant)
+x0_spread: 0.0       # each robot adds U(-s, s) per state
+progress: true
+figures: true
+divergence_threshold: 1.0e6
+tail_fraction: 0.5   # the "tail" of the tail metrics
+settle_deltas: [0.1, 0.05, 0.02, 0.01]

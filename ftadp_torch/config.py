@@ -1,0 +1,251 @@
+"""Structured configs and the validation that runs before any work is done.
+
+Every check raises :class:`ConfigError` with the key, the value and what is allowed;
+``ftadp-train`` prints it as one line and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+
+class ConfigError(ValueError):
+    """A bad configuration value: ``key``, ``value`` and what is allowed."""
+
+    def __init__(self, key: str, value: Any, allowed: str):
+        self.key, self.value, self.allowed = key, value, allowed
+        super().__init__(f"config error: {key}={value!r}: {allowed}")
+
+
+@dataclass
+class ProbingConfig:
+    amplitude: float = 0.0  # input units (N m for the robot)
+    frequencies: list = field(default_factory=lambda: [1.0, 3.7, 7.3, 11.1])  # rad/s
+    t_off: float = math.inf  # s
+    decay: float | None = None  # s
+    seed: int = 0
+
+
+@dataclass
+class InitConfig:
+    init: Any = "uniform"  # "uniform" | "zeros" | list of l values
+    low: float = 0.0
+    high: float = 1.0
+
+
+@dataclass
+class ControllerConfig:
+    _target_: str = "ftadp_torch.controller.FTADPController"
+    b: float = 0.75
+    l1: Any = 1.0
+    eps: float = 10.0
+    Q: Any = 1.0
+    Q_delay: Any = 0.0
+    R: Any = 1.0
+    chi: float = 0.1
+    t0: float = 10.0
+    kappa: float | None = None
+    window: float = 0.05
+    delay_estimate: float | None = None
+    alpha_c: float = 0.13
+    alpha_a: float = 0.12
+    eta: float = 0.0
+    mode: str = "sliding"
+    actor_leak_target: str = "zero"
+    probing_correction: bool = True
+    n_lkf: int = 10
+    Q3: float = 1.0
+    learn_critic: bool = True
+    learn_actor: bool = True
+    probing: ProbingConfig = field(default_factory=ProbingConfig)
+    critic_init: InitConfig = field(default_factory=InitConfig)
+    actor_init: InitConfig = field(default_factory=InitConfig)
+    nominal: dict = field(default_factory=dict)
+    basis_lr: float = 1e-3
+
+
+@dataclass
+class TrainerConfig:
+    t_final: float = 15.0  # s
+    dt: float = 1e-3  # s
+    method: str = "rk4"
+    batch_size: int = 1
+    seed: int = 0
+    device: str = "cpu"
+    dtype: str = "float64"
+    log_every: int = 100  # steps
+    record_every: int = 10  # steps
+    checkpoint_every: int = 0  # steps, 0 = only at the end
+    resume: str | None = None
+    x0: list | None = None  # initial controlled state, None = zeros
+    x0_spread: float = 0.0  # half-width of U(-s, s) added per robot
+    progress: bool = True
+    figures: bool = True
+    divergence_threshold: float = 1e6
+    tail_fraction: float = 0.5
+    settle_deltas: list = field(default_factory=lambda: [0.1, 0.05, 0.02, 0.01])
+
+
+@dataclass
+class LoggerConfig:
+    tensorboard: bool = True
+    histograms_every: int = 1000  # steps, 0 = none
+    robots_logged: int = 4  # per-robot scalars for the first robots
+
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+def _merge(schema: type, node: Any, key: str) -> DictConfig:
+    try:
+        return OmegaConf.merge(OmegaConf.structured(schema), node)
+    except OmegaConfBaseException as e:
+        bad = getattr(e, "full_key", None) or key
+        valid = ", ".join(f.name for f in schema.__dataclass_fields__.values())
+        msg = str(e).splitlines()[0]
+        raise ConfigError(f"{key}.{bad}" if not str(bad).startswith(key) else bad,
+                          getattr(e, "value", None), f"{msg}; valid keys: {valid}") from None
+
+
+def _num(key: str, value: Any, lo: float | None = None, hi: float | None = None,
+         lo_open: bool = False, hi_open: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(key, value, "must be a finite number")
+    ok = True
+    if lo is not None:
+        ok &= value > lo if lo_open else value >= lo
+    if hi is not None:
+        ok &= value < hi if hi_open else value <= hi
+    if not ok:
+        left = "(" if lo_open else "["
+        right = ")" if hi_open else "]"
+        rng = f"{left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{right}"
+        raise ConfigError(key, value, f"must be in {rng}")
+    return float(value)
+
+
+def _matrix(key: str, value: Any, n: int, kind: str) -> torch.Tensor:
+    """A scalar, a diagonal list or an n x n nested list; kind in {"pd_diag", "psd"}."""
+    from .systems.base import as_matrix
+
+    try:
+        M = as_matrix(OmegaConf.to_object(value) if OmegaConf.is_config(value) else value,
+                      n, n, key)
+    except (ValueError, TypeError, RuntimeError):
+        raise ConfigError(key, value, f"must be a scalar, {n} diagonal values or a {n}x{n} "
+                                      "matrix") from None
+    if not torch.isfinite(M).all():
+        raise ConfigError(key, value, "must be finite")
+    if kind == "pd_diag":
+        if not torch.equal(M, torch.diag(torch.diagonal(M))) or bool((torch.diagonal(M) <= 0).any()):
+            raise ConfigError(key, value, "must be positive definite and diagonal "
+                                          "(the saturation cost (9) is per input)")
+    else:
+        if not torch.allclose(M, M.T) or float(torch.linalg.eigvalsh(M).min()) < -1e-12:
+            raise ConfigError(key, value, "must be symmetric positive semidefinite")
+    return M
+
+
+def validate(cfg: DictConfig, state_dim: int | None = None, input_dim: int | None = None,
+             true_delay: float | None = None) -> DictConfig:
+    """Check every ranged value of a composed config; returns the config with the
+    controller, trainer and logger nodes merged onto their schemas."""
+    trainer = _merge(TrainerConfig, cfg.trainer, "trainer")
+    controller = _merge(ControllerConfig, cfg.controller, "controller")
+    logger = _merge(LoggerConfig, cfg.get("logger", {}), "logger")
+    t = trainer
+    dt = _num("trainer.dt", t.dt, 0, None, lo_open=True)
+    t_final = _num("trainer.t_final", t.t_final, dt, None)
+    steps = round(t_final / dt)
+    if abs(steps * dt - t_final) > 1e-9 * max(1.0, t_final):
+        raise ConfigError("trainer.t_final", t.t_final, f"must be a multiple of trainer.dt={dt}")
+    if t.batch_size < 1:
+        raise ConfigError("trainer.batch_size", t.batch_size, "must be an integer >= 1")
+    for key in ("log_every", "record_every"):
+        if t[key] < 1:
+            raise ConfigError(f"trainer.{key}", t[key], "must be an integer >= 1")
+    if t.checkpoint_every < 0:
+        raise ConfigError("trainer.checkpoint_every", t.checkpoint_every, "must be >= 0 (0 = at the end)")
+    if t.dtype not in DTYPES:
+        raise ConfigError("trainer.dtype", t.dtype, f"must be one of {', '.join(DTYPES)}")
+    from .sim.integrators import INTEGRATORS
+
+    if t.method not in INTEGRATORS:
+        raise ConfigError("trainer.method", t.method, f"must be one of {', '.join(INTEGRATORS)}")
+    check_device("trainer.device", t.device)
+    _num("trainer.x0_spread", t.x0_spread, 0)
+    _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
+    _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)
+    if state_dim is not None and t.x0 is not None and len(t.x0) != state_dim:
+        raise ConfigError("trainer.x0", list(t.x0), f"must have {state_dim} values (the plant's state)")
+
+    c = controller
+    _num("controller.b", c.b, 0.5, 1.0, lo_open=True)
+    eps = _num("controller.eps", c.eps, 0, None, lo_open=True)
+    del eps
+    _num("controller.chi", c.chi, 0)
+    _num("controller.t0", c.t0, 0)
+    if c.kappa is not None:
+        _num("controller.kappa", c.kappa, 0, None, lo_open=True)
+    elif c.chi * c.t0 == 0:
+        raise ConfigError("controller.kappa", None,
+                          "must be given (> 0, usually 1) when chi * t0 = 0")
+    window = _num("controller.window", c.window, dt, t_final)
+    wsteps = round(window / dt)
+    if abs(wsteps * dt - window) > 1e-9 * max(1.0, window):
+        raise ConfigError("controller.window", c.window, f"must be a multiple of trainer.dt={dt}")
+    if c.delay_estimate is not None:
+        _num("controller.delay_estimate", c.delay_estimate, 0)
+    for key in ("alpha_c", "alpha_a", "eta", "basis_lr", "Q3"):
+        _num(f"controller.{key}", c[key], 0)
+    if c.mode not in ("sliding", "sampled"):
+        raise ConfigError("controller.mode", c.mode, "must be 'sliding' or 'sampled'")
+    if c.actor_leak_target not in ("zero", "critic"):
+        raise ConfigError("controller.actor_leak_target", c.actor_leak_target,
+                          "must be 'zero' or 'critic'")
+    if c.n_lkf < 1:
+        raise ConfigError("controller.n_lkf", c.n_lkf, "must be an integer >= 1")
+    _num("controller.probing.amplitude", c.probing.amplitude, 0)
+    l1 = OmegaConf.to_object(c.l1) if OmegaConf.is_config(c.l1) else c.l1
+    l1s = l1 if isinstance(l1, list) else [l1]
+    for v in l1s:
+        _num("controller.l1", v, 0)
+    if state_dim is not None:
+        if len(l1s) not in (1, state_dim):
+            raise ConfigError("controller.l1", l1, f"must be a scalar or {state_dim} values")
+        _matrix("controller.Q", c.Q, state_dim, "psd")
+        _matrix("controller.Q_delay", c.Q_delay, state_dim, "psd")
+    if input_dim is not None:
+        _matrix("controller.R", c.R, input_dim, "pd_diag")
+    for key in ("critic_init", "actor_init"):
+        node = c[key]
+        if isinstance(node.init, str) and node.init not in ("uniform", "zeros"):
+            raise ConfigError(f"controller.{key}.init", node.init, "must be 'uniform', 'zeros' or a list")
+        if node.high < node.low:
+            raise ConfigError(f"controller.{key}.high", node.high, f"must be >= low={node.low}")
+    if logger.histograms_every < 0 or logger.robots_logged < 0:
+        raise ConfigError("logger", OmegaConf.to_container(logger), "counts must be >= 0")
+    out = cfg.copy()
+    OmegaConf.set_struct(out, False)
+    out.trainer, out.controller, out.logger = trainer, controller, logger
+    return out
+
+
+def check_device(key: str, name: str) -> torch.device:
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ConfigError(key, name, "must be a torch device such as 'cpu' or 'cuda'") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(key, name, "CUDA is not available on this machine; use 'cpu'")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(key, name, f"only {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(key, name, "must be 'cpu' or 'cuda[:k]'")
+    return dev

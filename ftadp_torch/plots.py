@@ -1,0 +1,122 @@
+"""Figures of a run, after the paper's Figs. 3-7, and ``ftadp-plot RUN_DIR`` to redraw them."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def desired_path(t: np.ndarray, xd: np.ndarray, phi0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Integrate the desired speeds ``[v_d, omega_d]`` into a path (X, Y), trapezoid rule."""
+    dt = np.diff(t)
+    phi = phi0 + np.concatenate([[0.0], np.cumsum(0.5 * (xd[1:, 1] + xd[:-1, 1]) * dt)])
+    vx, vy = xd[:, 0] * np.cos(phi), xd[:, 0] * np.sin(phi)
+    X = np.concatenate([[0.0], np.cumsum(0.5 * (vx[1:] + vx[:-1]) * dt)])
+    Y = np.concatenate([[0.0], np.cumsum(0.5 * (vy[1:] + vy[:-1]) * dt)])
+    return X, Y
+
+
+def make_figures(traj: dict, names, units, eps: float | None = None) -> dict:
+    t, x, xd, u = traj["t"], traj["x"], traj["xd"], traj["u"]
+    n = xd.shape[1]
+    names, units = [str(s) for s in names], [str(s) for s in units]
+    figs = {}
+    R = x.shape[1]
+
+    fig, axes = plt.subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
+    for i in range(n):
+        ax = axes[i, 0]
+        for r in range(R):
+            ax.plot(t, x[:, r, i], lw=1.2, label=f"robot {r}" if R > 1 else names[i])
+        ax.plot(t, xd[:, i], "k--", lw=1.0, label=f"{names[i]}_d")
+        ax.set_ylabel(f"{names[i]} [{units[i]}]")
+        ax.legend(loc="best", fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle("Fig. 3 - states and references")
+    figs["fig3_states"] = fig
+
+    fig, ax = plt.subplots(figsize=(7, 3))
+    for i in range(n):
+        ax.plot(t, x[:, 0, i] - xd[:, i], label=f"z_{names[i]} [{units[i]}]")
+    ax.plot(t, traj["err"].mean(axis=1), "k", lw=0.8, label="|z| (batch mean)")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("tracking error")
+    ax.legend(fontsize=8)
+    ax.set_title("Fig. 4 - tracking errors")
+    figs["fig4_errors"] = fig
+
+    for key, title, name in (("w_a", "Fig. 5 - actor weights", "fig5_actor"),
+                             ("w_c", "Fig. 6 - critic weights", "fig6_critic")):
+        fig, ax = plt.subplots(figsize=(7, 3))
+        w = traj[key][:, 0]
+        ax.plot(t, w, lw=1.0)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(f"{key} (robot 0)")
+        ax.set_title(title)
+        figs[name] = fig
+
+    if "X" in names and "Y" in names:
+        iX, iY = names.index("X"), names.index("Y")
+        fig, ax = plt.subplots(figsize=(5, 5))
+        Xd, Yd = desired_path(t, xd)
+        ax.plot(Xd, Yd, "k--", label="desired")
+        for r in range(R):
+            ax.plot(x[:, r, iX], x[:, r, iY], lw=1.2, label=f"robot {r}")
+        ax.set_xlabel("X [m]")
+        ax.set_ylabel("Y [m]")
+        ax.axis("equal")
+        ax.legend(fontsize=8)
+        ax.set_title("Fig. 7 - position")
+        figs["fig7_path"] = fig
+
+    fig, ax = plt.subplots(figsize=(7, 3))
+    for j in range(u.shape[2]):
+        ax.plot(t, u[:, 0, j], lw=1.0, label=f"u{j + 1}")
+    if eps is not None:
+        for s in (-1, 1):
+            ax.axhline(s * eps, color="r", ls=":", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("u (robot 0)")
+    ax.legend(fontsize=8)
+    ax.set_title("control input and its bound")
+    figs["control"] = fig
+    for f in figs.values():
+        f.tight_layout()
+    return figs
+
+
+def save_figures(run_dir: Path | str, traj: dict, names, units, eps=None) -> dict:
+    out = Path(run_dir) / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    figs = make_figures(traj, names, units, eps)
+    for name, fig in figs.items():
+        fig.savefig(out / f"{name}.png", dpi=110)
+    return figs
+
+
+def main(argv=None) -> None:
+    """``ftadp-plot RUN_DIR``: redraw a run's figures from its trajectory file."""
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("run_dir", type=Path)
+    a = p.parse_args(argv)
+    path = a.run_dir / "trajectory.npz"
+    if not path.exists():
+        p.error(f"{path} not found")
+    data = dict(np.load(path))
+    import json
+
+    eps = None
+    if (a.run_dir / "metrics.json").exists():
+        eps = json.loads((a.run_dir / "metrics.json").read_text()).get("eps")
+    figs = save_figures(a.run_dir, data, data["state_names"], data["state_units"], eps)
+    print(f"wrote {len(figs)} figures to {a.run_dir / 'figures'}")
+
+
+if __name__ == "__main__":
+    main()

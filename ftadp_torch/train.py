@@ -1,0 +1,553 @@
+"""The trainer: build a run from its config, run the batched closed loop, log, save.
+
+``ftadp-train [overrides]`` is a thin ``@hydra.main`` over :func:`train`.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from . import metrics as M
+from .bases import Basis
+from .config import DTYPES, ConfigError, check_device, validate
+from .controller import FTADPController, ProbingNoise
+from .io import save_json, save_npz, save_torch
+from .networks import Actor, Critic
+from .sim import Simulator, n_steps
+
+CHECKPOINT = "checkpoint.pt"
+
+
+class Interrupted(Exception):
+    pass
+
+
+# --------------------------------------------------------------------------- building
+def _plain(node: Any) -> Any:
+    return OmegaConf.to_object(node) if OmegaConf.is_config(node) else node
+
+
+def build_basis(cfg: DictConfig, n: int) -> tuple[Basis, tuple[str, ...]]:
+    """A basis from its config node (``_target_`` + kwargs + ``inputs``: the Gamma blocks)."""
+    node = OmegaConf.to_container(cfg, resolve=True)
+    inputs = tuple(node.pop("inputs", ("z", "xd", "z_delayed", "xd_delayed")))
+    return instantiate(node, in_features=n * len(inputs)), inputs
+
+
+@dataclass
+class Run:
+    plant: Any
+    controller: FTADPController
+    sim: Simulator
+    steps: int
+    x0: torch.Tensor
+
+
+def build(cfg: DictConfig) -> Run:
+    """Plant, reference, bases, critic, actor, laws and controller from a validated config."""
+    t, c = cfg.trainer, cfg.controller
+    dtype, device = DTYPES[t.dtype], check_device("trainer.device", t.device)
+    plant = instantiate(cfg.system)
+    nominal_cfg = OmegaConf.merge(cfg.system, c.nominal)
+    nominal = instantiate(nominal_cfg)
+    reference = instantiate(cfg.reference)
+    n, B = plant.state_dim, int(t.batch_size)
+    if reference.dim != n:
+        raise ConfigError("reference", OmegaConf.to_container(cfg.reference),
+                          f"must have {n} states to match the plant")
+    critic_basis, c_inputs = build_basis(cfg.critic_basis, n)
+    if cfg.get("actor_basis") is None:
+        actor_basis, a_inputs = critic_basis, c_inputs
+    else:
+        actor_basis, a_inputs = build_basis(cfg.actor_basis, n)
+    critic = Critic(critic_basis, n, inputs=c_inputs, batch_size=B, init=_plain(c.critic_init.init),
+                    init_low=c.critic_init.low, init_high=c.critic_init.high, seed=t.seed)
+    actor = Actor(actor_basis, n, inputs=a_inputs, batch_size=B, init=_plain(c.actor_init.init),
+                  init_low=c.actor_init.low, init_high=c.actor_init.high,
+                  seed=t.seed + 1_000_003)
+    probing = None
+    if c.probing.amplitude > 0:
+        probing = ProbingNoise(amplitude=c.probing.amplitude,
+                               frequencies=list(c.probing.frequencies), t_off=c.probing.t_off,
+                               decay=c.probing.decay, seed=c.probing.seed + t.seed)
+    ctrl = FTADPController(
+        nominal, reference, critic, actor, dt=t.dt, eps=c.eps, Q=_plain(c.Q),
+        Q_delay=_plain(c.Q_delay), R=_plain(c.R), chi=c.chi, t0=c.t0, kappa=c.kappa, b=c.b,
+        l1=_plain(c.l1), window=c.window, delay_estimate=c.delay_estimate, alpha_c=c.alpha_c,
+        alpha_a=c.alpha_a, eta=c.eta, mode=c.mode, probing=probing, n_lkf=c.n_lkf, Q3=c.Q3,
+        learn_critic=c.learn_critic, learn_actor=c.learn_actor,
+        actor_leak_target=c.actor_leak_target, probing_correction=c.probing_correction,
+    )
+    if critic_basis.trainable:
+        ctrl.set_basis_optimizer(torch.optim.Adam(
+            [p for p in critic_basis.parameters() if p.requires_grad], lr=c.basis_lr))
+    plant.to(device=device, dtype=dtype)
+    ctrl.to(device=device, dtype=dtype)
+    gen = torch.Generator().manual_seed(int(t.seed))
+    base = torch.zeros(n, dtype=torch.float64) if t.x0 is None else torch.tensor(
+        list(t.x0), dtype=torch.float64)
+    spread = (2 * torch.rand(B, n, generator=gen, dtype=torch.float64) - 1) * t.x0_spread
+    x0 = (base + spread).to(device=device, dtype=dtype)
+    sim = Simulator(plant, t.dt, method=t.method, history=x0, controller=ctrl)
+    return Run(plant, ctrl, sim, n_steps(t.t_final, t.dt), x0)
+
+
+# --------------------------------------------------------------------------- recording
+@dataclass
+class Recorder:
+    """Decimated samples (every ``every`` steps) kept on the run's device: the tracking
+    error norm of every robot and the full detail of the first ``R`` robots."""
+
+    every: int
+    K: int
+    B: int
+    R: int
+    N: int
+    n: int
+    m: int
+    lc: int
+    la: int
+    dtype: torch.dtype
+    device: torch.device
+    k: int = 0
+    data: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        z = lambda *s: torch.full(s, float("nan"), dtype=self.dtype, device=self.device)  # noqa: E731
+        self.data = {
+            "t": torch.full((self.K,), float("nan"), dtype=torch.float64),
+            "err": z(self.K, self.B), "x": z(self.K, self.R, self.N), "xd": z(self.K, self.n),
+            "u": z(self.K, self.R, self.m), "w_c": z(self.K, self.R, self.lc),
+            "w_a": z(self.K, self.R, self.la),
+        }
+
+    def record(self, t: float, x: torch.Tensor, xd: torch.Tensor, u: torch.Tensor,
+               w_c: torch.Tensor, w_a: torch.Tensor, n: int) -> None:
+        d, k, R = self.data, self.k, self.R
+        d["t"][k] = t
+        d["err"][k] = (x[:, :n] - xd).norm(dim=-1)
+        d["x"][k] = x[:R]
+        d["xd"][k] = xd[0]
+        d["u"][k] = u[:R]
+        d["w_c"][k] = w_c[:R]
+        d["w_a"][k] = w_a[:R]
+        self.k += 1
+
+    def numpy(self) -> dict[str, np.ndarray]:
+        return {key: v[: self.k].cpu().numpy() for key, v in self.data.items()}
+
+    def state(self) -> dict:
+        return {"k": self.k, "data": {key: v.cpu() for key, v in self.data.items()}}
+
+    def load(self, state: dict) -> None:
+        self.k = int(state["k"])
+        for key, v in state["data"].items():
+            self.data[key].copy_(v)
+
+
+# --------------------------------------------------------------------------- the loop
+class _Stop:
+    def __init__(self) -> None:
+        self.signal: int | None = None
+
+    def __call__(self, signum, frame) -> None:
+        self.signal = signum
+
+
+def run_dir_of(cfg: DictConfig) -> Path:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except Exception:
+        return Path(cfg.get("run_dir") or ".").resolve()
+
+
+def train(cfg: DictConfig) -> dict:
+    """Run one experiment from a composed config; returns the metrics (also written to
+    ``metrics.json`` in the run directory)."""
+    cfg = validate(cfg)
+    run_dir = run_dir_of(cfg)
+    resume = cfg.trainer.resume
+    ckpt = None
+    if resume:
+        ckpt_path = Path(resume) / CHECKPOINT
+        if not ckpt_path.exists():
+            raise ConfigError("trainer.resume", resume, f"no {CHECKPOINT} in that directory")
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        saved = OmegaConf.create(ckpt["config"])
+        _check_resumable(saved, cfg)
+        run_dir = Path(resume).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(int(cfg.trainer.seed))
+    run = build(cfg)
+    probe = validate(cfg, run.plant.state_dim, run.plant.input_dim)  # shape-dependent checks
+    del probe
+    t_cfg, ctrl, sim = cfg.trainer, run.controller, run.sim
+    plant = run.plant
+    n, m, N, B = plant.state_dim, plant.input_dim, plant.integrated_dim, t_cfg.batch_size
+    R = min(B, max(1, int(cfg.logger.robots_logged)))
+    dtype, device = sim.x.dtype, sim.x.device
+    rec = Recorder(t_cfg.record_every, run.steps // t_cfg.record_every + 1, B, R, N, n, m,
+                   ctrl.critic.n_features, ctrl.actor.n_features, dtype, device)
+    energy = torch.zeros(B, dtype=dtype, device=device)
+    max_u = torch.zeros(B, dtype=dtype, device=device)
+    diverged_at = torch.full((B,), float("nan"), dtype=torch.float64)
+    start, wall_before = 0, 0.0
+    if ckpt is not None:
+        start = _restore(ckpt, run, rec)
+        energy.copy_(ckpt["energy"])
+        max_u.copy_(ckpt["max_u"])
+        diverged_at = ckpt["diverged_at"].clone()
+        wall_before = float(ckpt["wall_time_s"])
+        torch.set_rng_state(ckpt["rng"])
+        if bool(torch.isfinite(diverged_at).any()):
+            ctrl.diverged_mask = ~torch.isfinite(diverged_at).to(device)
+    else:
+        rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, ctrl.critic.weight,
+                   ctrl.actor.weight, n)
+    logger = _make_logger(cfg, run_dir, start)
+    if logger is not None and start == 0:
+        logger.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg) + "```", 0)
+
+    stop = _Stop()
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    status = "ok"
+    from tqdm import tqdm
+
+    bar = tqdm(total=run.steps, initial=start, unit="step", disable=not t_cfg.progress,
+               dynamic_ncols=True, mininterval=0.5, file=sys.stderr)
+    dt, log_every, rec_every = t_cfg.dt, t_cfg.log_every, t_cfg.record_every
+    ck_every = t_cfg.checkpoint_every
+    loop_t0, loop_steps = None, 0
+    thr = float(t_cfg.divergence_threshold)
+    try:
+        for step in range(start, run.steps):
+            u = sim.step()
+            energy.add_((u * u).sum(-1), alpha=dt)
+            torch.maximum(max_u, u.abs().amax(-1), out=max_u)
+            k = step + 1
+            if loop_t0 is None:
+                loop_t0 = time.perf_counter()  # the first step (warm-up) is not timed
+            else:
+                loop_steps += 1
+            if k % rec_every == 0:
+                rec.record(sim.t, sim.x, ctrl.reference(sim.t), u, ctrl.critic.weight,
+                           ctrl.actor.weight, n)
+            if k % log_every == 0 or k == run.steps:
+                newly = _guard(sim, ctrl, diverged_at, thr, sim.t)
+                if newly and bool(torch.isfinite(diverged_at).all()):
+                    status = "diverged"
+                    break
+                err = _log(logger, cfg, ctrl, sim, k, B)
+                bar.set_postfix_str(f"|z|={err:.2e}", refresh=False)
+                bar.update(k - bar.n)
+            if ck_every and k % ck_every == 0 and k < run.steps:
+                _save_checkpoint(run_dir, cfg, run, rec, k, energy, max_u, diverged_at,
+                                 wall_before + _elapsed(loop_t0))
+            if stop.signal is not None:
+                raise Interrupted
+    except Interrupted:
+        status = "interrupted"
+    finally:
+        bar.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    k_done = sim.n
+    loop_wall = _elapsed(loop_t0)
+    if status != "diverged":
+        _save_checkpoint(run_dir, cfg, run, rec, k_done, energy, max_u, diverged_at,
+                         wall_before + loop_wall)
+    if bool(torch.isfinite(diverged_at).any()) and status == "ok":
+        status = "partially_diverged"
+    metrics = compute_metrics(cfg, run, rec, energy, max_u, diverged_at, status,
+                              wall_before + loop_wall, loop_steps / loop_wall if loop_wall else 0.0)
+    traj = rec.numpy()
+    save_npz(run_dir / "trajectory.npz", **traj,
+             state_names=np.array(plant.state_names), state_units=np.array(plant.state_units))
+    save_json(run_dir / "metrics.json", metrics)
+    if t_cfg.figures and rec.k > 1:
+        from .plots import save_figures
+
+        figs = save_figures(run_dir, traj, plant.state_names, plant.state_units, cfg.controller.eps)
+        if logger is not None:
+            for name, fig in figs.items():
+                logger.add_figure(f"figures/{name}", fig, k_done)
+            import matplotlib.pyplot as plt
+
+            for fig in figs.values():
+                plt.close(fig)
+    if logger is not None:
+        _log_hparams(logger, cfg, metrics)
+        logger.flush()
+        logger.close()
+    if status == "interrupted":
+        code = 130 if stop.signal == signal.SIGINT else 143
+        print(f"interrupted at t={sim.t:.3f} s; resume with trainer.resume={run_dir}",
+              file=sys.stderr)
+        raise SystemExit(code)
+    if status == "diverged":
+        print(f"every robot diverged; the last good checkpoint is in {run_dir}", file=sys.stderr)
+        raise SystemExit(3)
+    return metrics
+
+
+def _elapsed(t0: float | None) -> float:
+    return 0.0 if t0 is None else time.perf_counter() - t0
+
+
+def _check_resumable(saved: DictConfig, cfg: DictConfig) -> None:
+    a = OmegaConf.to_container(saved, resolve=True)
+    b = OmegaConf.to_container(cfg, resolve=True)
+    for d in (a, b):
+        d.get("trainer", {}).pop("resume", None)
+        d.get("trainer", {}).pop("progress", None)
+        d.pop("hydra", None)
+    for key in sorted(set(a) | set(b)):
+        if a.get(key) != b.get(key):
+            raise ConfigError("trainer.resume", cfg.trainer.resume,
+                              f"the run was made with a different '{key}' config; resume "
+                              "with the same overrides")
+
+
+def _guard(sim: Simulator, ctrl: FTADPController, diverged_at: torch.Tensor, thr: float,
+           t: float) -> bool:
+    """Mark robots whose state or weights are non-finite or beyond ``thr``; freezes their
+    learning. Returns whether any robot diverged now."""
+    def bad(v: torch.Tensor) -> torch.Tensor:
+        return (~torch.isfinite(v) | (v.abs() > thr)).any(-1)
+
+    now = bad(sim.x) | bad(ctrl.critic.weight) | bad(ctrl.actor.weight)
+    now = now.cpu() & ~torch.isfinite(diverged_at)
+    if not bool(now.any()):
+        return False
+    diverged_at[now] = t
+    ctrl.diverged_mask = ~torch.isfinite(diverged_at).to(sim.x.device)
+    return True
+
+
+def _make_logger(cfg: DictConfig, run_dir: Path, start: int):
+    if not cfg.logger.tensorboard:
+        return None
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(run_dir), purge_step=start if start else None)
+
+
+def _stats(v: torch.Tensor) -> tuple[float, float]:
+    v = v[torch.isfinite(v)]
+    if v.numel() == 0:
+        return math.nan, math.nan
+    return float(v.mean()), float(v.std()) if v.numel() > 1 else 0.0
+
+
+def _log(logger, cfg: DictConfig, ctrl: FTADPController, sim: Simulator, k: int, B: int) -> float:
+    z = ctrl.last["z"]
+    err_mean, err_std = _stats(z.norm(dim=-1))
+    if logger is None:
+        return err_mean
+    names = sim.system.state_names
+    add = logger.add_scalar
+
+    def both(tag: str, v: torch.Tensor) -> None:
+        mu, sd = _stats(v)
+        add(tag, mu, k)
+        if B > 1:
+            add(tag + "_std", sd, k)
+
+    both("tracking/error_norm", z.norm(dim=-1))
+    for i in range(z.shape[1]):
+        both(f"tracking/z_{names[i]}", z[:, i])
+        both(f"tracking/{names[i]}", sim.x[:, i])
+    u = ctrl.last["u"]
+    for i in range(u.shape[1]):
+        both(f"control/{sim.system.input_names[i]}", u[:, i])
+    both("control/utility", ctrl.last["r"])
+    for tag, w in (("critic", ctrl.critic.weight), ("actor", ctrl.actor.weight)):
+        both(f"{tag}/norm", w.norm(dim=-1))
+        for j in range(min(w.shape[1], 64)):
+            add(f"{tag}/w{j}", float(w[:, j].mean()), k)
+    if "z_B" in ctrl.last:
+        both("critic/residual_abs", ctrl.last["z_B"].abs())
+    if "z_u" in ctrl.last:
+        both("actor/input_error", ctrl.last["z_u"].norm(dim=-1))
+    for key, v in ctrl.diagnostics().items():
+        if v is not None:
+            both(f"lyapunov/{key}", v)
+    R = min(B, int(cfg.logger.robots_logged))
+    if B > 1:
+        for r in range(R):
+            add(f"robots/error_norm_{r}", float(z[r].norm()), k)
+    h = int(cfg.logger.histograms_every)
+    if h and k % h == 0:
+        logger.add_histogram("critic/weights", ctrl.critic.weight, k)
+        logger.add_histogram("actor/weights", ctrl.actor.weight, k)
+    return err_mean
+
+
+def _log_hparams(logger, cfg: DictConfig, metrics: dict) -> None:
+    c, t = cfg.controller, cfg.trainer
+    hp = {"b": c.b, "eps": c.eps, "alpha_c": c.alpha_c, "alpha_a": c.alpha_a, "eta": c.eta,
+          "chi": c.chi, "window": c.window, "delay": float(cfg.system.get("delay", 0.0) or 0.0),
+          "dt": t.dt, "batch_size": t.batch_size, "seed": t.seed}
+    final = {f"final/{k}": float(v) for k, v in metrics.items()
+             if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
+    logger.add_hparams(hp, final, run_name=".")
+
+
+# --------------------------------------------------------------------------- checkpoints
+def _save_checkpoint(run_dir: Path, cfg: DictConfig, run: Run, rec: Recorder, step: int,
+                     energy, max_u, diverged_at, wall: float) -> None:
+    ctrl = run.controller
+    state = {
+        "step": step,
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "sim": run.sim.state_dict(),
+        "controller": ctrl.state_dict(),
+        "controller_buffers": ctrl.buffers_state(),
+        "critic_opt": ctrl.critic_opt.state_dict(),
+        "actor_opt": ctrl.actor_opt.state_dict(),
+        "basis_opt": None if ctrl.basis_opt is None else ctrl.basis_opt.state_dict(),
+        "last": {k: v.clone() for k, v in ctrl.last.items()},
+        "recorder": rec.state(),
+        "energy": energy.cpu(), "max_u": max_u.cpu(), "diverged_at": diverged_at.clone(),
+        "rng": torch.get_rng_state(), "wall_time_s": wall,
+    }
+    save_torch(run_dir / CHECKPOINT, state)
+
+
+def _restore(ckpt: dict, run: Run, rec: Recorder) -> int:
+    ctrl = run.controller
+    ctrl.load_state_dict(ckpt["controller"])
+    ctrl.load_buffers_state(ckpt["controller_buffers"])
+    ctrl.critic_opt.load_state_dict(ckpt["critic_opt"])
+    ctrl.actor_opt.load_state_dict(ckpt["actor_opt"])
+    if ctrl.basis_opt is not None and ckpt["basis_opt"] is not None:
+        ctrl.basis_opt.load_state_dict(ckpt["basis_opt"])
+    ctrl.last = {k: v.to(ctrl.R.device) for k, v in ckpt["last"].items()}
+    run.sim.load_state_dict(ckpt["sim"])
+    rec.load(ckpt["recorder"])
+    return int(ckpt["step"])
+
+
+# --------------------------------------------------------------------------- metrics
+def _nan_to_none(v: float) -> float | None:
+    return None if not math.isfinite(v) else float(v)
+
+
+def compute_metrics(cfg: DictConfig, run: Run, rec: Recorder, energy: torch.Tensor,
+                    max_u: torch.Tensor, diverged_at: torch.Tensor, status: str, wall: float,
+                    steps_per_s: float) -> dict:
+    """The figures of SPEC section 7 (means over the batch, ``per_robot`` beside them)."""
+    d = rec.numpy()
+    t = torch.from_numpy(d["t"])
+    err = torch.from_numpy(d["err"]).to(torch.float64)  # [K, B]
+    frac = float(cfg.trainer.tail_fraction)
+    rms = M.tail_rms(err, frac)
+    mx = M.tail_max(err, frac)
+    ok = ~torch.isfinite(diverged_at)
+    ctrl = run.controller
+    B = err.shape[1]
+
+    def mean(v: torch.Tensor) -> float | None:
+        v = v.to(torch.float64)[ok]
+        return _nan_to_none(float(v.mean())) if v.numel() else None
+
+    def per(v: torch.Tensor) -> list:
+        return [_nan_to_none(float(x)) for x in v.to(torch.float64)]
+
+    settle: dict[str, Any] = {}
+    settle_per: dict[str, list] = {}
+    for delta in cfg.trainer.settle_deltas:
+        ts = M.settling_time(t, err, float(delta))
+        key = f"{float(delta):g}"
+        settle_per[key] = per(ts)
+        vals = ts[ok]
+        settle[key] = None if vals.numel() == 0 or bool(torch.isnan(vals).any()) else float(vals.mean())
+    out: dict[str, Any] = {
+        "status": status,
+        "t_final": float(t[-1]) if t.numel() else 0.0,
+        "rms_error_tail": mean(rms),
+        "max_error_tail": mean(mx),
+        "settling_time": settle,
+        "control_energy": mean(energy.cpu()),
+        "max_abs_u": mean(max_u.cpu()),
+        "max_abs_u_all": _nan_to_none(float(max_u.max())),
+        "u_below_eps": bool((max_u < ctrl.eps).all()),
+        "eps": ctrl.eps,
+        "kappa": ctrl.kappa,
+        "b": ctrl.b,
+        "batch_size": B,
+        "n_diverged": int((~ok).sum()),
+        "wall_time_s": wall,
+        "steps_per_s": steps_per_s,
+        "robot_steps_per_s": steps_per_s * B,
+        "critic_weights": ctrl.critic.weight.detach().cpu().tolist(),
+        "actor_weights": ctrl.actor.weight.detach().cpu().tolist(),
+        "per_robot": {
+            "rms_error_tail": per(rms), "max_error_tail": per(mx), "settling_time": settle_per,
+            "control_energy": per(energy.cpu()), "max_abs_u": per(max_u.cpu()),
+            "diverged_at": per(diverged_at),
+        },
+    }
+    optimum = _optimum(cfg, ctrl)
+    if optimum is not None:
+        w_star = torch.tensor(optimum, dtype=torch.float64)
+        res = {"optimal_weights": optimum}
+        for name, w in (("critic", ctrl.critic.weight), ("actor", ctrl.actor.weight)):
+            w = w.detach().cpu().to(torch.float64)
+            res[f"{name}_rel_error"] = per((w - w_star).norm(dim=-1) / w_star.norm())
+            res[f"{name}_max_abs_error"] = per((w - w_star).abs().amax(-1))
+        out["optimum"] = res
+    return out
+
+
+def _optimum(cfg: DictConfig, ctrl: FTADPController) -> list[float] | None:
+    """The known optimal weights of the SPEC section 9 checks (``check.optimum``)."""
+    check = cfg.get("check")
+    if check is None:
+        return None
+    if check.optimum == "riccati":
+        from scipy.linalg import solve_continuous_are
+
+        A = np.array(_plain(cfg.system.A), dtype=float)
+        Bm = np.array(_plain(cfg.system.B), dtype=float).reshape(A.shape[0], -1)
+        Q = ctrl.Q1.cpu().numpy()
+        R = ctrl.R.cpu().numpy()
+        P = solve_continuous_are(A - ctrl.chi / 2 * np.eye(A.shape[0]), Bm, Q, R)
+        basis = ctrl.critic.basis
+        return (ctrl.kappa * basis.matrix_to_weights(torch.tensor(P))).tolist()
+    return [float(v) for v in check.optimum]
+
+
+# --------------------------------------------------------------------------- entry point
+def main() -> None:
+    """``ftadp-train``: Hydra's command line over :func:`train`; a bad value exits with 2."""
+    import hydra
+
+    @hydra.main(config_path=str(Path(__file__).resolve().parent.parent / "conf"),
+                config_name="config", version_base="1.3")
+    def _main(cfg: DictConfig) -> float | None:
+        try:
+            metrics = train(cfg)
+        except ConfigError as e:
+            print(str(e), file=sys.stderr)
+            raise SystemExit(2) from None
+        return metrics.get("rms_error_tail")
+
+    _main()
+
+
+if __name__ == "__main__":
+    main()
