@@ -7,8 +7,8 @@ defaults:
   - trainer: default
   - logger: tensorboard
   - hydra: default
-  - experiment: paper
   - _self_
+  - experiment: paper
 
 # the actor's basis: null = the critic's (the paper's (62) uses the critic basis);
 # or a basis config, e.g. `+basis@actor_basis=rbf`

@@ -54,7 +54,11 @@ class PolynomialBasis(Basis):
             raise ValueError(f"need 1 <= min_degree <= degree, got {min_degree}, {degree}")
         if in_features < 1:
             raise ValueError(f"in_features must be >= 1, got {in_features}")
-        self.in_features, self.degree, self.min_degree = int(in_features), int(degree), int(min_degree)
+        self.in_features, self.degree, self.min_degree = (
+            int(in_features),
+            int(degree),
+            int(min_degree),
+        )
         self.groups: list[tuple[int, Tensor]] = []
         offset = 0
         for k in range(min_degree, degree + 1):
@@ -65,7 +69,8 @@ class PolynomialBasis(Basis):
             offset += len(combos)
         self.n_features = offset
         self.monomials = [
-            c for k in range(min_degree, degree + 1)
+            c
+            for k in range(min_degree, degree + 1)
             for c in itertools.combinations_with_replacement(range(in_features), k)
         ]
 
@@ -108,9 +113,7 @@ class PolynomialBasis(Basis):
 
     def matrix_to_weights(self, P: Tensor) -> Tensor:
         """The inverse of :meth:`weights_to_matrix` for a symmetric ``P``."""
-        return torch.stack(
-            [P[..., a, b] * (1 if a == b else 2) for a, b in self.monomials], dim=-1
-        )
+        return torch.stack([P[..., a, b] * (1 if a == b else 2) for a, b in self.monomials], dim=-1)
 
 
 @BASES.register("rbf")
@@ -140,14 +143,18 @@ class RBFBasis(Basis):
         hi = torch.as_tensor(high, dtype=torch.float64).expand(d)
         if isinstance(centers, str):
             if centers == "grid":
-                if per_dim ** d > 100_000:
+                if per_dim**d > 100_000:
                     raise ValueError(f"a grid of {per_dim}^{d} centres is too large; sample them")
-                axes = [torch.linspace(float(lo[i]), float(hi[i]), per_dim, dtype=torch.float64)
-                        for i in range(d)]
+                axes = [
+                    torch.linspace(float(lo[i]), float(hi[i]), per_dim, dtype=torch.float64)
+                    for i in range(d)
+                ]
                 c = torch.cartesian_prod(*axes).reshape(-1, d)
             elif centers == "sample":
                 gen = torch.Generator().manual_seed(int(seed))
-                c = lo + (hi - lo) * torch.rand(int(n_centers), d, generator=gen, dtype=torch.float64)
+                c = lo + (hi - lo) * torch.rand(
+                    int(n_centers), d, generator=gen, dtype=torch.float64
+                )
             else:
                 raise ValueError(f"centers must be 'grid', 'sample' or a list, got {centers!r}")
         else:
@@ -199,7 +206,9 @@ class MLPBasis(Basis):
     ):
         super().__init__()
         if activation not in _ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}")
+            raise ValueError(
+                f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}"
+            )
         if not hidden or any(int(h) < 1 for h in hidden):
             raise ValueError(f"hidden must be a non-empty list of positive widths, got {hidden}")
         gen = torch.Generator().manual_seed(int(seed))

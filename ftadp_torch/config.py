@@ -109,12 +109,21 @@ def _merge(schema: type, node: Any, key: str) -> DictConfig:
         bad = getattr(e, "full_key", None) or key
         valid = ", ".join(f.name for f in schema.__dataclass_fields__.values())
         msg = str(e).splitlines()[0]
-        raise ConfigError(f"{key}.{bad}" if not str(bad).startswith(key) else bad,
-                          getattr(e, "value", None), f"{msg}; valid keys: {valid}") from None
+        raise ConfigError(
+            f"{key}.{bad}" if not str(bad).startswith(key) else bad,
+            getattr(e, "value", None),
+            f"{msg}; valid keys: {valid}",
+        ) from None
 
 
-def _num(key: str, value: Any, lo: float | None = None, hi: float | None = None,
-         lo_open: bool = False, hi_open: bool = False) -> float:
+def _num(
+    key: str,
+    value: Any,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ConfigError(key, value, "must be a finite number")
     ok = True
@@ -135,25 +144,36 @@ def _matrix(key: str, value: Any, n: int, kind: str) -> torch.Tensor:
     from .systems.base import as_matrix
 
     try:
-        M = as_matrix(OmegaConf.to_object(value) if OmegaConf.is_config(value) else value,
-                      n, n, key)
+        M = as_matrix(
+            OmegaConf.to_object(value) if OmegaConf.is_config(value) else value, n, n, key
+        )
     except (ValueError, TypeError, RuntimeError):
-        raise ConfigError(key, value, f"must be a scalar, {n} diagonal values or a {n}x{n} "
-                                      "matrix") from None
+        raise ConfigError(
+            key, value, f"must be a scalar, {n} diagonal values or a {n}x{n} matrix"
+        ) from None
     if not torch.isfinite(M).all():
         raise ConfigError(key, value, "must be finite")
     if kind == "pd_diag":
-        if not torch.equal(M, torch.diag(torch.diagonal(M))) or bool((torch.diagonal(M) <= 0).any()):
-            raise ConfigError(key, value, "must be positive definite and diagonal "
-                                          "(the saturation cost (9) is per input)")
+        if not torch.equal(M, torch.diag(torch.diagonal(M))) or bool(
+            (torch.diagonal(M) <= 0).any()
+        ):
+            raise ConfigError(
+                key,
+                value,
+                "must be positive definite and diagonal (the saturation cost (9) is per input)",
+            )
     else:
         if not torch.allclose(M, M.T) or float(torch.linalg.eigvalsh(M).min()) < -1e-12:
             raise ConfigError(key, value, "must be symmetric positive semidefinite")
     return M
 
 
-def validate(cfg: DictConfig, state_dim: int | None = None, input_dim: int | None = None,
-             true_delay: float | None = None) -> DictConfig:
+def validate(
+    cfg: DictConfig,
+    state_dim: int | None = None,
+    input_dim: int | None = None,
+    true_delay: float | None = None,
+) -> DictConfig:
     """Check every ranged value of a composed config; returns the config with the
     controller, trainer and logger nodes merged onto their schemas."""
     trainer = _merge(TrainerConfig, cfg.trainer, "trainer")
@@ -171,7 +191,9 @@ def validate(cfg: DictConfig, state_dim: int | None = None, input_dim: int | Non
         if t[key] < 1:
             raise ConfigError(f"trainer.{key}", t[key], "must be an integer >= 1")
     if t.checkpoint_every < 0:
-        raise ConfigError("trainer.checkpoint_every", t.checkpoint_every, "must be >= 0 (0 = at the end)")
+        raise ConfigError(
+            "trainer.checkpoint_every", t.checkpoint_every, "must be >= 0 (0 = at the end)"
+        )
     if t.dtype not in DTYPES:
         raise ConfigError("trainer.dtype", t.dtype, f"must be one of {', '.join(DTYPES)}")
     from .sim.integrators import INTEGRATORS
@@ -183,7 +205,9 @@ def validate(cfg: DictConfig, state_dim: int | None = None, input_dim: int | Non
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)
     if state_dim is not None and t.x0 is not None and len(t.x0) != state_dim:
-        raise ConfigError("trainer.x0", list(t.x0), f"must have {state_dim} values (the plant's state)")
+        raise ConfigError(
+            "trainer.x0", list(t.x0), f"must have {state_dim} values (the plant's state)"
+        )
 
     c = controller
     _num("controller.b", c.b, 0.5, 1.0, lo_open=True)
@@ -194,8 +218,9 @@ def validate(cfg: DictConfig, state_dim: int | None = None, input_dim: int | Non
     if c.kappa is not None:
         _num("controller.kappa", c.kappa, 0, None, lo_open=True)
     elif c.chi * c.t0 == 0:
-        raise ConfigError("controller.kappa", None,
-                          "must be given (> 0, usually 1) when chi * t0 = 0")
+        raise ConfigError(
+            "controller.kappa", None, "must be given (> 0, usually 1) when chi * t0 = 0"
+        )
     window = _num("controller.window", c.window, dt, t_final)
     wsteps = round(window / dt)
     if abs(wsteps * dt - window) > 1e-9 * max(1.0, window):
@@ -207,8 +232,9 @@ def validate(cfg: DictConfig, state_dim: int | None = None, input_dim: int | Non
     if c.mode not in ("sliding", "sampled"):
         raise ConfigError("controller.mode", c.mode, "must be 'sliding' or 'sampled'")
     if c.actor_leak_target not in ("zero", "critic"):
-        raise ConfigError("controller.actor_leak_target", c.actor_leak_target,
-                          "must be 'zero' or 'critic'")
+        raise ConfigError(
+            "controller.actor_leak_target", c.actor_leak_target, "must be 'zero' or 'critic'"
+        )
     if c.n_lkf < 1:
         raise ConfigError("controller.n_lkf", c.n_lkf, "must be an integer >= 1")
     _num("controller.probing.amplitude", c.probing.amplitude, 0)
@@ -226,7 +252,9 @@ def validate(cfg: DictConfig, state_dim: int | None = None, input_dim: int | Non
     for key in ("critic_init", "actor_init"):
         node = c[key]
         if isinstance(node.init, str) and node.init not in ("uniform", "zeros"):
-            raise ConfigError(f"controller.{key}.init", node.init, "must be 'uniform', 'zeros' or a list")
+            raise ConfigError(
+                f"controller.{key}.init", node.init, "must be 'uniform', 'zeros' or a list"
+            )
         if node.high < node.low:
             raise ConfigError(f"controller.{key}.high", node.high, f"must be >= low={node.low}")
     if logger.histograms_every < 0 or logger.robots_logged < 0:

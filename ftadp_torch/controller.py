@@ -56,7 +56,12 @@ class ProbingNoise(nn.Module):
         super().__init__()
         if amplitude < 0:
             raise ValueError(f"probing amplitude must be >= 0, got {amplitude}")
-        self.amplitude, self.t_off, self.decay, self.seed = float(amplitude), float(t_off), decay, seed
+        self.amplitude, self.t_off, self.decay, self.seed = (
+            float(amplitude),
+            float(t_off),
+            decay,
+            seed,
+        )
         self.register_buffer("freqs", torch.as_tensor(frequencies, dtype=torch.float64))
         self.register_buffer("phases", torch.zeros(1, 1, len(frequencies), dtype=torch.float64))
 
@@ -64,8 +69,9 @@ class ProbingNoise(nn.Module):
         rows = []
         for i in range(batch):
             gen = torch.Generator().manual_seed(int(self.seed) + 7919 * i + 1)
-            rows.append(2 * math.pi * torch.rand(m, self.freqs.numel(), generator=gen,
-                                                 dtype=torch.float64))
+            rows.append(
+                2 * math.pi * torch.rand(m, self.freqs.numel(), generator=gen, dtype=torch.float64)
+            )
         self.phases = torch.stack(rows).to(self.freqs)
 
     def active(self, t: float) -> bool:
@@ -177,16 +183,25 @@ class FTADPController(nn.Module):
         self.mode, self.probing, self.n_lkf, self.Q3 = mode, probing, int(n_lkf), float(Q3)
         self.learn_critic, self.learn_actor = bool(learn_critic), bool(learn_actor)
         if actor_leak_target not in ("zero", "critic"):
-            raise ValueError(f"actor_leak_target must be 'zero' or 'critic', got {actor_leak_target!r}")
+            raise ValueError(
+                f"actor_leak_target must be 'zero' or 'critic', got {actor_leak_target!r}"
+            )
         self.leak_to_critic = actor_leak_target == "critic"
         self.probing_correction = bool(probing_correction)
         R_m = as_matrix(R, m, m, "R")
-        if not torch.equal(R_m, torch.diag(torch.diagonal(R_m))) or bool((torch.diagonal(R_m) <= 0).any()):
-            raise ValueError(f"R must be diagonal with positive entries (the closed form of (9) is per input), got {R_m.tolist()}")
+        if not torch.equal(R_m, torch.diag(torch.diagonal(R_m))) or bool(
+            (torch.diagonal(R_m) <= 0).any()
+        ):
+            raise ValueError(
+                "R must be diagonal with positive entries (the closed form of (9) is per "
+                f"input), got {R_m.tolist()}"
+            )
         Q1, Q2 = as_matrix(Q, n, n, "Q"), as_matrix(Q_delay, n, n, "Q_delay")
         for name, M_ in (("Q", Q1), ("Q_delay", Q2)):
             if not torch.allclose(M_, M_.T) or float(torch.linalg.eigvalsh(M_).min()) < -1e-12:
-                raise ValueError(f"{name} must be symmetric positive semidefinite, got {M_.tolist()}")
+                raise ValueError(
+                    f"{name} must be symmetric positive semidefinite, got {M_.tolist()}"
+                )
         self.register_buffer("R", R_m)
         self.register_buffer("Rinv", torch.linalg.inv(R_m))
         self.register_buffer("Q1", Q1)
@@ -194,8 +209,9 @@ class FTADPController(nn.Module):
         self.register_buffer("window_c", window_weights(steps, self.dt, self.chi))
         self.discount_T = math.exp(-self.chi * self.window)
         self.share_basis = actor.basis is critic.basis and actor.inputs == critic.inputs
-        self.critic_opt = CriticIRL([critic.weight], lr=alpha_c,
-                                    dt=self.dt if mode == "sliding" else self.window)
+        self.critic_opt = CriticIRL(
+            [critic.weight], lr=alpha_c, dt=self.dt if mode == "sliding" else self.window
+        )
         self.actor_opt = ActorLaw([actor.weight], lr=alpha_a, dt=self.dt, eta=eta)
         self.alpha_a = float(alpha_a)
         self.basis_opt: torch.optim.Optimizer | None = None
@@ -219,14 +235,30 @@ class FTADPController(nn.Module):
         self.batch, self.t_start, self.count = batch, float(t_start), 0
         self.a_max = max_preactivation(dtype)
         lag = max(self.delay_estimate, 0.0)
-        self.psi_buf = HistoryBuffer(batch, 2 * self.n, self.dt,
-                                     HistoryBuffer.capacity_for(lag, self.dt),
-                                     derivatives=False, t_start=t_start, dtype=dtype, device=device)
+        self.psi_buf = HistoryBuffer(
+            batch,
+            2 * self.n,
+            self.dt,
+            HistoryBuffer.capacity_for(lag, self.dt),
+            derivatives=False,
+            t_start=t_start,
+            dtype=dtype,
+            device=device,
+        )
         M = self.window_steps
-        self.gamma_buf = HistoryBuffer(batch, 4 * self.n, self.dt, M + 1, derivatives=False,
-                                       t_start=t_start, dtype=dtype, device=device)
-        self.r_buf = HistoryBuffer(batch, 1, self.dt, M + 1, derivatives=False,
-                                   t_start=t_start, dtype=dtype, device=device)
+        self.gamma_buf = HistoryBuffer(
+            batch,
+            4 * self.n,
+            self.dt,
+            M + 1,
+            derivatives=False,
+            t_start=t_start,
+            dtype=dtype,
+            device=device,
+        )
+        self.r_buf = HistoryBuffer(
+            batch, 1, self.dt, M + 1, derivatives=False, t_start=t_start, dtype=dtype, device=device
+        )
         # W[s] weights the ring slots when the newest sample sits in slot s
         idx = torch.arange(M + 1)
         table = torch.empty(M + 1, M + 1, dtype=dtype, device=device)
@@ -235,16 +267,29 @@ class FTADPController(nn.Module):
             table[s] = self.window_c.flip(0)[lagj]
         self.window_table = table
         if self.nominal.constant_input_matrix:
-            G = self.nominal.input_matrix(t_start, torch.zeros(1, self.n, dtype=dtype, device=device))
+            G = self.nominal.input_matrix(
+                t_start, torch.zeros(1, self.n, dtype=dtype, device=device)
+            )
             self.G_const, self.Xi_const = G, self._xi(G)
         else:
             self.G_const = self.Xi_const = None
         self.q_buf = None
-        if (self.probing is not None and self.probing.amplitude > 0 and self.learn_critic
-                and self.probing_correction):
-            self.q_buf = HistoryBuffer(batch, self.critic.n_features, self.dt, M + 1,
-                                       derivatives=False, t_start=t_start, dtype=dtype,
-                                       device=device)
+        if (
+            self.probing is not None
+            and self.probing.amplitude > 0
+            and self.learn_critic
+            and self.probing_correction
+        ):
+            self.q_buf = HistoryBuffer(
+                batch,
+                self.critic.n_features,
+                self.dt,
+                M + 1,
+                derivatives=False,
+                t_start=t_start,
+                dtype=dtype,
+                device=device,
+            )
         if self.probing is not None:
             self.probing.reset(batch, self.m)
         self.diverged_mask = None
@@ -273,8 +318,11 @@ class FTADPController(nn.Module):
         G, z = self.gamma(t, y)
         n = self.n
         z_del = G[:, 2 * n : 3 * n]
-        Xi = self.Xi_const if self.Xi_const is not None else self._xi(
-            self.nominal.input_matrix(t, y))
+        Xi = (
+            self.Xi_const
+            if self.Xi_const is not None
+            else self._xi(self.nominal.input_matrix(t, y))
+        )
         phi_c, J_c = self.critic.features_and_jacobian(G)
         Jz_c = self.critic.z_jacobian(J_c)
         if self.share_basis:
@@ -306,8 +354,10 @@ class FTADPController(nn.Module):
             self.q_buf.push(torch.bmm(Jz_c, Ge).squeeze(-1))
         mask = self.diverged_mask
         M = self.window_steps
-        if self.learn_critic and self.count >= M and (
-            self.mode == "sliding" or (self.count - M) % M == 0
+        if (
+            self.learn_critic
+            and self.count >= M
+            and (self.mode == "sliding" or (self.count - M) % M == 0)
         ):
             slot = (self.r_buf.count - 1) % (M + 1)
             integral = torch.matmul(self.window_table[slot], self.r_buf.values[..., 0])

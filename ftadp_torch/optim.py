@@ -14,7 +14,9 @@ from torch.optim import Optimizer
 def critic_irl_rate(delta_phi: Tensor, residual: Tensor, alpha_c: float) -> Tensor:
     r"""The critic flow (52)/(65), normalised gradient descent on ``Z_B = z_B^2 / 2`` (51):
 
-    .. math:: \dot w_c = -\alpha_c\, \frac{\Delta\varphi\, \hat z_B}{(1 + \Delta\varphi^T\Delta\varphi)^2}
+    .. math::
+        \dot w_c = -\alpha_c\,
+        \frac{\Delta\varphi\, \hat z_B}{(1 + \Delta\varphi^T\Delta\varphi)^2}
 
     ``delta_phi [B, l]``, ``residual`` ``z_B [B]``; returns ``[B, l]``.
 
@@ -106,8 +108,9 @@ class ActorLaw(Optimizer):
     """
 
     def __init__(self, params: Iterable[Tensor], lr: float, dt: float, eta: float = 0.0):
-        defaults = dict(lr=_check("alpha_a", lr), dt=_check("dt", dt, strict=True),
-                        eta=_check("eta", eta))
+        defaults = dict(
+            lr=_check("alpha_a", lr), dt=_check("dt", dt, strict=True), eta=_check("eta", eta)
+        )
         super().__init__(params, defaults)
 
     @torch.no_grad()

@@ -51,8 +51,10 @@ def make_figures(traj: dict, names, units, eps: float | None = None) -> dict:
     ax.set_title("Fig. 4 - tracking errors")
     figs["fig4_errors"] = fig
 
-    for key, title, name in (("w_a", "Fig. 5 - actor weights", "fig5_actor"),
-                             ("w_c", "Fig. 6 - critic weights", "fig6_critic")):
+    for key, title, name in (
+        ("w_a", "Fig. 5 - actor weights", "fig5_actor"),
+        ("w_c", "Fig. 6 - critic weights", "fig6_critic"),
+    ):
         fig, ax = plt.subplots(figsize=(7, 3))
         w = traj[key][:, 0]
         ax.plot(t, w, lw=1.0)

@@ -38,11 +38,37 @@ def _plain(node: Any) -> Any:
     return OmegaConf.to_object(node) if OmegaConf.is_config(node) else node
 
 
-def build_basis(cfg: DictConfig, n: int) -> tuple[Basis, tuple[str, ...]]:
+def _instantiate(node: Any, key: str, **kwargs) -> Any:
+    """``hydra.utils.instantiate`` with a constructor's ``ValueError`` turned into a
+    :class:`ConfigError` naming the key (the message's first word when it is one)."""
+    from hydra.errors import InstantiationException
+
+    try:
+        return instantiate(node, **kwargs)
+    except InstantiationException as e:
+        cause = e.__cause__ if e.__cause__ is not None else e
+        msg = str(cause).splitlines()[0] if str(cause) else repr(cause)
+        first = msg.split(" ", 1)[0]
+        keys = node.keys() if hasattr(node, "keys") else ()
+        full = f"{key}.{first}" if first in keys else key
+        value = node.get(first) if first in keys else None
+        raise ConfigError(full, _plain(value), msg) from None
+
+
+def build_basis(cfg: DictConfig, n: int, key: str) -> tuple[Basis, tuple[str, ...]]:
     """A basis from its config node (``_target_`` + kwargs + ``inputs``: the Gamma blocks)."""
     node = OmegaConf.to_container(cfg, resolve=True)
     inputs = tuple(node.pop("inputs", ("z", "xd", "z_delayed", "xd_delayed")))
-    return instantiate(node, in_features=n * len(inputs)), inputs
+    from .networks import GAMMA_BLOCKS
+
+    bad = [b for b in inputs if b not in GAMMA_BLOCKS]
+    if bad or "z" not in inputs or len(set(inputs)) != len(inputs):
+        raise ConfigError(
+            f"{key}.inputs",
+            list(inputs),
+            f"must be distinct blocks among {', '.join(GAMMA_BLOCKS)}, with z",
+        )
+    return _instantiate(OmegaConf.create(node), key, in_features=n * len(inputs)), inputs
 
 
 @dataclass
@@ -58,45 +84,95 @@ def build(cfg: DictConfig) -> Run:
     """Plant, reference, bases, critic, actor, laws and controller from a validated config."""
     t, c = cfg.trainer, cfg.controller
     dtype, device = DTYPES[t.dtype], check_device("trainer.device", t.device)
-    plant = instantiate(cfg.system)
+    plant = _instantiate(cfg.system, "system")
     nominal_cfg = OmegaConf.merge(cfg.system, c.nominal)
-    nominal = instantiate(nominal_cfg)
-    reference = instantiate(cfg.reference)
+    nominal = _instantiate(nominal_cfg, "controller.nominal")
+    reference = _instantiate(cfg.reference, "reference")
     n, B = plant.state_dim, int(t.batch_size)
     if reference.dim != n:
-        raise ConfigError("reference", OmegaConf.to_container(cfg.reference),
-                          f"must have {n} states to match the plant")
-    critic_basis, c_inputs = build_basis(cfg.critic_basis, n)
+        raise ConfigError(
+            "reference",
+            OmegaConf.to_container(cfg.reference),
+            f"must have {n} states to match the plant",
+        )
+    validate(cfg, n, plant.input_dim)  # the shape-dependent checks (Q, R, l1, x0)
+    critic_basis, c_inputs = build_basis(cfg.critic_basis, n, "critic_basis")
     if cfg.get("actor_basis") is None:
         actor_basis, a_inputs = critic_basis, c_inputs
     else:
-        actor_basis, a_inputs = build_basis(cfg.actor_basis, n)
-    critic = Critic(critic_basis, n, inputs=c_inputs, batch_size=B, init=_plain(c.critic_init.init),
-                    init_low=c.critic_init.low, init_high=c.critic_init.high, seed=t.seed)
-    actor = Actor(actor_basis, n, inputs=a_inputs, batch_size=B, init=_plain(c.actor_init.init),
-                  init_low=c.actor_init.low, init_high=c.actor_init.high,
-                  seed=t.seed + 1_000_003)
+        actor_basis, a_inputs = build_basis(cfg.actor_basis, n, "actor_basis")
+    critic = Critic(
+        critic_basis,
+        n,
+        inputs=c_inputs,
+        batch_size=B,
+        init=_plain(c.critic_init.init),
+        init_low=c.critic_init.low,
+        init_high=c.critic_init.high,
+        seed=t.seed,
+    )
+    actor = Actor(
+        actor_basis,
+        n,
+        inputs=a_inputs,
+        batch_size=B,
+        init=_plain(c.actor_init.init),
+        init_low=c.actor_init.low,
+        init_high=c.actor_init.high,
+        seed=t.seed + 1_000_003,
+    )
     probing = None
     if c.probing.amplitude > 0:
-        probing = ProbingNoise(amplitude=c.probing.amplitude,
-                               frequencies=list(c.probing.frequencies), t_off=c.probing.t_off,
-                               decay=c.probing.decay, seed=c.probing.seed + t.seed)
+        probing = ProbingNoise(
+            amplitude=c.probing.amplitude,
+            frequencies=list(c.probing.frequencies),
+            t_off=c.probing.t_off,
+            decay=c.probing.decay,
+            seed=c.probing.seed + t.seed,
+        )
     ctrl = FTADPController(
-        nominal, reference, critic, actor, dt=t.dt, eps=c.eps, Q=_plain(c.Q),
-        Q_delay=_plain(c.Q_delay), R=_plain(c.R), chi=c.chi, t0=c.t0, kappa=c.kappa, b=c.b,
-        l1=_plain(c.l1), window=c.window, delay_estimate=c.delay_estimate, alpha_c=c.alpha_c,
-        alpha_a=c.alpha_a, eta=c.eta, mode=c.mode, probing=probing, n_lkf=c.n_lkf, Q3=c.Q3,
-        learn_critic=c.learn_critic, learn_actor=c.learn_actor,
-        actor_leak_target=c.actor_leak_target, probing_correction=c.probing_correction,
+        nominal,
+        reference,
+        critic,
+        actor,
+        dt=t.dt,
+        eps=c.eps,
+        Q=_plain(c.Q),
+        Q_delay=_plain(c.Q_delay),
+        R=_plain(c.R),
+        chi=c.chi,
+        t0=c.t0,
+        kappa=c.kappa,
+        b=c.b,
+        l1=_plain(c.l1),
+        window=c.window,
+        delay_estimate=c.delay_estimate,
+        alpha_c=c.alpha_c,
+        alpha_a=c.alpha_a,
+        eta=c.eta,
+        mode=c.mode,
+        probing=probing,
+        n_lkf=c.n_lkf,
+        Q3=c.Q3,
+        learn_critic=c.learn_critic,
+        learn_actor=c.learn_actor,
+        actor_leak_target=c.actor_leak_target,
+        probing_correction=c.probing_correction,
     )
     if critic_basis.trainable:
-        ctrl.set_basis_optimizer(torch.optim.Adam(
-            [p for p in critic_basis.parameters() if p.requires_grad], lr=c.basis_lr))
+        ctrl.set_basis_optimizer(
+            torch.optim.Adam(
+                [p for p in critic_basis.parameters() if p.requires_grad], lr=c.basis_lr
+            )
+        )
     plant.to(device=device, dtype=dtype)
     ctrl.to(device=device, dtype=dtype)
     gen = torch.Generator().manual_seed(int(t.seed))
-    base = torch.zeros(n, dtype=torch.float64) if t.x0 is None else torch.tensor(
-        list(t.x0), dtype=torch.float64)
+    base = (
+        torch.zeros(n, dtype=torch.float64)
+        if t.x0 is None
+        else torch.tensor(list(t.x0), dtype=torch.float64)
+    )
     spread = (2 * torch.rand(B, n, generator=gen, dtype=torch.float64) - 1) * t.x0_spread
     x0 = (base + spread).to(device=device, dtype=dtype)
     sim = Simulator(plant, t.dt, method=t.method, history=x0, controller=ctrl)
@@ -127,13 +203,24 @@ class Recorder:
         z = lambda *s: torch.full(s, float("nan"), dtype=self.dtype, device=self.device)  # noqa: E731
         self.data = {
             "t": torch.full((self.K,), float("nan"), dtype=torch.float64),
-            "err": z(self.K, self.B), "x": z(self.K, self.R, self.N), "xd": z(self.K, self.n),
-            "u": z(self.K, self.R, self.m), "w_c": z(self.K, self.R, self.lc),
+            "err": z(self.K, self.B),
+            "x": z(self.K, self.R, self.N),
+            "xd": z(self.K, self.n),
+            "u": z(self.K, self.R, self.m),
+            "w_c": z(self.K, self.R, self.lc),
             "w_a": z(self.K, self.R, self.la),
         }
 
-    def record(self, t: float, x: torch.Tensor, xd: torch.Tensor, u: torch.Tensor,
-               w_c: torch.Tensor, w_a: torch.Tensor, n: int) -> None:
+    def record(
+        self,
+        t: float,
+        x: torch.Tensor,
+        xd: torch.Tensor,
+        u: torch.Tensor,
+        w_c: torch.Tensor,
+        w_a: torch.Tensor,
+        n: int,
+    ) -> None:
         d, k, R = self.data, self.k, self.R
         d["t"][k] = t
         d["err"][k] = (x[:, :n] - xd).norm(dim=-1)
@@ -192,15 +279,24 @@ def train(cfg: DictConfig) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(cfg.trainer.seed))
     run = build(cfg)
-    probe = validate(cfg, run.plant.state_dim, run.plant.input_dim)  # shape-dependent checks
-    del probe
     t_cfg, ctrl, sim = cfg.trainer, run.controller, run.sim
     plant = run.plant
     n, m, N, B = plant.state_dim, plant.input_dim, plant.integrated_dim, t_cfg.batch_size
     R = min(B, max(1, int(cfg.logger.robots_logged)))
     dtype, device = sim.x.dtype, sim.x.device
-    rec = Recorder(t_cfg.record_every, run.steps // t_cfg.record_every + 1, B, R, N, n, m,
-                   ctrl.critic.n_features, ctrl.actor.n_features, dtype, device)
+    rec = Recorder(
+        t_cfg.record_every,
+        run.steps // t_cfg.record_every + 1,
+        B,
+        R,
+        N,
+        n,
+        m,
+        ctrl.critic.n_features,
+        ctrl.actor.n_features,
+        dtype,
+        device,
+    )
     energy = torch.zeros(B, dtype=dtype, device=device)
     max_u = torch.zeros(B, dtype=dtype, device=device)
     diverged_at = torch.full((B,), float("nan"), dtype=torch.float64)
@@ -215,8 +311,9 @@ def train(cfg: DictConfig) -> dict:
         if bool(torch.isfinite(diverged_at).any()):
             ctrl.diverged_mask = ~torch.isfinite(diverged_at).to(device)
     else:
-        rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, ctrl.critic.weight,
-                   ctrl.actor.weight, n)
+        rec.record(
+            sim.t, sim.x, ctrl.reference(sim.t), sim.u, ctrl.critic.weight, ctrl.actor.weight, n
+        )
     logger = _make_logger(cfg, run_dir, start)
     if logger is not None and start == 0:
         logger.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg) + "```", 0)
@@ -226,8 +323,15 @@ def train(cfg: DictConfig) -> dict:
     status = "ok"
     from tqdm import tqdm
 
-    bar = tqdm(total=run.steps, initial=start, unit="step", disable=not t_cfg.progress,
-               dynamic_ncols=True, mininterval=0.5, file=sys.stderr)
+    bar = tqdm(
+        total=run.steps,
+        initial=start,
+        unit="step",
+        disable=not t_cfg.progress,
+        dynamic_ncols=True,
+        mininterval=0.5,
+        file=sys.stderr,
+    )
     dt, log_every, rec_every = t_cfg.dt, t_cfg.log_every, t_cfg.record_every
     ck_every = t_cfg.checkpoint_every
     loop_t0, loop_steps = None, 0
@@ -243,8 +347,9 @@ def train(cfg: DictConfig) -> dict:
             else:
                 loop_steps += 1
             if k % rec_every == 0:
-                rec.record(sim.t, sim.x, ctrl.reference(sim.t), u, ctrl.critic.weight,
-                           ctrl.actor.weight, n)
+                rec.record(
+                    sim.t, sim.x, ctrl.reference(sim.t), u, ctrl.critic.weight, ctrl.actor.weight, n
+                )
             if k % log_every == 0 or k == run.steps:
                 newly = _guard(sim, ctrl, diverged_at, thr, sim.t)
                 if newly and bool(torch.isfinite(diverged_at).all()):
@@ -254,8 +359,17 @@ def train(cfg: DictConfig) -> dict:
                 bar.set_postfix_str(f"|z|={err:.2e}", refresh=False)
                 bar.update(k - bar.n)
             if ck_every and k % ck_every == 0 and k < run.steps:
-                _save_checkpoint(run_dir, cfg, run, rec, k, energy, max_u, diverged_at,
-                                 wall_before + _elapsed(loop_t0))
+                _save_checkpoint(
+                    run_dir,
+                    cfg,
+                    run,
+                    rec,
+                    k,
+                    energy,
+                    max_u,
+                    diverged_at,
+                    wall_before + _elapsed(loop_t0),
+                )
             if stop.signal is not None:
                 raise Interrupted
     except Interrupted:
@@ -267,15 +381,29 @@ def train(cfg: DictConfig) -> dict:
     k_done = sim.n
     loop_wall = _elapsed(loop_t0)
     if status != "diverged":
-        _save_checkpoint(run_dir, cfg, run, rec, k_done, energy, max_u, diverged_at,
-                         wall_before + loop_wall)
+        _save_checkpoint(
+            run_dir, cfg, run, rec, k_done, energy, max_u, diverged_at, wall_before + loop_wall
+        )
     if bool(torch.isfinite(diverged_at).any()) and status == "ok":
         status = "partially_diverged"
-    metrics = compute_metrics(cfg, run, rec, energy, max_u, diverged_at, status,
-                              wall_before + loop_wall, loop_steps / loop_wall if loop_wall else 0.0)
+    metrics = compute_metrics(
+        cfg,
+        run,
+        rec,
+        energy,
+        max_u,
+        diverged_at,
+        status,
+        wall_before + loop_wall,
+        loop_steps / loop_wall if loop_wall else 0.0,
+    )
     traj = rec.numpy()
-    save_npz(run_dir / "trajectory.npz", **traj,
-             state_names=np.array(plant.state_names), state_units=np.array(plant.state_units))
+    save_npz(
+        run_dir / "trajectory.npz",
+        **traj,
+        state_names=np.array(plant.state_names),
+        state_units=np.array(plant.state_units),
+    )
     save_json(run_dir / "metrics.json", metrics)
     if t_cfg.figures and rec.k > 1:
         from .plots import save_figures
@@ -294,8 +422,9 @@ def train(cfg: DictConfig) -> dict:
         logger.close()
     if status == "interrupted":
         code = 130 if stop.signal == signal.SIGINT else 143
-        print(f"interrupted at t={sim.t:.3f} s; resume with trainer.resume={run_dir}",
-              file=sys.stderr)
+        print(
+            f"interrupted at t={sim.t:.3f} s; resume with trainer.resume={run_dir}", file=sys.stderr
+        )
         raise SystemExit(code)
     if status == "diverged":
         print(f"every robot diverged; the last good checkpoint is in {run_dir}", file=sys.stderr)
@@ -316,15 +445,19 @@ def _check_resumable(saved: DictConfig, cfg: DictConfig) -> None:
         d.pop("hydra", None)
     for key in sorted(set(a) | set(b)):
         if a.get(key) != b.get(key):
-            raise ConfigError("trainer.resume", cfg.trainer.resume,
-                              f"the run was made with a different '{key}' config; resume "
-                              "with the same overrides")
+            raise ConfigError(
+                "trainer.resume",
+                cfg.trainer.resume,
+                f"the run was made with a different '{key}' config; resume with the same overrides",
+            )
 
 
-def _guard(sim: Simulator, ctrl: FTADPController, diverged_at: torch.Tensor, thr: float,
-           t: float) -> bool:
+def _guard(
+    sim: Simulator, ctrl: FTADPController, diverged_at: torch.Tensor, thr: float, t: float
+) -> bool:
     """Mark robots whose state or weights are non-finite or beyond ``thr``; freezes their
     learning. Returns whether any robot diverged now."""
+
     def bad(v: torch.Tensor) -> torch.Tensor:
         return (~torch.isfinite(v) | (v.abs() > thr)).any(-1)
 
@@ -398,17 +531,39 @@ def _log(logger, cfg: DictConfig, ctrl: FTADPController, sim: Simulator, k: int,
 
 def _log_hparams(logger, cfg: DictConfig, metrics: dict) -> None:
     c, t = cfg.controller, cfg.trainer
-    hp = {"b": c.b, "eps": c.eps, "alpha_c": c.alpha_c, "alpha_a": c.alpha_a, "eta": c.eta,
-          "chi": c.chi, "window": c.window, "delay": float(cfg.system.get("delay", 0.0) or 0.0),
-          "dt": t.dt, "batch_size": t.batch_size, "seed": t.seed}
-    final = {f"final/{k}": float(v) for k, v in metrics.items()
-             if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
+    hp = {
+        "b": c.b,
+        "eps": c.eps,
+        "alpha_c": c.alpha_c,
+        "alpha_a": c.alpha_a,
+        "eta": c.eta,
+        "chi": c.chi,
+        "window": c.window,
+        "delay": float(cfg.system.get("delay", 0.0) or 0.0),
+        "dt": t.dt,
+        "batch_size": t.batch_size,
+        "seed": t.seed,
+    }
+    final = {
+        f"final/{k}": float(v)
+        for k, v in metrics.items()
+        if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    }
     logger.add_hparams(hp, final, run_name=".")
 
 
 # --------------------------------------------------------------------------- checkpoints
-def _save_checkpoint(run_dir: Path, cfg: DictConfig, run: Run, rec: Recorder, step: int,
-                     energy, max_u, diverged_at, wall: float) -> None:
+def _save_checkpoint(
+    run_dir: Path,
+    cfg: DictConfig,
+    run: Run,
+    rec: Recorder,
+    step: int,
+    energy,
+    max_u,
+    diverged_at,
+    wall: float,
+) -> None:
     ctrl = run.controller
     state = {
         "step": step,
@@ -421,8 +576,11 @@ def _save_checkpoint(run_dir: Path, cfg: DictConfig, run: Run, rec: Recorder, st
         "basis_opt": None if ctrl.basis_opt is None else ctrl.basis_opt.state_dict(),
         "last": {k: v.clone() for k, v in ctrl.last.items()},
         "recorder": rec.state(),
-        "energy": energy.cpu(), "max_u": max_u.cpu(), "diverged_at": diverged_at.clone(),
-        "rng": torch.get_rng_state(), "wall_time_s": wall,
+        "energy": energy.cpu(),
+        "max_u": max_u.cpu(),
+        "diverged_at": diverged_at.clone(),
+        "rng": torch.get_rng_state(),
+        "wall_time_s": wall,
     }
     save_torch(run_dir / CHECKPOINT, state)
 
@@ -446,9 +604,17 @@ def _nan_to_none(v: float) -> float | None:
     return None if not math.isfinite(v) else float(v)
 
 
-def compute_metrics(cfg: DictConfig, run: Run, rec: Recorder, energy: torch.Tensor,
-                    max_u: torch.Tensor, diverged_at: torch.Tensor, status: str, wall: float,
-                    steps_per_s: float) -> dict:
+def compute_metrics(
+    cfg: DictConfig,
+    run: Run,
+    rec: Recorder,
+    energy: torch.Tensor,
+    max_u: torch.Tensor,
+    diverged_at: torch.Tensor,
+    status: str,
+    wall: float,
+    steps_per_s: float,
+) -> dict:
     """The figures of SPEC section 7 (means over the batch, ``per_robot`` beside them)."""
     d = rec.numpy()
     t = torch.from_numpy(d["t"])
@@ -474,7 +640,9 @@ def compute_metrics(cfg: DictConfig, run: Run, rec: Recorder, energy: torch.Tens
         key = f"{float(delta):g}"
         settle_per[key] = per(ts)
         vals = ts[ok]
-        settle[key] = None if vals.numel() == 0 or bool(torch.isnan(vals).any()) else float(vals.mean())
+        settle[key] = (
+            None if vals.numel() == 0 or bool(torch.isnan(vals).any()) else float(vals.mean())
+        )
     out: dict[str, Any] = {
         "status": status,
         "t_final": float(t[-1]) if t.numel() else 0.0,
@@ -496,8 +664,11 @@ def compute_metrics(cfg: DictConfig, run: Run, rec: Recorder, energy: torch.Tens
         "critic_weights": ctrl.critic.weight.detach().cpu().tolist(),
         "actor_weights": ctrl.actor.weight.detach().cpu().tolist(),
         "per_robot": {
-            "rms_error_tail": per(rms), "max_error_tail": per(mx), "settling_time": settle_per,
-            "control_energy": per(energy.cpu()), "max_abs_u": per(max_u.cpu()),
+            "rms_error_tail": per(rms),
+            "max_error_tail": per(mx),
+            "settling_time": settle_per,
+            "control_energy": per(energy.cpu()),
+            "max_abs_u": per(max_u.cpu()),
             "diverged_at": per(diverged_at),
         },
     }
@@ -536,8 +707,11 @@ def main() -> None:
     """``ftadp-train``: Hydra's command line over :func:`train`; a bad value exits with 2."""
     import hydra
 
-    @hydra.main(config_path=str(Path(__file__).resolve().parent.parent / "conf"),
-                config_name="config", version_base="1.3")
+    @hydra.main(
+        config_path=str(Path(__file__).resolve().parent.parent / "conf"),
+        config_name="config",
+        version_base="1.3",
+    )
     def _main(cfg: DictConfig) -> float | None:
         try:
             metrics = train(cfg)

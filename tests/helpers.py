@@ -18,11 +18,22 @@ def wmr_controller(batch=1, seed=0, delay=0.5, **kw):
     inputs = ("z", "z_delayed")
     critic = Critic(basis, 2, inputs=inputs, batch_size=batch, seed=seed)
     actor = Actor(basis, 2, inputs=inputs, batch_size=batch, seed=seed + 10_000)
-    args = dict(dt=1e-3, eps=10.0, b=0.75, l1=[100.0, 5.0], chi=0.1, t0=10.0, window=0.05,
-                alpha_c=0.13, alpha_a=0.12, eta=0.0)
+    args = dict(
+        dt=1e-3,
+        eps=10.0,
+        b=0.75,
+        l1=[100.0, 5.0],
+        chi=0.1,
+        t0=10.0,
+        window=0.05,
+        alpha_c=0.13,
+        alpha_a=0.12,
+        eta=0.0,
+    )
     args.update(kw)
-    ctrl = FTADPController(WheeledMobileRobot(delay=delay), SinusoidReference(), critic, actor,
-                           **args)
+    ctrl = FTADPController(
+        WheeledMobileRobot(delay=delay), SinusoidReference(), critic, actor, **args
+    )
     return plant, ctrl
 
 

@@ -22,7 +22,11 @@ def test_jacobian_matches_autograd(name, make):
     basis = make()
     G = torch.randn(5, basis.in_features, dtype=torch.float64, requires_grad=True)
     phi, J = basis.features_and_jacobian(G)
-    assert phi.shape == (5, basis.n_features) and J.shape == (5, basis.n_features, basis.in_features)
+    assert phi.shape == (5, basis.n_features) and J.shape == (
+        5,
+        basis.n_features,
+        basis.in_features,
+    )
     assert torch.allclose(phi, basis(G))
     # gradcheck of the forward map (float64) and of the analytic Jacobian itself
     assert torch.autograd.gradcheck(basis, (G,))

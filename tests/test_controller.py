@@ -45,8 +45,7 @@ def test_batch_of_learners_equals_learners_one_by_one():
     wc, wa = ctrl.critic.weight.clone(), ctrl.actor.weight.clone()
     for i in range(B):
         plant, c1 = wmr_controller(batch=1, seed=3 + i)
-        single = simulate(plant, 0.3, 1e-3, history=x0[i : i + 1], controller=c1,
-                          record_every=10)
+        single = simulate(plant, 0.3, 1e-3, history=x0[i : i + 1], controller=c1, record_every=10)
         assert torch.allclose(batched.x[:, i], single.x[:, 0], rtol=1e-11, atol=1e-12)
         assert torch.allclose(wc[i], c1.critic.weight[0], rtol=1e-11, atol=1e-12)
         assert torch.allclose(wa[i], c1.actor.weight[0], rtol=1e-11, atol=1e-12)
@@ -55,8 +54,7 @@ def test_batch_of_learners_equals_learners_one_by_one():
 def test_residual_and_window_bookkeeping_by_hand():
     # record Gamma, u_hat and the weights each step with learning off, then rebuild z_B (63)
     plant, ctrl = wmr_controller(batch=2, alpha_c=0.0, alpha_a=0.0, delay=0.013)
-    sim = Simulator(plant, 1e-3, history=torch.tensor([[0.1, 0.0], [0.5, 0.2]]),
-                    controller=ctrl)
+    sim = Simulator(plant, 1e-3, history=torch.tensor([[0.1, 0.0], [0.5, 0.2]]), controller=ctrl)
     Gs, rs = [], []
     for _ in range(120):
         sim.step()
@@ -84,8 +82,9 @@ def test_residual_and_window_bookkeeping_by_hand():
     del t_now
 
 
-def lqr_setup(alpha_c=500.0, alpha_a=20.0, amplitude=2.0, decay=30.0, seed=0, dt=0.01,
-              correction=True):
+def lqr_setup(
+    alpha_c=500.0, alpha_a=20.0, amplitude=2.0, decay=30.0, seed=0, dt=0.01, correction=True
+):
     A = np.array([[0.0, 1.0], [-1.0, -2.0]])
     Bm = np.array([[0.0], [1.0]])
     plant = LinearSystem(A, Bm)
@@ -93,9 +92,23 @@ def lqr_setup(alpha_c=500.0, alpha_a=20.0, amplitude=2.0, decay=30.0, seed=0, dt
     critic = Critic(basis, 2, inputs=("z",), seed=seed)
     actor = Actor(basis, 2, inputs=("z",), seed=seed + 100)
     ctrl = FTADPController(
-        plant, ConstantReference([0.0, 0.0]), critic, actor, dt=dt, eps=100.0, b=1.0, l1=0.0,
-        chi=0.0, kappa=1.0, window=0.5, alpha_c=alpha_c, alpha_a=alpha_a, eta=1.0,
-        actor_leak_target="critic", delay_estimate=0.0, probing_correction=correction,
+        plant,
+        ConstantReference([0.0, 0.0]),
+        critic,
+        actor,
+        dt=dt,
+        eps=100.0,
+        b=1.0,
+        l1=0.0,
+        chi=0.0,
+        kappa=1.0,
+        window=0.5,
+        alpha_c=alpha_c,
+        alpha_a=alpha_a,
+        eta=1.0,
+        actor_leak_target="critic",
+        delay_estimate=0.0,
+        probing_correction=correction,
         probing=ProbingNoise(amplitude=amplitude, decay=decay, seed=seed),
     )
     P = solve_continuous_are(A, Bm, np.eye(2), np.eye(1))
@@ -104,8 +117,9 @@ def lqr_setup(alpha_c=500.0, alpha_a=20.0, amplitude=2.0, decay=30.0, seed=0, dt
 
 def mean_relative_residual(dt, correction):
     """sum |z_B| / sum (window reward) at the optimal weights under strong probing noise."""
-    plant, ctrl, w_star = lqr_setup(alpha_c=0.0, alpha_a=0.0, decay=None, dt=dt,
-                                    correction=correction)
+    plant, ctrl, w_star = lqr_setup(
+        alpha_c=0.0, alpha_a=0.0, decay=None, dt=dt, correction=correction
+    )
     ctrl.critic.weight.data[:] = w_star
     ctrl.actor.weight.data[:] = w_star
     sim = Simulator(plant, dt, history=torch.tensor([[1.0, -1.0]]), controller=ctrl)
@@ -133,8 +147,9 @@ def test_probing_correction_leaves_the_true_value_unbiased():
 @pytest.mark.slow
 def test_linear_case_learns_the_riccati_solution():
     plant, ctrl, w_star = lqr_setup()
-    simulate(plant, 100.0, 0.01, history=torch.tensor([[1.0, -1.0]]), controller=ctrl,
-             record_every=100)
+    simulate(
+        plant, 100.0, 0.01, history=torch.tensor([[1.0, -1.0]]), controller=ctrl, record_every=100
+    )
     for w in (ctrl.critic.weight[0], ctrl.actor.weight[0]):
         rel = (w - w_star).norm() / w_star.norm()
         assert rel < 0.02, (w, w_star, rel)

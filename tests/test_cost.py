@@ -17,8 +17,9 @@ from ftadp_torch.cost import kappa, resolve_kappa, saturation_cost, window_integ
 )
 def test_saturation_cost_matches_quadrature(x, eps, R):
     u = x * eps
-    exact, _ = quad(lambda v: 2 * eps * math.atanh(v / eps) * R, 0.0, u,
-                    epsabs=1e-13, epsrel=1e-12, limit=200)
+    exact, _ = quad(
+        lambda v: 2 * eps * math.atanh(v / eps) * R, 0.0, u, epsabs=1e-13, epsrel=1e-12, limit=200
+    )
     got = saturation_cost(torch.tensor([[u]]), eps, R).item()
     assert got >= 0
     assert got == pytest.approx(exact, rel=1e-9, abs=1e-12 * eps * eps * R)

@@ -14,9 +14,9 @@ def test_critic_rate_closed_form_and_autograd():
     kappa, alpha = 0.7, 0.13
     z_B = kappa * integral + (w * dphi).sum(-1)
     # by hand, robot by robot: -alpha * dphi * z_B / (1 + |dphi|^2)^2
-    hand = torch.stack([
-        -alpha * dphi[i] * z_B[i] / (1 + float(dphi[i] @ dphi[i])) ** 2 for i in range(B)
-    ])
+    hand = torch.stack(
+        [-alpha * dphi[i] * z_B[i] / (1 + float(dphi[i] @ dphi[i])) ** 2 for i in range(B)]
+    )
     rate = critic_irl_rate(dphi, z_B.detach(), alpha)
     assert torch.allclose(rate, hand, rtol=1e-14, atol=0)
     # autograd: the rate is minus alpha times grad(Z_B) / (1 + |dphi|^2)^2, Z_B = z_B^2 / 2
@@ -65,7 +65,12 @@ def test_actor_gradient_closed_form_and_autograd():
 
 def test_actor_law_from_p_grad_equals_explicit():
     B, l, n, m, eps = 2, 4, 2, 1, 1.3
-    Jz, Xi, ft, a_c = torch.randn(B, l, n), torch.randn(1, m, n), torch.randn(B, n), torch.randn(B, m)
+    Jz, Xi, ft, a_c = (
+        torch.randn(B, l, n),
+        torch.randn(1, m, n),
+        torch.randn(B, n),
+        torch.randn(B, m),
+    )
     R = torch.eye(m)
     w1 = torch.randn(B, l, requires_grad=True)
     w2 = w1.detach().clone()

@@ -47,7 +47,10 @@ def sine_forced_error(dt: float, tau: float, method: str = "rk4", t_final: float
     """x' = -x(t - tau) + cos t + sin(t - tau), history sin: the exact solution is sin t."""
     system = LinearSystem([[0.0]], [[1.0]], delay=tau, A_delay=[[-1.0]])
     traj = simulate(
-        system, t_final, dt, method=method,
+        system,
+        t_final,
+        dt,
+        method=method,
         history=lambda s: torch.full((1, 1), math.sin(s)),
         input=lambda t: torch.full((1, 1), math.cos(t) + math.sin(t - tau)),
     )
@@ -76,8 +79,12 @@ def test_delay_off_grid_exponential_solution():
     errs, dts = [], []
     for m in (3, 7, 15, 31):
         dt = tau / (m + 0.37)
-        traj = simulate(system, dt * round(4.0 / dt), dt,
-                        history=lambda s: torch.full((1, 1), math.exp(lam * s)))
+        traj = simulate(
+            system,
+            dt * round(4.0 / dt),
+            dt,
+            history=lambda s: torch.full((1, 1), math.exp(lam * s)),
+        )
         errs.append((traj.x[:, 0, 0] - torch.exp(lam * traj.t)).abs().max().item())
         dts.append(dt)
     assert abs(observed_order(errs, dts) - 4) < 0.1, errs
@@ -88,8 +95,9 @@ def test_zero_delay_equals_undelayed_ode():
     A = torch.tensor([[0.0, 1.0], [-2.0, -0.3]])
     Ad = torch.tensor([[0.1, 0.0], [0.4, -0.5]])
     x0 = torch.tensor([[1.0, -0.5]])
-    delayed = simulate(LinearSystem(A, [[0.0], [1.0]], delay=0.0, A_delay=Ad), 3.0, 0.01,
-                       history=x0)
+    delayed = simulate(
+        LinearSystem(A, [[0.0], [1.0]], delay=0.0, A_delay=Ad), 3.0, 0.01, history=x0
+    )
     plain = simulate(LinearSystem(A + Ad, [[0.0], [1.0]]), 3.0, 0.01, history=x0)
     assert torch.allclose(delayed.x, plain.x, rtol=0, atol=1e-14)
     exact = torch.linalg.matrix_exp((A + Ad) * 3.0) @ x0[0]
@@ -104,8 +112,13 @@ def test_batch_equals_single_runs():
     u = torch.randn(64, 2)
     batched = simulate(system, 0.5, 0.01, history=x0, input=lambda t: u * math.cos(t))
     for i in (0, 17, 63):
-        single = simulate(system, 0.5, 0.01, history=x0[i : i + 1],
-                          input=lambda t, i=i: u[i : i + 1] * math.cos(t))
+        single = simulate(
+            system,
+            0.5,
+            0.01,
+            history=x0[i : i + 1],
+            input=lambda t, i=i: u[i : i + 1] * math.cos(t),
+        )
         assert torch.allclose(batched.x[:, i], single.x[:, 0], rtol=1e-13, atol=1e-13)
     assert batched.x.shape == (51, 64, 7) and batched.t.shape == (51,)
 
@@ -123,8 +136,9 @@ class TestHistoryBuffer:
             assert buf(s)[0, 0].item() == pytest.approx(poly(s), abs=1e-13)
 
     def test_history_before_start_and_capacity(self):
-        buf = HistoryBuffer(2, 1, 0.1, 4, history=lambda s: torch.full((2, 1), 10 + s),
-                            derivatives=False)
+        buf = HistoryBuffer(
+            2, 1, 0.1, 4, history=lambda s: torch.full((2, 1), 10 + s), derivatives=False
+        )
         assert buf(-0.25)[0, 0].item() == pytest.approx(9.75)
         for k in range(10):
             buf.push(torch.full((2, 1), float(k)))
@@ -141,8 +155,9 @@ class TestHistoryBuffer:
             buf.push(torch.full((1, 1), k * dt), torch.ones(1, 1))
             t = k * dt
             for c in (0.0, 0.5, 1.0):
-                assert buf(t + c * dt - tau).item() == pytest.approx(max(t + c * dt - tau, 0),
-                                                                    abs=1e-12)
+                assert buf(t + c * dt - tau).item() == pytest.approx(
+                    max(t + c * dt - tau, 0), abs=1e-12
+                )
 
 
 def test_public_api_names():

@@ -15,9 +15,15 @@ from ftadp_torch.systems import (
 )
 
 FRICTIONLESS = dict(
-    com_offset=0.0, slope=0.0, drawbar_resistance=0.0, yaw_resistance=0.0,
-    rolling_coeff=(0.0, 0.0), slip_coeff=(0.0, 0.0), ripple_amplitude=(0.0, 0.0),
-    D=0.0, delay=0.0,
+    com_offset=0.0,
+    slope=0.0,
+    drawbar_resistance=0.0,
+    yaw_resistance=0.0,
+    rolling_coeff=(0.0, 0.0),
+    slip_coeff=(0.0, 0.0),
+    ripple_amplitude=(0.0, 0.0),
+    D=0.0,
+    delay=0.0,
 )
 
 
@@ -52,40 +58,77 @@ def spec_rhs(p: dict, x: np.ndarray, xdel: np.ndarray, tau: np.ndarray) -> np.nd
     B = np.array([[1, 1], [-d1, d2]]) / r
     F_R = np.array([p["f_DP"], p["tau_R"]])
     FN = m * p["gravity"] * math.cos(p["slope"]) / 2
-    T_De = np.array([
-        (p["RC0"][i] + p["k"][i] * p["s"][i]
-         + p["A"][i] * math.cos(p["n_L"] * (th1, th2)[i] - p["xi"][i])) * FN
-        for i in range(2)
-    ])
+    T_De = np.array(
+        [
+            (
+                p["RC0"][i]
+                + p["k"][i] * p["s"][i]
+                + p["A"][i] * math.cos(p["n_L"] * (th1, th2)[i] - p["xi"][i])
+            )
+            * FN
+            for i in range(2)
+        ]
+    )
     acc = np.linalg.solve(M, B @ (tau - T_De) - F_R - G - V @ np.array([v, om]))
     acc = acc + p["D"] @ np.tanh(xdel)
-    return np.array([
-        *acc, v * math.cos(phi), v * math.sin(phi), om, (v - d1 * om) / r, (v + d2 * om) / r
-    ])
+    return np.array(
+        [*acc, v * math.cos(phi), v * math.sin(phi), om, (v - d1 * om) / r, (v + d2 * om) / r]
+    )
 
 
 def test_dynamics_match_spec_equations():
-    p = dict(mass=23.0, inertia=1.7, wheel_radius=0.12, d1=0.21, d2=0.27, com_offset=0.07,
-             slip_angle=0.1, slip_angle_rate=0.3, gravity=9.81, slope=0.08,
-             slope_direction=0.4, f_DP=3.0, tau_R=0.7, RC0=(0.004, 0.006), k=(0.02, 0.03),
-             s=(0.05, 0.01), A=(0.002, 0.001), n_L=5.0, xi=(0.1, -0.2),
-             D=np.array([[-0.3, 0.1], [0.05, -0.2]]))
+    p = dict(
+        mass=23.0,
+        inertia=1.7,
+        wheel_radius=0.12,
+        d1=0.21,
+        d2=0.27,
+        com_offset=0.07,
+        slip_angle=0.1,
+        slip_angle_rate=0.3,
+        gravity=9.81,
+        slope=0.08,
+        slope_direction=0.4,
+        f_DP=3.0,
+        tau_R=0.7,
+        RC0=(0.004, 0.006),
+        k=(0.02, 0.03),
+        s=(0.05, 0.01),
+        A=(0.002, 0.001),
+        n_L=5.0,
+        xi=(0.1, -0.2),
+        D=np.array([[-0.3, 0.1], [0.05, -0.2]]),
+    )
     robot = WheeledMobileRobot(
-        mass=p["mass"], inertia=p["inertia"], wheel_radius=p["wheel_radius"],
-        half_track_left=p["d1"], half_track_right=p["d2"], com_offset=p["com_offset"],
-        slip_angle=p["slip_angle"], slip_angle_rate=p["slip_angle_rate"], slope=p["slope"],
-        slope_direction=p["slope_direction"], drawbar_resistance=p["f_DP"],
-        yaw_resistance=p["tau_R"], rolling_coeff=p["RC0"], slip_coeff=p["k"], slip=p["s"],
-        ripple_amplitude=p["A"], ripple_lugs=p["n_L"], ripple_phase=p["xi"],
-        D=p["D"].tolist(), delay=0.3,
+        mass=p["mass"],
+        inertia=p["inertia"],
+        wheel_radius=p["wheel_radius"],
+        half_track_left=p["d1"],
+        half_track_right=p["d2"],
+        com_offset=p["com_offset"],
+        slip_angle=p["slip_angle"],
+        slip_angle_rate=p["slip_angle_rate"],
+        slope=p["slope"],
+        slope_direction=p["slope_direction"],
+        drawbar_resistance=p["f_DP"],
+        yaw_resistance=p["tau_R"],
+        rolling_coeff=p["RC0"],
+        slip_coeff=p["k"],
+        slip=p["s"],
+        ripple_amplitude=p["A"],
+        ripple_lugs=p["n_L"],
+        ripple_phase=p["xi"],
+        D=p["D"].tolist(),
+        delay=0.3,
     )
     rng = np.random.default_rng(3)
     for _ in range(5):
         x = rng.normal(size=7)
         xdel = rng.normal(size=2)
         tau = rng.normal(size=2) * 3
-        got = robot.f(0.0, torch.tensor(x)[None], torch.tensor(xdel)[None],
-                      torch.tensor(tau)[None])[0].numpy()
+        got = robot.f(
+            0.0, torch.tensor(x)[None], torch.tensor(xdel)[None], torch.tensor(tau)[None]
+        )[0].numpy()
         np.testing.assert_allclose(got, spec_rhs(p, x, xdel, tau), rtol=1e-12, atol=1e-12)
     g = robot.input_matrix(0.0, torch.zeros(3, 2))
     M = np.diag([p["mass"] * math.cos(p["slip_angle"]), p["inertia"]])

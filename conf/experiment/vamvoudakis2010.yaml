@@ -21,7 +21,7 @@ controller:
   alpha_a: 5.0
   eta: 1.0
   actor_leak_target: critic
-  probing: {amplitude: 2.0, decay: 60.0}
+  probing: {amplitude: 1.5, frequencies: [0.5, 1.3, 2.9, 5.1], decay: 60.0}
   critic_init: {init: uniform, low: 0.5, high: 1.5}
   actor_init: {init: uniform, low: 0.5, high: 1.5}
 trainer:

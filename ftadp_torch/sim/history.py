@@ -47,7 +47,12 @@ class HistoryBuffer:
             raise ValueError(f"dt must be > 0, got {dt}")
         if capacity < 2:
             raise ValueError(f"capacity must be >= 2 slots, got {capacity}")
-        self.batch, self.dim, self.dt, self.capacity = int(batch), int(dim), float(dt), int(capacity)
+        self.batch, self.dim, self.dt, self.capacity = (
+            int(batch),
+            int(dim),
+            float(dt),
+            int(capacity),
+        )
         self.t_start = float(t_start)
         self.derivatives = bool(derivatives)
         self.values = torch.zeros(capacity, batch, dim, dtype=dtype, device=device)

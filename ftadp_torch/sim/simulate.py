@@ -110,8 +110,15 @@ class Simulator:
         self.n = 0
         self.delay = float(system.delay)
         self.buffer = HistoryBuffer(
-            batch, n, self.dt, HistoryBuffer.capacity_for(self.delay, self.dt), hist,
-            derivatives=True, t_start=self.t_start, dtype=dtype, device=device,
+            batch,
+            n,
+            self.dt,
+            HistoryBuffer.capacity_for(self.delay, self.dt),
+            hist,
+            derivatives=True,
+            t_start=self.t_start,
+            dtype=dtype,
+            device=device,
         )
         self.u = system.zero_input(batch, dtype, device)
         if controller is not None:
@@ -141,8 +148,12 @@ class Simulator:
         return self.u
 
     def state_dict(self) -> dict:
-        return {"x": self.x.clone(), "n": self.n, "u": self.u.clone(),
-                "buffer": self.buffer.state_dict()}
+        return {
+            "x": self.x.clone(),
+            "n": self.n,
+            "u": self.u.clone(),
+            "buffer": self.buffer.state_dict(),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.x = state["x"].to(self.x)
@@ -190,8 +201,7 @@ def simulate(
         history = torch.zeros(1, system.state_dim, dtype=torch.float64)
     if record_every < 1:
         raise ValueError(f"record_every must be >= 1, got {record_every}")
-    sim = Simulator(system, dt, method=method, history=history, controller=controller,
-                    input=input)
+    sim = Simulator(system, dt, method=method, history=history, controller=controller, input=input)
     steps = n_steps(t_final, dt)
     k_total = steps // record_every + 1
     xs = sim.x.new_empty(k_total, *sim.x.shape)

@@ -38,8 +38,11 @@ class LinearSystem(DelaySystem):
         super().__init__(state_dim=n, input_dim=B_t.shape[1], delay=delay)
         self.register_buffer("A", A_t)
         self.register_buffer("B", B_t)
-        Ad = torch.zeros(n, n, dtype=torch.float64) if A_delay is None else as_matrix(
-            A_delay, n, n, "A_delay")
+        Ad = (
+            torch.zeros(n, n, dtype=torch.float64)
+            if A_delay is None
+            else as_matrix(A_delay, n, n, "A_delay")
+        )
         self.register_buffer("A_delay", Ad)
         self.has_delayed_term = A_delay is not None
 

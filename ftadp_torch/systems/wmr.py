@@ -112,12 +112,19 @@ class WheeledMobileRobot(DelaySystem):
         if abs(float(slip_angle)) >= torch.pi / 2:
             raise ValueError(f"slip_angle must be in (-pi/2, pi/2) rad, got {slip_angle}")
         self.params = dict(
-            mass=float(mass), inertia=float(inertia), wheel_radius=float(wheel_radius),
-            half_track_left=float(half_track_left), half_track_right=float(half_track_right),
-            com_offset=float(com_offset), slip_angle=float(slip_angle),
-            slip_angle_rate=float(slip_angle_rate), slope=float(slope),
-            slope_direction=float(slope_direction), gravity=float(gravity),
-            drawbar_resistance=float(drawbar_resistance), yaw_resistance=float(yaw_resistance),
+            mass=float(mass),
+            inertia=float(inertia),
+            wheel_radius=float(wheel_radius),
+            half_track_left=float(half_track_left),
+            half_track_right=float(half_track_right),
+            com_offset=float(com_offset),
+            slip_angle=float(slip_angle),
+            slip_angle_rate=float(slip_angle_rate),
+            slope=float(slope),
+            slope_direction=float(slope_direction),
+            gravity=float(gravity),
+            drawbar_resistance=float(drawbar_resistance),
+            yaw_resistance=float(yaw_resistance),
         )
         m, inertia_, r = float(mass), float(inertia), float(wheel_radius)
         d1, d2 = float(half_track_left), float(half_track_right)
@@ -145,8 +152,11 @@ class WheeledMobileRobot(DelaySystem):
             load = m * float(gravity) * float(torch.cos(torch.tensor(float(slope)))) / 2.0
             normal_load = (load, load)
         pair = {
-            "rolling_coeff": rolling_coeff, "slip_coeff": slip_coeff, "slip": slip,
-            "ripple_amplitude": ripple_amplitude, "ripple_phase": ripple_phase,
+            "rolling_coeff": rolling_coeff,
+            "slip_coeff": slip_coeff,
+            "slip": slip,
+            "ripple_amplitude": ripple_amplitude,
+            "ripple_phase": ripple_phase,
             "normal_load": normal_load,
         }
         for key, val in pair.items():
@@ -156,8 +166,9 @@ class WheeledMobileRobot(DelaySystem):
             self.register_buffer(key, t)
         self.ripple_lugs = float(ripple_lugs)
         # constant part of T_De and its ripple amplitude, per wheel [2] (N m)
-        self.register_buffer("T_const", (self.rolling_coeff + self.slip_coeff * self.slip)
-                             * self.normal_load)
+        self.register_buffer(
+            "T_const", (self.rolling_coeff + self.slip_coeff * self.slip) * self.normal_load
+        )
         self.register_buffer("T_ripple", self.ripple_amplitude * self.normal_load)
         self.register_buffer("D", as_matrix(D, 2, 2, "D"))
         self.register_buffer(

@@ -1,0 +1,235 @@
+"""End-to-end: the real Hydra entry point into temporary directories."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from ftadp_torch.config import validate
+from ftadp_torch.train import build
+
+CONF = Path(__file__).resolve().parent.parent / "conf"
+EXE = [sys.executable, "-m", "ftadp_torch.train"]
+
+
+def ftadp_train(run_dir: Path, *overrides: str, check: bool = True, **kw):
+    cmd = EXE + [f"hydra.run.dir={run_dir}", "trainer.progress=false", *overrides]
+    proc = subprocess.run(cmd, capture_output=True, text=True, **kw)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def read_metrics(run_dir: Path) -> dict:
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+def tb_scalars(run_dir: Path) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0, "images": 0})
+    acc.Reload()
+    return acc
+
+
+def test_short_run_outputs(tmp_path):
+    run = tmp_path / "run"
+    ftadp_train(
+        run,
+        "trainer.t_final=0.3",
+        "trainer.batch_size=3",
+        "trainer.x0_spread=0.1",
+        "logger.histograms_every=100",
+    )
+    m = read_metrics(run)
+    for key in (
+        "rms_error_tail",
+        "max_error_tail",
+        "settling_time",
+        "control_energy",
+        "max_abs_u",
+        "eps",
+        "kappa",
+        "wall_time_s",
+        "steps_per_s",
+        "robot_steps_per_s",
+        "status",
+        "critic_weights",
+        "actor_weights",
+        "per_robot",
+    ):
+        assert key in m, key
+    assert m["status"] == "ok" and m["batch_size"] == 3
+    assert set(m["settling_time"]) == {"0.1", "0.05", "0.02", "0.01"}
+    assert len(m["critic_weights"]) == 3 and len(m["per_robot"]["rms_error_tail"]) == 3
+    assert m["robot_steps_per_s"] == pytest.approx(3 * m["steps_per_s"])
+    assert m["rms_error_tail"] == pytest.approx(np.mean(m["per_robot"]["rms_error_tail"]))
+    acc = tb_scalars(run)
+    tags = acc.Tags()["scalars"]
+    for prefix in ("tracking/", "control/", "critic/", "actor/", "lyapunov/"):
+        assert any(t.startswith(prefix) for t in tags), (prefix, tags)
+    assert "tracking/error_norm_std" in tags  # the spread over robots
+    err = acc.Scalars("tracking/error_norm")
+    assert [e.step for e in err] == [100, 200, 300]
+    assert any(t.startswith("figures/") for t in acc.Tags()["images"])
+    assert acc.Tags()["histograms"]
+    for name in ("fig3_states", "fig4_errors", "fig5_actor", "fig6_critic", "fig7_path"):
+        png = run / "figures" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    traj = np.load(run / "trajectory.npz")
+    assert traj["t"].shape == (31,) and traj["err"].shape == (31, 3)
+    assert (run / "checkpoint.pt").exists() and (run / ".hydra" / "config.yaml").exists()
+    # the redraw command
+    for png in (run / "figures").glob("*.png"):
+        png.unlink()
+    subprocess.run(
+        [sys.executable, "-m", "ftadp_torch.plots", str(run)], check=True, capture_output=True
+    )
+    assert (run / "figures" / "fig7_path.png").exists()
+
+
+def groups():
+    out = []
+    for group in ("system", "reference", "basis", "controller", "trainer", "logger", "experiment"):
+        for f in sorted((CONF / group).glob("*.yaml")):
+            out.append((group, f.stem))
+    return out
+
+
+@pytest.mark.parametrize("group,option", groups())
+def test_every_config_composes_and_builds(group, option):
+    key = {"basis": "basis@critic_basis"}.get(group, group)
+    overrides = [f"{key}={option}"]
+    if group == "system" and option != "wmr":
+        overrides += ["reference=constant", "critic_basis.inputs=[z]", "controller.l1=1.0"]
+        if option == "linear":
+            overrides += []
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    cfg.trainer.t_final = 0.1 if cfg.trainer.dt <= 0.001 else 1.0
+    vcfg = validate(cfg)
+    run = build(vcfg)
+    assert run.sim.x.shape[0] == cfg.trainer.batch_size
+    assert isinstance(instantiate(cfg.reference)(0.0), torch.Tensor)
+    OmegaConf.to_yaml(cfg)
+
+
+def test_slurm_launcher_config_composes():
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=["hydra/launcher=slurm"], return_hydra_config=True)
+    launcher = cfg.hydra.launcher
+    assert "submitit" in launcher._target_.lower() and launcher.timeout_min == 60
+
+
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        ("controller.b=0.3", "controller.b"),
+        ("controller.eps=0", "controller.eps"),
+        ("trainer.dt=-1", "trainer.dt"),
+        ("system.delay=-0.5", "system.delay"),
+        ("trainer.device=cuda:7", "trainer.device"),
+        ("controller.R=[[1,0.5],[0.5,1]]", "controller.R"),
+        ("+controller.bogus=1", "controller"),
+    ],
+)
+def test_bad_value_is_one_line_exit_2(tmp_path, override, key):
+    proc = ftadp_train(tmp_path / "bad", override, "trainer.t_final=0.1", check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and key in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "bad" / "metrics.json").exists()
+
+
+def test_finite_time_beats_asymptotic(tmp_path):
+    out = {}
+    for b in ("0.75", "1.0"):
+        run = tmp_path / f"b{b}"
+        ftadp_train(
+            run, f"controller.b={b}", "trainer.t_final=3.0", "logger=none", "trainer.figures=false"
+        )
+        out[b] = read_metrics(run)
+    ft, asym = out["0.75"], out["1.0"]
+    assert ft["rms_error_tail"] < 0.2 * asym["rms_error_tail"]
+    assert ft["settling_time"]["0.05"] <= asym["settling_time"]["0.05"]
+    assert ft["settling_time"]["0.02"] is not None
+    assert asym["settling_time"]["0.02"] is None or (
+        ft["settling_time"]["0.02"] < asym["settling_time"]["0.02"]
+    )
+    assert ft["u_below_eps"] and asym["u_below_eps"]
+
+
+def test_interrupt_and_resume_equal_an_uninterrupted_run(tmp_path):
+    args = [
+        "trainer.t_final=2.0",
+        "trainer.checkpoint_every=100",
+        "logger=none",
+        "trainer.figures=false",
+        "trainer.batch_size=2",
+        "trainer.x0_spread=0.2",
+    ]
+    full = tmp_path / "full"
+    ftadp_train(full, *args)
+    part = tmp_path / "part"
+    cmd = EXE + [f"hydra.run.dir={part}", "trainer.progress=false", *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (part / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert read_metrics(part)["status"] == "interrupted"
+    ftadp_train(tmp_path / "resumed-cfg", *args, f"trainer.resume={part}")
+    a, b = read_metrics(full), read_metrics(part)
+    assert b["status"] == "ok"
+    assert a["critic_weights"] == b["critic_weights"]  # bitwise on the CPU
+    assert a["actor_weights"] == b["actor_weights"]
+    for key in (
+        "rms_error_tail",
+        "max_error_tail",
+        "settling_time",
+        "control_energy",
+        "max_abs_u",
+        "per_robot",
+    ):
+        assert a[key] == b[key], key
+    ta, tb = np.load(full / "trajectory.npz"), np.load(part / "trajectory.npz")
+    assert np.array_equal(ta["x"], tb["x"]) and np.array_equal(ta["err"], tb["err"])
+
+
+def test_same_seed_same_metrics(tmp_path):
+    args = ["trainer.t_final=0.2", "logger=none", "trainer.figures=false"]
+    ftadp_train(tmp_path / "a", *args)
+    ftadp_train(tmp_path / "b", *args)
+    a, b = read_metrics(tmp_path / "a"), read_metrics(tmp_path / "b")
+    for m in (a, b):
+        for key in ("wall_time_s", "steps_per_s", "robot_steps_per_s"):
+            m.pop(key)
+    assert a == b
+
+
+@pytest.mark.slow
+def test_lqr_check_through_the_command_line(tmp_path):
+    run = tmp_path / "lqr"
+    ftadp_train(run, "experiment=lqr_check", "logger=none", "trainer.figures=false")
+    opt = read_metrics(run)["optimum"]
+    assert opt["critic_rel_error"][0] < 0.02 and opt["actor_rel_error"][0] < 0.02, opt
+
+
+@pytest.mark.slow
+def test_vamvoudakis2010_through_the_command_line(tmp_path):
+    run = tmp_path / "vl"
+    ftadp_train(run, "experiment=vamvoudakis2010", "logger=none", "trainer.figures=false")
+    opt = read_metrics(run)["optimum"]
+    assert opt["critic_max_abs_error"][0] < 0.05 and opt["actor_max_abs_error"][0] < 0.05, opt
