@@ -85,6 +85,7 @@ class TrainerConfig:
     resume: str | None = None
     x0: list | None = None  # initial controlled state, None = zeros
     x0_spread: float = 0.0  # half-width of U(-s, s) added per robot
+    num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     progress: bool = True
     figures: bool = True
     divergence_threshold: float = 1e6

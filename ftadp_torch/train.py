@@ -278,6 +278,11 @@ def train(cfg: DictConfig) -> dict:
         run_dir = Path(resume).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(cfg.trainer.seed))
+    threads = cfg.trainer.num_threads
+    if threads is None and cfg.trainer.batch_size < 256:
+        threads = 1  # tiny tensors: threading only adds overhead (and fights parallel jobs)
+    if threads:
+        torch.set_num_threads(int(threads))
     run = build(cfg)
     t_cfg, ctrl, sim = cfg.trainer, run.controller, run.sim
     plant = run.plant

@@ -11,6 +11,7 @@ checkpoint_every: 0  # steps, 0 = only at the end
 resume: null         # a run directory to continue
 x0: null             # initial controlled state, null = zeros (units of the plant)
 x0_spread: 0.0       # each robot adds U(-s, s) per state
+num_threads: null     # torch threads; null = 1 below 256 robots
 progress: true
 figures: true
 divergence_threshold: 1.0e6

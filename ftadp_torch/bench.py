@@ -1,0 +1,242 @@
+"""``ftadp-bench``: the speed of the closed loop of the default WMR controller.
+
+Workload: the WMR plant (delay 0.5 s), the FT-ADP controller with a quadratic basis on the
+whole Gamma (36 features), RK4, dt = 1e-3, both laws at every step.  Reported: steps/s
+for one robot, robot-steps/s for batches, the memory the run's tensors hold, and the same
+workload as a plain NumPy per-step loop (written below) measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import platform
+import resource
+import time
+
+import numpy as np
+import torch
+
+from .bases import PolynomialBasis
+from .controller import FTADPController
+from .networks import Actor, Critic
+from .sim import Simulator
+from .systems import SinusoidReference, WheeledMobileRobot
+
+CFG = dict(dt=1e-3, eps=10.0, b=0.75, l1=[100.0, 5.0], chi=0.1, t0=10.0, window=0.05,
+           alpha_c=0.13, alpha_a=0.12, eta=0.0)
+
+
+def torch_loop(batch: int, device: str, dtype: torch.dtype):
+    plant = WheeledMobileRobot()
+    basis = PolynomialBasis(8, 2)
+    critic = Critic(basis, 2, batch_size=batch, seed=0)
+    actor = Actor(basis, 2, batch_size=batch, seed=10_000)
+    ctrl = FTADPController(WheeledMobileRobot(), SinusoidReference(), critic, actor, **CFG)
+    plant.to(device=device, dtype=dtype)
+    ctrl.to(device=device, dtype=dtype)
+    x0 = torch.zeros(batch, 2, dtype=dtype, device=device)
+    return Simulator(plant, CFG["dt"], history=x0, controller=ctrl)
+
+
+def state_bytes(sim: Simulator) -> int:
+    """Bytes held by the run's tensors: plant state and history, controller buffers, weights."""
+    ctrl = sim.controller
+    tensors = [sim.x, sim.buffer.values, sim.buffer.rates, ctrl.critic.weight, ctrl.actor.weight,
+               ctrl.psi_buf.values, ctrl.gamma_buf.values, ctrl.r_buf.values]
+    return sum(t.numel() * t.element_size() for t in tensors if t is not None)
+
+
+def time_torch(batch: int, steps: int, device: str, dtype: torch.dtype) -> dict:
+    sim = torch_loop(batch, device, dtype)
+    for _ in range(min(50, steps)):  # warm-up
+        sim.step()
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        sim.step()
+    sync()
+    wall = time.perf_counter() - t0
+    out = {"batch": batch, "steps": steps, "wall_s": wall, "steps_per_s": steps / wall,
+           "robot_steps_per_s": steps * batch / wall, "state_MiB": state_bytes(sim) / 2**20,
+           "finite": bool(torch.isfinite(sim.x).all())}
+    if device.startswith("cuda"):
+        out["peak_cuda_MiB"] = torch.cuda.max_memory_allocated() / 2**20
+    return out
+
+
+# ---------------------------------------------------------------- the NumPy baseline
+class NumpyLoop:
+    """The same closed loop for one robot in plain NumPy (float64), step by step."""
+
+    def __init__(self) -> None:
+        p = WheeledMobileRobot()
+        self.acc_const = p._acc_const.numpy()
+        self.g_T = p._g_T.numpy()
+        self.ripple_T = p._ripple_T.numpy()
+        self.D_T = p._D_T.numpy()
+        self.minv0, self.v_coeff, self.om2 = p._minv0, p.v_coeff, p.omega2_coeff
+        self.lugs, self.rphase = p.ripple_lugs, p.ripple_phase.numpy()
+        self.wheel = p.wheel_rate.numpy()
+        self.Minv_B = p.Minv_B.numpy()
+        self.dt, self.tau = CFG["dt"], p.delay
+        self.K = round(self.tau / self.dt)
+        cap = self.K + 3
+        self.hx = np.zeros((cap, 2))
+        self.hf = np.zeros((cap, 2))
+        self.x = np.zeros(7)
+        self.n = 0
+        self.idx = np.array(list(itertools.combinations_with_replacement(range(8), 2)))
+        self.sel_a = (self.idx[:, :1] == np.arange(2)).astype(float)  # [36, 2]
+        self.sel_b = (self.idx[:, 1:] == np.arange(2)).astype(float)
+        self.wc = Critic(PolynomialBasis(8, 2), 2, seed=0).weight[0].numpy().copy()
+        self.wa = Actor(PolynomialBasis(8, 2), 2, seed=10_000).weight[0].numpy().copy()
+        eps, kappa = CFG["eps"], 1 - math.exp(-CFG["chi"] * CFG["t0"])
+        self.eps, self.kappa, self.b = eps, kappa, CFG["b"]
+        self.l1 = np.array(CFG["l1"])
+        self.Xi = self.Minv_B.T / (2 * eps * kappa)
+        self.M = round(CFG["window"] / self.dt)
+        c = self.dt * np.exp(-CFG["chi"] * self.dt * np.arange(self.M + 1))
+        c[0] *= 0.5
+        c[-1] *= 0.5
+        self.c = c
+        self.psi = np.zeros((self.K + 2, 4))
+        self.G = np.zeros((self.M + 1, 8))
+        self.r = np.zeros(self.M + 1)
+        self.cnt = 0
+        self.disc = math.exp(-CFG["chi"] * CFG["window"])
+
+    def f(self, x, xd, u):
+        v, om, phi = x[0], x[1], x[4]
+        acc = self.acc_const + u @ self.g_T
+        acc = acc + np.cos(x[5:7] * self.lugs - self.rphase) @ self.ripple_T
+        acc = acc + np.tanh(xd) @ self.D_T
+        acc[0] -= self.minv0 * (self.v_coeff * v + self.om2 * om * om)
+        return np.concatenate((acc, [v * math.cos(phi), v * math.sin(phi), om],
+                               x[:2] @ self.wheel))
+
+    def delayed(self, s):
+        if s <= 0:
+            return self.hx[0] if self.n else self.x[:2]
+        pos = s / self.dt
+        last = self.n - 1
+        k = min(int(math.floor(pos)), last - 1)
+        th = pos - k
+        cap = self.hx.shape[0]
+        i0, i1 = k % cap, (k + 1) % cap
+        h00, h10 = 2 * th**3 - 3 * th**2 + 1, (th**3 - 2 * th**2 + th) * self.dt
+        h01, h11 = -2 * th**3 + 3 * th**2, (th**3 - th**2) * self.dt
+        return h00 * self.hx[i0] + h10 * self.hf[i0] + h01 * self.hx[i1] + h11 * self.hf[i1]
+
+    def features(self, G):
+        return G[self.idx[:, 0]] * G[self.idx[:, 1]]
+
+    def jac_z(self, G):
+        """d phi / d z, [36, 2]: d(G_a G_b)/dG_i = [a == i] G_b + [b == i] G_a."""
+        a, b = self.idx[:, 0], self.idx[:, 1]
+        return self.sel_a * G[b][:, None] + self.sel_b * G[a][:, None]
+
+    def control(self, t):
+        xd = np.array([1.2 + 0.5 * math.sin(0.05 * t), 0.5 * math.cos(0.05 * t)])
+        z = self.x[:2] - xd
+        psi = np.concatenate((z, xd))
+        self.psi[self.cnt % self.psi.shape[0]] = psi
+        lagged = self.psi[(self.cnt - self.K) % self.psi.shape[0]] if self.cnt >= self.K else self.psi[0]
+        G = np.concatenate((psi, lagged))
+        phi = self.features(G)
+        Jz = self.jac_z(G)
+        ft = self.l1 * np.sign(z) * np.abs(z) ** (2 * self.b - 1)
+        Aa = self.Xi @ (Jz.T @ self.wa + ft)
+        Ac = self.Xi @ (Jz.T @ self.wc + ft)
+        u = -self.eps * np.tanh(Aa)
+        xx = u / self.eps
+        U = self.eps**2 * np.sum((1 + xx) * np.log1p(xx) + (1 - xx) * np.log1p(-xx))
+        r = z @ z + U
+        M = self.M
+        self.G[self.cnt % (M + 1)] = G
+        self.r[self.cnt % (M + 1)] = r
+        if self.cnt >= M:
+            order = [(self.cnt - M + j) % (M + 1) for j in range(M + 1)]
+            integral = self.c @ self.r[order]
+            dphi = self.disc * phi - self.features(self.G[(self.cnt - M) % (M + 1)])
+            zB = self.kappa * integral + self.wc @ dphi
+            self.wc += self.dt * (-CFG["alpha_c"] * dphi * zB / (1 + dphi @ dphi) ** 2)
+        zu = u + self.eps * np.tanh(Ac)
+        sech2 = 1 - np.tanh(Aa) ** 2
+        grad = -self.eps * Jz @ (self.Xi.T @ (sech2 * zu))
+        self.wa += self.dt * (-CFG["alpha_a"] * grad)
+        self.cnt += 1
+        return u
+
+    def step(self):
+        t = self.n * self.dt
+        u = self.control(t)
+        x = self.x
+        k1 = self.f(x, self.delayed(t - self.tau), u)
+        cap = self.hx.shape[0]
+        self.hx[self.n % cap], self.hf[self.n % cap] = x[:2], k1[:2]
+        self.n += 1
+        h = self.dt / 2
+        k2 = self.f(x + h * k1, self.delayed(t + h - self.tau), u)
+        k3 = self.f(x + h * k2, self.delayed(t + h - self.tau), u)
+        k4 = self.f(x + self.dt * k3, self.delayed(t + self.dt - self.tau), u)
+        self.x = x + self.dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def time_numpy(steps: int) -> dict:
+    loop = NumpyLoop()
+    for _ in range(50):
+        loop.step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        loop.step()
+    wall = time.perf_counter() - t0
+    return {"batch": 1, "steps": steps, "wall_s": wall, "steps_per_s": steps / wall,
+            "finite": bool(np.isfinite(loop.x).all())}
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--sizes", type=int, nargs="+", default=[16, 256, 4096])
+    p.add_argument("--steps", type=int, default=1000, help="timed steps for one robot")
+    p.add_argument("--batch-steps", type=int, default=200, help="timed steps for the batches")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--json", default="bench.json")
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    dtype = getattr(torch, a.dtype)
+    results = {"machine": f"{platform.processor() or platform.machine()}, "
+                          f"{torch.get_num_threads()} torch threads", "device": a.device,
+               "dtype": a.dtype, "torch": torch.__version__}
+    if a.device.startswith("cuda"):
+        results["gpu"] = torch.cuda.get_device_name()
+    results["numpy_B1"] = time_numpy(a.steps)
+    results["torch_B1"] = time_torch(1, a.steps, a.device, dtype)
+    results["torch_batches"] = [time_torch(b, a.batch_steps, a.device, dtype) for b in a.sizes]
+    results["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    base = results["numpy_B1"]["steps_per_s"]
+    print(f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
+          f"{a.device}, {a.dtype}")
+    print(f"{'loop':<22}{'B':>6}{'steps/s':>12}{'robot-steps/s':>16}{'x NumPy':>10}{'MiB':>9}")
+    rows = [("numpy per-step", results["numpy_B1"])] + [("torch eager", results["torch_B1"])]
+    rows += [("torch eager batch", r) for r in results["torch_batches"]]
+    for name, r in rows:
+        rs = r.get("robot_steps_per_s", r["steps_per_s"])
+        print(f"{name:<22}{r['batch']:>6}{r['steps_per_s']:>12.0f}{rs:>16.3g}"
+              f"{rs / base:>10.2f}{r.get('state_MiB', float('nan')):>9.1f}")
+    print(f"peak RSS {results['peak_rss_MiB']:.0f} MiB")
+    with open(a.json, "w") as f:
+        json.dump(results, f, indent=2)
+    print(f"wrote {a.json}")
+
+
+if __name__ == "__main__":
+    main()

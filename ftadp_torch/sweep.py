@@ -1,0 +1,119 @@
+"""Tabulate a sweep: ``ftadp-table SWEEP_DIR`` reads every ``*/metrics.json`` below it,
+groups the jobs by their overrides (the seed left out) and writes the mean +- std of each
+metric per setting as markdown and CSV."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import yaml
+
+DEFAULT_METRICS = ("rms_error_tail", "max_error_tail", "settling_time.0.05", "control_energy",
+                   "max_abs_u", "steps_per_s")
+IGNORED = ("trainer.seed", "hydra.", "trainer.progress", "logger")
+
+
+def _get(m: dict, key: str):
+    if key in m:
+        return m[key]
+    head, _, tail = key.partition(".")
+    if head in m and isinstance(m[head], dict):
+        return m[head].get(tail)
+    return None
+
+
+def collect(sweep_dir: Path) -> list[tuple[dict, dict]]:
+    """``(overrides, metrics)`` of every job below ``sweep_dir``."""
+    jobs = []
+    for mfile in sorted(sweep_dir.rglob("metrics.json")):
+        job = mfile.parent
+        ov_file = job / ".hydra" / "overrides.yaml"
+        overrides = yaml.safe_load(ov_file.read_text()) if ov_file.exists() else []
+        ov = dict(o.split("=", 1) for o in overrides if "=" in o)
+        jobs.append((ov, json.loads(mfile.read_text())))
+    return jobs
+
+
+def _mean_std(vals: list[float]) -> tuple[float, float]:
+    n = len(vals)
+    mu = sum(vals) / n
+    sd = math.sqrt(sum((v - mu) ** 2 for v in vals) / (n - 1)) if n > 1 else 0.0
+    return mu, sd
+
+
+def tabulate(sweep_dir: Path, metrics=DEFAULT_METRICS, group_by: list[str] | None = None):
+    """Rows ``(setting, n_jobs, {metric: (mean, std, n)})``, one per distinct setting."""
+    jobs = collect(sweep_dir)
+    if not jobs:
+        raise FileNotFoundError(f"no metrics.json below {sweep_dir}")
+    if group_by is None:  # the override keys that vary across jobs, the seed left out
+        values: dict[str, set] = defaultdict(set)
+        for ov, _ in jobs:
+            for k, v in ov.items():
+                values[k].add(v)
+        group_by = sorted(k for k, v in values.items()
+                          if len(v) > 1 and not any(k.startswith(p) for p in IGNORED))
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for ov, m in jobs:
+        groups[tuple((k, ov.get(k, "-")) for k in group_by)].append(m)
+    rows = []
+    for setting, ms in sorted(groups.items()):
+        stats = {}
+        for key in metrics:
+            vals = [v for v in (_get(m, key) for m in ms)
+                    if isinstance(v, int | float) and math.isfinite(v)]
+            stats[key] = (*_mean_std(vals), len(vals)) if vals else (math.nan, math.nan, 0)
+        rows.append((dict(setting), len(ms), stats))
+    return rows
+
+
+def to_markdown(rows, metrics=DEFAULT_METRICS) -> str:
+    setting_keys = list(rows[0][0]) if rows else []
+    head = setting_keys + ["jobs"] + list(metrics)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for setting, n, stats in rows:
+        cells = [str(setting[k]) for k in setting_keys] + [str(n)]
+        for key in metrics:
+            mu, sd, k = stats[key]
+            cells.append("n/a" if k == 0 else f"{mu:.4g} ± {sd:.2g}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(rows, path: Path, metrics=DEFAULT_METRICS) -> None:
+    setting_keys = list(rows[0][0]) if rows else []
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(setting_keys + ["jobs"] + [f"{k}_{s}" for k in metrics for s in ("mean", "std")])
+        for setting, n, stats in rows:
+            w.writerow([setting[k] for k in setting_keys] + [n]
+                       + [v for k in metrics for v in stats[k][:2]])
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("sweep_dir", type=Path)
+    p.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS))
+    p.add_argument("--group-by", nargs="+", default=None,
+                   help="override keys to group by (default: those that vary, but the seed)")
+    p.add_argument("--out", type=Path, default=None, help="basename of the .md and .csv files")
+    a = p.parse_args(argv)
+    try:
+        rows = tabulate(a.sweep_dir, a.metrics, a.group_by)
+    except FileNotFoundError as e:
+        p.error(str(e))
+    md = to_markdown(rows, a.metrics)
+    out = a.out or (a.sweep_dir / "summary")
+    Path(f"{out}.md").write_text(md)
+    to_csv(rows, Path(f"{out}.csv"), a.metrics)
+    print(md, end="")
+    print(f"wrote {out}.md and {out}.csv")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,27 @@
+import json
+
+import numpy as np
+import torch
+
+from ftadp_torch.bench import NumpyLoop, main, torch_loop
+
+
+def test_numpy_baseline_is_the_same_workload():
+    # the baseline integrates the same closed loop: states and weights agree to rounding
+    sim, ref = torch_loop(1, "cpu", torch.float64), NumpyLoop()
+    for _ in range(600):  # past the IRL window and the 0.5 s delay
+        sim.step()
+        ref.step()
+    np.testing.assert_allclose(sim.x[0].numpy(), ref.x, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(sim.controller.critic.weight[0].numpy(), ref.wc, rtol=1e-9,
+                               atol=1e-12)
+    np.testing.assert_allclose(sim.controller.actor.weight[0].numpy(), ref.wa, rtol=1e-9,
+                               atol=1e-12)
+
+
+def test_bench_writes_its_table(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    main(["--sizes", "4", "--steps", "20", "--batch-steps", "10", "--json", str(out)])
+    res = json.loads(out.read_text())
+    assert res["torch_batches"][0]["batch"] == 4 and res["numpy_B1"]["steps_per_s"] > 0
+    assert "robot-steps/s" in capsys.readouterr().out
