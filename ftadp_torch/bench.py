@@ -25,8 +25,18 @@ from .networks import Actor, Critic
 from .sim import Simulator
 from .systems import SinusoidReference, WheeledMobileRobot
 
-CFG = dict(dt=1e-3, eps=10.0, b=0.75, l1=[100.0, 5.0], chi=0.1, t0=10.0, window=0.05,
-           alpha_c=0.13, alpha_a=0.12, eta=0.0)
+CFG = dict(
+    dt=1e-3,
+    eps=10.0,
+    b=0.75,
+    l1=[100.0, 5.0],
+    chi=0.1,
+    t0=10.0,
+    window=0.05,
+    alpha_c=0.13,
+    alpha_a=0.12,
+    eta=0.0,
+)
 
 
 def torch_loop(batch: int, device: str, dtype: torch.dtype):
@@ -44,8 +54,16 @@ def torch_loop(batch: int, device: str, dtype: torch.dtype):
 def state_bytes(sim: Simulator) -> int:
     """Bytes held by the run's tensors: plant state and history, controller buffers, weights."""
     ctrl = sim.controller
-    tensors = [sim.x, sim.buffer.values, sim.buffer.rates, ctrl.critic.weight, ctrl.actor.weight,
-               ctrl.psi_buf.values, ctrl.gamma_buf.values, ctrl.r_buf.values]
+    tensors = [
+        sim.x,
+        sim.buffer.values,
+        sim.buffer.rates,
+        ctrl.critic.weight,
+        ctrl.actor.weight,
+        ctrl.psi_buf.values,
+        ctrl.gamma_buf.values,
+        ctrl.r_buf.values,
+    ]
     return sum(t.numel() * t.element_size() for t in tensors if t is not None)
 
 
@@ -62,9 +80,15 @@ def time_torch(batch: int, steps: int, device: str, dtype: torch.dtype) -> dict:
         sim.step()
     sync()
     wall = time.perf_counter() - t0
-    out = {"batch": batch, "steps": steps, "wall_s": wall, "steps_per_s": steps / wall,
-           "robot_steps_per_s": steps * batch / wall, "state_MiB": state_bytes(sim) / 2**20,
-           "finite": bool(torch.isfinite(sim.x).all())}
+    out = {
+        "batch": batch,
+        "steps": steps,
+        "wall_s": wall,
+        "steps_per_s": steps / wall,
+        "robot_steps_per_s": steps * batch / wall,
+        "state_MiB": state_bytes(sim) / 2**20,
+        "finite": bool(torch.isfinite(sim.x).all()),
+    }
     if device.startswith("cuda"):
         out["peak_cuda_MiB"] = torch.cuda.max_memory_allocated() / 2**20
     return out
@@ -117,8 +141,7 @@ class NumpyLoop:
         acc = acc + np.cos(x[5:7] * self.lugs - self.rphase) @ self.ripple_T
         acc = acc + np.tanh(xd) @ self.D_T
         acc[0] -= self.minv0 * (self.v_coeff * v + self.om2 * om * om)
-        return np.concatenate((acc, [v * math.cos(phi), v * math.sin(phi), om],
-                               x[:2] @ self.wheel))
+        return np.concatenate((acc, [v * math.cos(phi), v * math.sin(phi), om], x[:2] @ self.wheel))
 
     def delayed(self, s):
         if s <= 0:
@@ -146,7 +169,9 @@ class NumpyLoop:
         z = self.x[:2] - xd
         psi = np.concatenate((z, xd))
         self.psi[self.cnt % self.psi.shape[0]] = psi
-        lagged = self.psi[(self.cnt - self.K) % self.psi.shape[0]] if self.cnt >= self.K else self.psi[0]
+        lagged = (
+            self.psi[(self.cnt - self.K) % self.psi.shape[0]] if self.cnt >= self.K else self.psi[0]
+        )
         G = np.concatenate((psi, lagged))
         phi = self.features(G)
         Jz = self.jac_z(G)
@@ -196,8 +221,13 @@ def time_numpy(steps: int) -> dict:
     for _ in range(steps):
         loop.step()
     wall = time.perf_counter() - t0
-    return {"batch": 1, "steps": steps, "wall_s": wall, "steps_per_s": steps / wall,
-            "finite": bool(np.isfinite(loop.x).all())}
+    return {
+        "batch": 1,
+        "steps": steps,
+        "wall_s": wall,
+        "steps_per_s": steps / wall,
+        "finite": bool(np.isfinite(loop.x).all()),
+    }
 
 
 def main(argv=None) -> None:
@@ -213,9 +243,13 @@ def main(argv=None) -> None:
     if a.threads:
         torch.set_num_threads(a.threads)
     dtype = getattr(torch, a.dtype)
-    results = {"machine": f"{platform.processor() or platform.machine()}, "
-                          f"{torch.get_num_threads()} torch threads", "device": a.device,
-               "dtype": a.dtype, "torch": torch.__version__}
+    results = {
+        "machine": f"{platform.processor() or platform.machine()}, "
+        f"{torch.get_num_threads()} torch threads",
+        "device": a.device,
+        "dtype": a.dtype,
+        "torch": torch.__version__,
+    }
     if a.device.startswith("cuda"):
         results["gpu"] = torch.cuda.get_device_name()
     results["numpy_B1"] = time_numpy(a.steps)
@@ -223,15 +257,19 @@ def main(argv=None) -> None:
     results["torch_batches"] = [time_torch(b, a.batch_steps, a.device, dtype) for b in a.sizes]
     results["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     base = results["numpy_B1"]["steps_per_s"]
-    print(f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
-          f"{a.device}, {a.dtype}")
+    print(
+        f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
+        f"{a.device}, {a.dtype}"
+    )
     print(f"{'loop':<22}{'B':>6}{'steps/s':>12}{'robot-steps/s':>16}{'x NumPy':>10}{'MiB':>9}")
     rows = [("numpy per-step", results["numpy_B1"])] + [("torch eager", results["torch_B1"])]
     rows += [("torch eager batch", r) for r in results["torch_batches"]]
     for name, r in rows:
         rs = r.get("robot_steps_per_s", r["steps_per_s"])
-        print(f"{name:<22}{r['batch']:>6}{r['steps_per_s']:>12.0f}{rs:>16.3g}"
-              f"{rs / base:>10.2f}{r.get('state_MiB', float('nan')):>9.1f}")
+        print(
+            f"{name:<22}{r['batch']:>6}{r['steps_per_s']:>12.0f}{rs:>16.3g}"
+            f"{rs / base:>10.2f}{r.get('state_MiB', float('nan')):>9.1f}"
+        )
     print(f"peak RSS {results['peak_rss_MiB']:.0f} MiB")
     with open(a.json, "w") as f:
         json.dump(results, f, indent=2)

@@ -88,8 +88,8 @@ class CriticIRL(Optimizer):
         for group in self.param_groups:
             for p in group["params"]:
                 rate = critic_irl_rate(delta_phi, residual, group["lr"])
-                if mask is not None:
-                    rate = rate * mask.unsqueeze(-1)
+                if mask is not None:  # where, not a product: a NaN rate must not leak in
+                    rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
                 p.add_(rate, alpha=group["dt"])
         return None
 
@@ -124,6 +124,6 @@ class ActorLaw(Optimizer):
                     raise ValueError("ActorLaw.step needs grad= or p.grad set by backward()")
                 rate = actor_rate(g, p, group["lr"], group["eta"], target)
                 if mask is not None:
-                    rate = rate * mask.unsqueeze(-1)
+                    rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
                 p.add_(rate, alpha=group["dt"])
         return None

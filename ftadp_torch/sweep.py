@@ -13,8 +13,14 @@ from pathlib import Path
 
 import yaml
 
-DEFAULT_METRICS = ("rms_error_tail", "max_error_tail", "settling_time.0.05", "control_energy",
-                   "max_abs_u", "steps_per_s")
+DEFAULT_METRICS = (
+    "rms_error_tail",
+    "max_error_tail",
+    "settling_time.0.05",
+    "control_energy",
+    "max_abs_u",
+    "steps_per_s",
+)
 IGNORED = ("trainer.seed", "hydra.", "trainer.progress", "logger")
 
 
@@ -56,8 +62,9 @@ def tabulate(sweep_dir: Path, metrics=DEFAULT_METRICS, group_by: list[str] | Non
         for ov, _ in jobs:
             for k, v in ov.items():
                 values[k].add(v)
-        group_by = sorted(k for k, v in values.items()
-                          if len(v) > 1 and not any(k.startswith(p) for p in IGNORED))
+        group_by = sorted(
+            k for k, v in values.items() if len(v) > 1 and not any(k.startswith(p) for p in IGNORED)
+        )
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for ov, m in jobs:
         groups[tuple((k, ov.get(k, "-")) for k in group_by)].append(m)
@@ -65,8 +72,11 @@ def tabulate(sweep_dir: Path, metrics=DEFAULT_METRICS, group_by: list[str] | Non
     for setting, ms in sorted(groups.items()):
         stats = {}
         for key in metrics:
-            vals = [v for v in (_get(m, key) for m in ms)
-                    if isinstance(v, int | float) and math.isfinite(v)]
+            vals = [
+                v
+                for v in (_get(m, key) for m in ms)
+                if isinstance(v, int | float) and math.isfinite(v)
+            ]
             stats[key] = (*_mean_std(vals), len(vals)) if vals else (math.nan, math.nan, 0)
         rows.append((dict(setting), len(ms), stats))
     return rows
@@ -91,16 +101,23 @@ def to_csv(rows, path: Path, metrics=DEFAULT_METRICS) -> None:
         w = csv.writer(f)
         w.writerow(setting_keys + ["jobs"] + [f"{k}_{s}" for k in metrics for s in ("mean", "std")])
         for setting, n, stats in rows:
-            w.writerow([setting[k] for k in setting_keys] + [n]
-                       + [v for k in metrics for v in stats[k][:2]])
+            w.writerow(
+                [setting[k] for k in setting_keys]
+                + [n]
+                + [v for k in metrics for v in stats[k][:2]]
+            )
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("sweep_dir", type=Path)
     p.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS))
-    p.add_argument("--group-by", nargs="+", default=None,
-                   help="override keys to group by (default: those that vary, but the seed)")
+    p.add_argument(
+        "--group-by",
+        nargs="+",
+        default=None,
+        help="override keys to group by (default: those that vary, but the seed)",
+    )
     p.add_argument("--out", type=Path, default=None, help="basename of the .md and .csv files")
     a = p.parse_args(argv)
     try:

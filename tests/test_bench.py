@@ -13,10 +13,12 @@ def test_numpy_baseline_is_the_same_workload():
         sim.step()
         ref.step()
     np.testing.assert_allclose(sim.x[0].numpy(), ref.x, rtol=1e-9, atol=1e-11)
-    np.testing.assert_allclose(sim.controller.critic.weight[0].numpy(), ref.wc, rtol=1e-9,
-                               atol=1e-12)
-    np.testing.assert_allclose(sim.controller.actor.weight[0].numpy(), ref.wa, rtol=1e-9,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        sim.controller.critic.weight[0].numpy(), ref.wc, rtol=1e-9, atol=1e-12
+    )
+    np.testing.assert_allclose(
+        sim.controller.actor.weight[0].numpy(), ref.wa, rtol=1e-9, atol=1e-12
+    )
 
 
 def test_bench_writes_its_table(tmp_path, capsys):

@@ -237,24 +237,51 @@ def test_vamvoudakis2010_through_the_command_line(tmp_path):
 
 def test_joblib_multirun_and_table(tmp_path):
     sweep = tmp_path / "sweep"
-    cmd = EXE + ["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
-                 f"hydra.sweep.dir={sweep}", "trainer.progress=false", "logger=none",
-                 "trainer.figures=false", "trainer.t_final=0.1", "system.delay=0.0,0.5",
-                 "trainer.seed=0,1"]
+    cmd = EXE + [
+        "-m",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+        f"hydra.sweep.dir={sweep}",
+        "trainer.progress=false",
+        "logger=none",
+        "trainer.figures=false",
+        "trainer.t_final=0.1",
+        "system.delay=0.0,0.5",
+        "trainer.seed=0,1",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert len(list(sweep.rglob("metrics.json"))) == 4
-    out = subprocess.run([sys.executable, "-m", "ftadp_torch.sweep", str(sweep)],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "ftadp_torch.sweep", str(sweep)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     lines = [ln for ln in out.splitlines() if ln.startswith("| ")]
     assert lines[0].startswith("| system.delay | jobs | rms_error_tail")
     assert len(lines) == 3 and all("| 2 |" in ln for ln in lines[1:])
     from ftadp_torch.sweep import tabulate
 
     rows = tabulate(sweep)
-    per = [json.loads(f.read_text())["rms_error_tail"]
-           for f in sorted(sweep.rglob("metrics.json"))
-           if "system.delay=0.5" in (f.parent / ".hydra" / "overrides.yaml").read_text()]
+    per = [
+        json.loads(f.read_text())["rms_error_tail"]
+        for f in sorted(sweep.rglob("metrics.json"))
+        if "system.delay=0.5" in (f.parent / ".hydra" / "overrides.yaml").read_text()
+    ]
     mu = rows[1][2]["rms_error_tail"][0]
     assert mu == pytest.approx(np.mean(per))
     assert (sweep / "summary.csv").exists() and (sweep / "summary.md").exists()
+
+
+def test_all_diverged_exits_nonzero_and_keeps_the_good_checkpoint(tmp_path):
+    run = tmp_path / "div"
+    proc = ftadp_train(run, "trainer.t_final=0.3", "trainer.divergence_threshold=0.5",
+                       "trainer.checkpoint_every=50", "trainer.batch_size=2", "logger=none",
+                       "trainer.figures=false", check=False)
+    assert proc.returncode == 3, proc.stderr
+    m = read_metrics(run)
+    assert m["status"] == "diverged" and m["n_diverged"] == 2
+    assert m["per_robot"]["diverged_at"] == [pytest.approx(0.1), pytest.approx(0.1)]
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ckpt["step"] == 50  # the last one written before the divergence
