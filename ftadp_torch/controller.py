@@ -235,30 +235,14 @@ class FTADPController(nn.Module):
         self.batch, self.t_start, self.count = batch, float(t_start), 0
         self.a_max = max_preactivation(dtype)
         lag = max(self.delay_estimate, 0.0)
-        self.psi_buf = HistoryBuffer(
-            batch,
-            2 * self.n,
-            self.dt,
-            HistoryBuffer.capacity_for(lag, self.dt),
-            derivatives=False,
-            t_start=t_start,
-            dtype=dtype,
-            device=device,
-        )
+        def ring(dim: int, capacity: int) -> HistoryBuffer:
+            return HistoryBuffer(batch, dim, self.dt, capacity, derivatives=False,
+                                 t_start=t_start, dtype=dtype, device=device)
+
         M = self.window_steps
-        self.gamma_buf = HistoryBuffer(
-            batch,
-            4 * self.n,
-            self.dt,
-            M + 1,
-            derivatives=False,
-            t_start=t_start,
-            dtype=dtype,
-            device=device,
-        )
-        self.r_buf = HistoryBuffer(
-            batch, 1, self.dt, M + 1, derivatives=False, t_start=t_start, dtype=dtype, device=device
-        )
+        self.psi_buf = ring(2 * self.n, HistoryBuffer.capacity_for(lag, self.dt))
+        self.gamma_buf = ring(4 * self.n, M + 1)
+        self.r_buf = ring(1, M + 1)
         # W[s] weights the ring slots when the newest sample sits in slot s
         idx = torch.arange(M + 1)
         table = torch.empty(M + 1, M + 1, dtype=dtype, device=device)
@@ -280,16 +264,7 @@ class FTADPController(nn.Module):
             and self.learn_critic
             and self.probing_correction
         ):
-            self.q_buf = HistoryBuffer(
-                batch,
-                self.critic.n_features,
-                self.dt,
-                M + 1,
-                derivatives=False,
-                t_start=t_start,
-                dtype=dtype,
-                device=device,
-            )
+            self.q_buf = ring(self.critic.n_features, M + 1)
         if self.probing is not None:
             self.probing.reset(batch, self.m)
         self.diverged_mask = None

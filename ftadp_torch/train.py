@@ -101,25 +101,13 @@ def build(cfg: DictConfig) -> Run:
         actor_basis, a_inputs = critic_basis, c_inputs
     else:
         actor_basis, a_inputs = build_basis(cfg.actor_basis, n, "actor_basis")
-    critic = Critic(
-        critic_basis,
-        n,
-        inputs=c_inputs,
-        batch_size=B,
-        init=_plain(c.critic_init.init),
-        init_low=c.critic_init.low,
-        init_high=c.critic_init.high,
-        seed=t.seed,
-    )
-    actor = Actor(
-        actor_basis,
-        n,
-        inputs=a_inputs,
-        batch_size=B,
-        init=_plain(c.actor_init.init),
-        init_low=c.actor_init.low,
-        init_high=c.actor_init.high,
-        seed=t.seed + 1_000_003,
+    critic, actor = (
+        cls(basis, n, inputs=inputs, batch_size=B, init=_plain(init.init), init_low=init.low,
+            init_high=init.high, seed=seed)
+        for cls, basis, inputs, init, seed in (
+            (Critic, critic_basis, c_inputs, c.critic_init, t.seed),
+            (Actor, actor_basis, a_inputs, c.actor_init, t.seed + 1_000_003),
+        )
     )
     probing = None
     if c.probing.amplitude > 0:
