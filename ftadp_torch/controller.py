@@ -235,9 +235,18 @@ class FTADPController(nn.Module):
         self.batch, self.t_start, self.count = batch, float(t_start), 0
         self.a_max = max_preactivation(dtype)
         lag = max(self.delay_estimate, 0.0)
+
         def ring(dim: int, capacity: int) -> HistoryBuffer:
-            return HistoryBuffer(batch, dim, self.dt, capacity, derivatives=False,
-                                 t_start=t_start, dtype=dtype, device=device)
+            return HistoryBuffer(
+                batch,
+                dim,
+                self.dt,
+                capacity,
+                derivatives=False,
+                t_start=t_start,
+                dtype=dtype,
+                device=device,
+            )
 
         M = self.window_steps
         self.psi_buf = ring(2 * self.n, HistoryBuffer.capacity_for(lag, self.dt))

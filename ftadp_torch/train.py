@@ -102,8 +102,16 @@ def build(cfg: DictConfig) -> Run:
     else:
         actor_basis, a_inputs = build_basis(cfg.actor_basis, n, "actor_basis")
     critic, actor = (
-        cls(basis, n, inputs=inputs, batch_size=B, init=_plain(init.init), init_low=init.low,
-            init_high=init.high, seed=seed)
+        cls(
+            basis,
+            n,
+            inputs=inputs,
+            batch_size=B,
+            init=_plain(init.init),
+            init_low=init.low,
+            init_high=init.high,
+            seed=seed,
+        )
         for cls, basis, inputs, init, seed in (
             (Critic, critic_basis, c_inputs, c.critic_init, t.seed),
             (Actor, actor_basis, a_inputs, c.actor_init, t.seed + 1_000_003),

@@ -17,8 +17,7 @@ def test_registered_and_vectorised():
     assert obs.shape == (6,)
     # observation 2:4 is the paper's reference at t = 0
     np.testing.assert_allclose(obs[2:4], [1.2, 0.5], rtol=1e-6)
-    venv = gym.make_vec("ftadp/DelayedWMR-v0", num_envs=3, vectorization_mode="sync",
-                        t_final=0.1)
+    venv = gym.make_vec("ftadp/DelayedWMR-v0", num_envs=3, vectorization_mode="sync", t_final=0.1)
     obs, _ = venv.reset(seed=0)
     assert obs.shape == (3, 6)
     obs, rew, term, trunc, _ = venv.step(np.zeros((3, 2), dtype=np.float32))

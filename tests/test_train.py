@@ -276,9 +276,16 @@ def test_joblib_multirun_and_table(tmp_path):
 
 def test_all_diverged_exits_nonzero_and_keeps_the_good_checkpoint(tmp_path):
     run = tmp_path / "div"
-    proc = ftadp_train(run, "trainer.t_final=0.3", "trainer.divergence_threshold=0.5",
-                       "trainer.checkpoint_every=50", "trainer.batch_size=2", "logger=none",
-                       "trainer.figures=false", check=False)
+    proc = ftadp_train(
+        run,
+        "trainer.t_final=0.3",
+        "trainer.divergence_threshold=0.5",
+        "trainer.checkpoint_every=50",
+        "trainer.batch_size=2",
+        "logger=none",
+        "trainer.figures=false",
+        check=False,
+    )
     assert proc.returncode == 3, proc.stderr
     m = read_metrics(run)
     assert m["status"] == "diverged" and m["n_diverged"] == 2

@@ -41,8 +41,15 @@ class DelayedWMREnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, delay: float = 0.5, eps: float = 10.0, dt: float = 1e-3,
-                 control_dt: float = 0.01, t_final: float = 15.0, x0_spread: float = 0.2):
+    def __init__(
+        self,
+        delay: float = 0.5,
+        eps: float = 10.0,
+        dt: float = 1e-3,
+        control_dt: float = 0.01,
+        t_final: float = 15.0,
+        x0_spread: float = 0.2,
+    ):
         super().__init__()
         if not control_dt >= dt > 0:
             raise ValueError(f"need control_dt >= dt > 0, got {control_dt}, {dt}")
@@ -63,15 +70,15 @@ class DelayedWMREnv(gym.Env):
         xd = self.reference(t)
         z = self.sim.x[:, :2] - xd
         delay = self.plant.delay
-        zd = (self.sim.buffer(t - delay) if delay > 0 and self.sim.buffer.count else
-              self.sim.x[:, :2]) - self.reference(t - delay)
+        zd = (
+            self.sim.buffer(t - delay) if delay > 0 and self.sim.buffer.count else self.sim.x[:, :2]
+        ) - self.reference(t - delay)
         return torch.cat((z, xd, zd), dim=-1)[0].numpy().astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         x0 = self.np_random.uniform(-self.x0_spread, self.x0_spread, size=(1, 2))
-        self.sim = Simulator(self.plant, self.dt, history=torch.tensor(x0),
-                             input=lambda t: self._u)
+        self.sim = Simulator(self.plant, self.dt, history=torch.tensor(x0), input=lambda t: self._u)
         self.steps = 0
         return self._obs(), {}
 
@@ -94,5 +101,4 @@ class DelayedWMREnv(gym.Env):
 def register() -> None:
     """Register ``ftadp/DelayedWMR-v0`` (and so its vector form ``gym.make_vec``)."""
     if "ftadp/DelayedWMR-v0" not in gym.registry:
-        gym.register(id="ftadp/DelayedWMR-v0", entry_point=DelayedWMREnv,
-                     max_episode_steps=None)
+        gym.register(id="ftadp/DelayedWMR-v0", entry_point=DelayedWMREnv, max_episode_steps=None)
