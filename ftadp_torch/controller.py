@@ -117,6 +117,10 @@ class FTADPController(nn.Module):
     5. The input error (66) ``z_u = u_hat - u_1``, ``u_1 = -eps tanh(A(w_c))`` (61), and
        the actor law (68).
 
+    The paper's simulation lists ``lambda = 0.05`` and ``gamma = 0.10`` without defining
+    them (SPEC section 8); they are read as the IRL window ``T`` and the discount ``chi``
+    (the defaults of ``conf/controller/ftadp.yaml``).
+
     The controller never sees the plant's true delay or drift: only ``nominal``'s input
     matrix ``G_hat`` (SPEC section 5), which may differ from the plant's.
     Shapes: ``y [B, n]``, ``u [B, m]``, weights ``[B, l]``.  Units: those of the plant.
