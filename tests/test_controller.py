@@ -153,3 +153,35 @@ def test_linear_case_learns_the_riccati_solution():
     for w in (ctrl.critic.weight[0], ctrl.actor.weight[0]):
         rel = (w - w_star).norm() / w_star.norm()
         assert rel < 0.02, (w, w_star, rel)
+
+
+def test_sampled_mode_updates_once_per_window():
+    plant, ctrl = wmr_controller(mode="sampled", alpha_a=0.0)
+    sim = Simulator(plant, 1e-3, history=torch.zeros(1, 2), controller=ctrl)
+    M = ctrl.window_steps
+    changes = []
+    for k in range(4 * M + 1):
+        before = ctrl.critic.weight.clone()
+        sim.step()
+        if not torch.equal(before, ctrl.critic.weight):
+            changes.append(k)
+    assert changes == [M, 2 * M, 3 * M, 4 * M]
+    assert ctrl.critic_opt.param_groups[0]["dt"] == pytest.approx(ctrl.window)
+
+
+def test_trainable_mlp_basis_learns_on_the_bellman_loss():
+    from ftadp_torch.bases import MLPBasis
+
+    plant, ctrl = wmr_controller()
+    basis = MLPBasis(4, hidden=(8,), trainable=True, seed=1)
+    ctrl.critic = Critic(basis, 2, inputs=("z", "z_delayed"), seed=0)
+    ctrl.share_basis = False
+    ctrl.critic_opt.param_groups[0]["params"] = [ctrl.critic.weight]
+    ctrl.set_basis_optimizer(torch.optim.Adam(basis.parameters(), lr=1e-2))
+    W0 = basis.weights[0].detach().clone()
+    sim = Simulator(plant, 1e-3, history=torch.zeros(1, 2), controller=ctrl)
+    for _ in range(120):
+        sim.step()
+    W1 = basis.weights[0].detach()
+    assert not torch.equal(W0, W1) and torch.isfinite(W1).all()
+    assert basis.weights[0].grad is not None  # gradients reached the hidden layer
