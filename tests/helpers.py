@@ -7,6 +7,7 @@ import math
 import torch
 
 from ftadp_torch.bases import PolynomialBasis
+from ftadp_torch.bench import CFG
 from ftadp_torch.controller import FTADPController, ProbingNoise
 from ftadp_torch.networks import Actor, Critic
 from ftadp_torch.systems import SinusoidReference, WheeledMobileRobot
@@ -18,18 +19,7 @@ def wmr_controller(batch=1, seed=0, delay=0.5, **kw):
     inputs = ("z", "z_delayed")
     critic = Critic(basis, 2, inputs=inputs, batch_size=batch, seed=seed)
     actor = Actor(basis, 2, inputs=inputs, batch_size=batch, seed=seed + 10_000)
-    args = dict(
-        dt=1e-3,
-        eps=10.0,
-        b=0.75,
-        l1=[100.0, 5.0],
-        chi=0.1,
-        t0=10.0,
-        window=0.05,
-        alpha_c=0.13,
-        alpha_a=0.12,
-        eta=0.0,
-    )
+    args = dict(CFG)  # the benchmark's default controller settings
     args.update(kw)
     ctrl = FTADPController(
         WheeledMobileRobot(delay=delay), SinusoidReference(), critic, actor, **args

@@ -59,11 +59,10 @@ def test_residual_and_window_bookkeeping_by_hand():
     for _ in range(120):
         sim.step()
         G = ctrl.gamma_buf.lag(0).clone()
-        z, zd = G[:, :2], G[:, 4:6]
+        z = G[:, :2]
         Gs.append(G)
         rs.append((z * z).sum(-1) + saturation_cost(ctrl.last["u"], ctrl.eps, 1.0))
         assert torch.allclose(rs[-1], ctrl.last["r"])
-        del zd
     M, dt, chi, kappa = ctrl.window_steps, ctrl.dt, ctrl.chi, ctrl.kappa
     assert M == 50
     c = dt * torch.exp(-chi * dt * torch.arange(M + 1.0))
@@ -76,10 +75,8 @@ def test_residual_and_window_bookkeeping_by_hand():
     z_B = kappa * integral + (w * dphi).sum(-1)
     assert torch.allclose(ctrl.last["z_B"], z_B, rtol=1e-12)
     # the delayed block is psi(t - t1hat), interpolated from the controller's own buffer
-    t_now = sim.t - dt
     lag = 0.013 / dt  # 13 steps exactly
     assert torch.allclose(Gs[-1][:, 4:8], Gs[-1 - round(lag)][:, 0:4])
-    del t_now
 
 
 def lqr_setup(

@@ -111,8 +111,6 @@ def test_every_config_composes_and_builds(group, option):
     overrides = [f"{key}={option}"]
     if group == "system" and option != "wmr":
         overrides += ["reference=constant", "critic_basis.inputs=[z]", "controller.l1=1.0"]
-        if option == "linear":
-            overrides += []
     with initialize_config_dir(str(CONF), version_base="1.3"):
         cfg = compose("config", overrides=overrides)
     cfg.trainer.t_final = 0.1 if cfg.trainer.dt <= 0.001 else 1.0
