@@ -71,6 +71,41 @@ class ControllerConfig:
 
 
 @dataclass
+class PIControllerConfig:
+    _target_: str = "ftadp_torch.baselines.PIController"
+    eps: float = 10.0  # input bound, input units
+    kp: Any = 20.0  # 1/s, scalar or per state
+    ki: Any = 100.0  # 1/s^2, scalar or per state
+    Q: Any = 1.0  # weights of the logged utility
+    R: Any = 1.0
+    nominal: dict = field(default_factory=dict)
+
+
+@dataclass
+class LQRControllerConfig:
+    _target_: str = "ftadp_torch.baselines.LQRController"
+    eps: float = 10.0
+    Q: Any = 100.0
+    R: Any = 1.0
+    operating_point: list | None = None  # units of the controlled states; None = x_d(0)
+    feedforward: bool = True
+    nominal: dict = field(default_factory=dict)
+
+
+#: the schema of each controller ``_target_`` (the FTADP one is the default)
+CONTROLLER_SCHEMAS = {
+    "ftadp_torch.controller.FTADPController": ControllerConfig,
+    "ftadp_torch.baselines.PIController": PIControllerConfig,
+    "ftadp_torch.baselines.LQRController": LQRControllerConfig,
+}
+
+
+def is_adp(cfg: DictConfig) -> bool:
+    """Whether the config's controller is the learning one (:class:`FTADPController`)."""
+    return cfg.controller.get("_target_", ControllerConfig._target_) == ControllerConfig._target_
+
+
+@dataclass
 class TrainerConfig:
     t_final: float = 15.0  # s
     dt: float = 1e-3  # s
@@ -173,12 +208,16 @@ def validate(
     cfg: DictConfig,
     state_dim: int | None = None,
     input_dim: int | None = None,
-    true_delay: float | None = None,
 ) -> DictConfig:
     """Check every ranged value of a composed config; returns the config with the
     controller, trainer and logger nodes merged onto their schemas."""
     trainer = _merge(TrainerConfig, cfg.trainer, "trainer")
-    controller = _merge(ControllerConfig, cfg.controller, "controller")
+    target = cfg.controller.get("_target_", ControllerConfig._target_)
+    if target not in CONTROLLER_SCHEMAS:
+        raise ConfigError(
+            "controller._target_", target, f"must be one of {', '.join(CONTROLLER_SCHEMAS)}"
+        )
+    controller = _merge(CONTROLLER_SCHEMAS[target], cfg.controller, "controller")
     logger = _merge(LoggerConfig, cfg.get("logger", {}), "logger")
     t = trainer
     dt = _num("trainer.dt", t.dt, 0, None, lo_open=True)
@@ -211,9 +250,43 @@ def validate(
         )
 
     c = controller
+    _num("controller.eps", c.eps, 0, None, lo_open=True)
+    if target != ControllerConfig._target_:
+        _validate_baseline(c, state_dim, input_dim)
+    else:
+        _validate_adp(c, dt, t_final, state_dim, input_dim)
+    if logger.histograms_every < 0 or logger.robots_logged < 0:
+        raise ConfigError("logger", OmegaConf.to_container(logger), "counts must be >= 0")
+    out = cfg.copy()
+    OmegaConf.set_struct(out, False)
+    out.trainer, out.controller, out.logger = trainer, controller, logger
+    return out
+
+
+def _validate_baseline(c: DictConfig, state_dim: int | None, input_dim: int | None) -> None:
+    for key in ("kp", "ki"):
+        if key in c:
+            v = OmegaConf.to_object(c[key]) if OmegaConf.is_config(c[key]) else c[key]
+            vs = v if isinstance(v, list) else [v]
+            for x in vs:
+                _num(f"controller.{key}", x, 0)
+            if state_dim is not None and len(vs) not in (1, state_dim):
+                raise ConfigError(f"controller.{key}", v, f"must be a scalar or {state_dim} values")
+    if state_dim is not None:
+        _matrix("controller.Q", c.Q, state_dim, "psd")
+        op = c.get("operating_point")
+        if op is not None and len(op) != state_dim:
+            raise ConfigError(
+                "controller.operating_point", list(op), f"must have {state_dim} values"
+            )
+    if input_dim is not None:
+        _matrix("controller.R", c.R, input_dim, "pd_diag")
+
+
+def _validate_adp(
+    c: DictConfig, dt: float, t_final: float, state_dim: int | None, input_dim: int | None
+) -> None:
     _num("controller.b", c.b, 0.5, 1.0, lo_open=True)
-    eps = _num("controller.eps", c.eps, 0, None, lo_open=True)
-    del eps
     _num("controller.chi", c.chi, 0)
     _num("controller.t0", c.t0, 0)
     if c.kappa is not None:
@@ -252,18 +325,12 @@ def validate(
         _matrix("controller.R", c.R, input_dim, "pd_diag")
     for key in ("critic_init", "actor_init"):
         node = c[key]
-        if isinstance(node.init, str) and node.init not in ("uniform", "zeros"):
+        if isinstance(node.init, str) and node.init not in ("uniform", "zeros", "lqr"):
             raise ConfigError(
-                f"controller.{key}.init", node.init, "must be 'uniform', 'zeros' or a list"
+                f"controller.{key}.init", node.init, "must be 'uniform', 'zeros', 'lqr' or a list"
             )
         if node.high < node.low:
             raise ConfigError(f"controller.{key}.high", node.high, f"must be >= low={node.low}")
-    if logger.histograms_every < 0 or logger.robots_logged < 0:
-        raise ConfigError("logger", OmegaConf.to_container(logger), "counts must be >= 0")
-    out = cfg.copy()
-    OmegaConf.set_struct(out, False)
-    out.trainer, out.controller, out.logger = trainer, controller, logger
-    return out
 
 
 def check_device(key: str, name: str) -> torch.device:

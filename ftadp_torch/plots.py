@@ -55,6 +55,8 @@ def make_figures(traj: dict, names, units, eps: float | None = None) -> dict:
         ("w_a", "Fig. 5 - actor weights", "fig5_actor"),
         ("w_c", "Fig. 6 - critic weights", "fig6_critic"),
     ):
+        if key not in traj or traj[key].shape[-1] == 0:
+            continue  # a controller that does not learn
         fig, ax = plt.subplots(figsize=(7, 3))
         w = traj[key][:, 0]
         ax.plot(t, w, lw=1.0)

@@ -90,7 +90,8 @@ def to_markdown(rows, metrics=DEFAULT_METRICS) -> str:
         cells = [str(setting[k]) for k in setting_keys] + [str(n)]
         for key in metrics:
             mu, sd, k = stats[key]
-            cells.append("n/a" if k == 0 else f"{mu:.4g} ± {sd:.2g}")
+            cell = "n/a" if k == 0 else f"{mu:.4g} ± {sd:.2g}"
+            cells.append(cell if k in (0, n) else f"{cell} ({k}/{n} jobs)")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

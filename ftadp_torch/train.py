@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import metrics as M
 from .bases import Basis
-from .config import DTYPES, ConfigError, check_device, validate
+from .config import DTYPES, ConfigError, check_device, is_adp, validate
 from .controller import FTADPController, ProbingNoise
 from .io import save_json, save_npz, save_torch
 from .networks import Actor, Critic
@@ -74,7 +74,7 @@ def build_basis(cfg: DictConfig, n: int, key: str) -> tuple[Basis, tuple[str, ..
 @dataclass
 class Run:
     plant: Any
-    controller: FTADPController
+    controller: Any  # FTADPController or a baseline (see ftadp_torch.baselines)
     sim: Simulator
     steps: int
     x0: torch.Tensor
@@ -86,6 +86,8 @@ def build(cfg: DictConfig) -> Run:
     dtype, device = DTYPES[t.dtype], check_device("trainer.device", t.device)
     plant = _instantiate(cfg.system, "system")
     nominal_cfg = OmegaConf.merge(cfg.system, c.nominal)
+    if "disturbance" in nominal_cfg and "disturbance" not in c.nominal:
+        nominal_cfg.disturbance = None  # the controller's model knows no disturbance
     nominal = _instantiate(nominal_cfg, "controller.nominal")
     reference = _instantiate(cfg.reference, "reference")
     n, B = plant.state_dim, int(t.batch_size)
@@ -96,6 +98,63 @@ def build(cfg: DictConfig) -> Run:
             f"must have {n} states to match the plant",
         )
     validate(cfg, n, plant.input_dim)  # the shape-dependent checks (Q, R, l1, x0)
+    if is_adp(cfg):
+        ctrl = _build_adp(cfg, nominal, reference, n, B)
+    else:
+        node = OmegaConf.to_container(c, resolve=True)
+        node.pop("nominal", None)
+        ctrl = _instantiate(
+            OmegaConf.create(node), "controller", nominal=nominal, reference=reference, dt=t.dt
+        )
+    plant.to(device=device, dtype=dtype)
+    ctrl.to(device=device, dtype=dtype)
+    gen = torch.Generator().manual_seed(int(t.seed))
+    base = (
+        torch.zeros(n, dtype=torch.float64)
+        if t.x0 is None
+        else torch.tensor(list(t.x0), dtype=torch.float64)
+    )
+    spread = (2 * torch.rand(B, n, generator=gen, dtype=torch.float64) - 1) * t.x0_spread
+    x0 = (base + spread).to(device=device, dtype=dtype)
+    sim = Simulator(plant, t.dt, method=t.method, history=x0, controller=ctrl)
+    return Run(plant, ctrl, sim, n_steps(t.t_final, t.dt), x0)
+
+
+def _lqr_weights(cfg: DictConfig, nominal, basis: Basis, inputs: tuple, n: int) -> list[float]:
+    r"""Initial weights that make the ADP's first policy the LQR of its own cost (a
+    stabilising initial policy): ``L = kappa z^T P z`` with ``P`` the discounted Riccati
+    solution of the nominal model linearised without its delay at ``x_d(0)``
+    (``(A - chi/2 I)^T P + P (A - chi/2 I) - P B R^-1 B^T P + Q1 = 0``), so that
+    ``u = -eps tanh(R^-1 G^T P z / eps) ~ -R^-1 G^T P z`` for small errors.  Needs a
+    quadratic polynomial basis (the features are the entries of ``P``)."""
+    from scipy.linalg import solve_continuous_are
+
+    from .baselines import linearize
+    from .cost import resolve_kappa
+    from .systems.base import as_matrix
+
+    c = cfg.controller
+    mono = getattr(basis, "monomials", None)
+    if mono is None or any(len(mn) != 2 for mn in mono):
+        raise ConfigError(
+            "controller.critic_init.init", "lqr", "needs a polynomial basis of degree 2 only"
+        )
+    reference = _instantiate(cfg.reference, "reference")
+    _, A, Bm = linearize(nominal, reference(0.0).detach().to(torch.float64).reshape(-1))
+    Q = as_matrix(_plain(c.Q), n, n, "Q").numpy()
+    R = as_matrix(_plain(c.R), nominal.input_dim, nominal.input_dim, "R").numpy()
+    P = solve_continuous_are(A.numpy() - c.chi / 2 * np.eye(n), Bm.numpy(), Q, R)
+    d = n * len(inputs)
+    P_full = torch.zeros(d, d, dtype=torch.float64)
+    i = inputs.index("z") * n
+    P_full[i : i + n, i : i + n] = torch.from_numpy(P)
+    kappa = resolve_kappa(float(c.chi), float(c.t0), c.kappa)
+    return (kappa * basis.matrix_to_weights(P_full)).tolist()
+
+
+def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPController:
+    """Bases, critic, actor, laws and the :class:`FTADPController` of an ADP config."""
+    t, c = cfg.trainer, cfg.controller
     critic_basis, c_inputs = build_basis(cfg.critic_basis, n, "critic_basis")
     if cfg.get("actor_basis") is None:
         actor_basis, a_inputs = critic_basis, c_inputs
@@ -107,7 +166,9 @@ def build(cfg: DictConfig) -> Run:
             n,
             inputs=inputs,
             batch_size=B,
-            init=_plain(init.init),
+            init=_lqr_weights(cfg, nominal, basis, inputs, n)
+            if init.init == "lqr"
+            else _plain(init.init),
             init_low=init.low,
             init_high=init.high,
             seed=seed,
@@ -161,18 +222,7 @@ def build(cfg: DictConfig) -> Run:
                 [p for p in critic_basis.parameters() if p.requires_grad], lr=c.basis_lr
             )
         )
-    plant.to(device=device, dtype=dtype)
-    ctrl.to(device=device, dtype=dtype)
-    gen = torch.Generator().manual_seed(int(t.seed))
-    base = (
-        torch.zeros(n, dtype=torch.float64)
-        if t.x0 is None
-        else torch.tensor(list(t.x0), dtype=torch.float64)
-    )
-    spread = (2 * torch.rand(B, n, generator=gen, dtype=torch.float64) - 1) * t.x0_spread
-    x0 = (base + spread).to(device=device, dtype=dtype)
-    sim = Simulator(plant, t.dt, method=t.method, history=x0, controller=ctrl)
-    return Run(plant, ctrl, sim, n_steps(t.t_final, t.dt), x0)
+    return ctrl
 
 
 # --------------------------------------------------------------------------- recording
@@ -293,8 +343,7 @@ def train(cfg: DictConfig) -> dict:
         N,
         n,
         m,
-        ctrl.critic.n_features,
-        ctrl.actor.n_features,
+        *(w.shape[1] for w in _weights(ctrl, sim.x)),
         dtype,
         device,
     )
@@ -312,9 +361,7 @@ def train(cfg: DictConfig) -> dict:
         if bool(torch.isfinite(diverged_at).any()):
             ctrl.diverged_mask = ~torch.isfinite(diverged_at).to(device)
     else:
-        rec.record(
-            sim.t, sim.x, ctrl.reference(sim.t), sim.u, ctrl.critic.weight, ctrl.actor.weight, n
-        )
+        rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *_weights(ctrl, sim.x), n)
     logger = _make_logger(cfg, run_dir, start)
     if logger is not None and start == 0:
         logger.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg) + "```", 0)
@@ -348,9 +395,7 @@ def train(cfg: DictConfig) -> dict:
             else:
                 loop_steps += 1
             if k % rec_every == 0:
-                rec.record(
-                    sim.t, sim.x, ctrl.reference(sim.t), u, ctrl.critic.weight, ctrl.actor.weight, n
-                )
+                rec.record(sim.t, sim.x, ctrl.reference(sim.t), u, *_weights(ctrl, sim.x), n)
             if k % log_every == 0 or k == run.steps:
                 newly = _guard(sim, ctrl, diverged_at, thr, sim.t)
                 if newly and bool(torch.isfinite(diverged_at).all()):
@@ -433,6 +478,14 @@ def train(cfg: DictConfig) -> dict:
     return metrics
 
 
+def _weights(ctrl, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(w_c, w_a)`` ``[B, l]`` of a learning controller; ``[B, 0]`` for a baseline."""
+    if ctrl.critic is None:
+        empty = like.new_empty(like.shape[0], 0)
+        return empty, empty
+    return ctrl.critic.weight, ctrl.actor.weight
+
+
 def _elapsed(t0: float | None) -> float:
     return 0.0 if t0 is None else time.perf_counter() - t0
 
@@ -462,7 +515,8 @@ def _guard(
     def bad(v: torch.Tensor) -> torch.Tensor:
         return (~torch.isfinite(v) | (v.abs() > thr)).any(-1)
 
-    now = bad(sim.x) | bad(ctrl.critic.weight) | bad(ctrl.actor.weight)
+    w_c, w_a = _weights(ctrl, sim.x)
+    now = bad(sim.x) | bad(w_c) | bad(w_a)
     now = now.cpu() & ~torch.isfinite(diverged_at)
     if not bool(now.any()):
         return False
@@ -508,7 +562,9 @@ def _log(logger, cfg: DictConfig, ctrl: FTADPController, sim: Simulator, k: int,
     for i in range(u.shape[1]):
         both(f"control/{sim.system.input_names[i]}", u[:, i])
     both("control/utility", ctrl.last["r"])
-    for tag, w in (("critic", ctrl.critic.weight), ("actor", ctrl.actor.weight)):
+    for tag, w in zip(("critic", "actor"), _weights(ctrl, sim.x)):
+        if w.shape[1] == 0:
+            continue
         both(f"{tag}/norm", w.norm(dim=-1))
         for j in range(min(w.shape[1], 64)):
             add(f"{tag}/w{j}", float(w[:, j].mean()), k)
@@ -524,7 +580,7 @@ def _log(logger, cfg: DictConfig, ctrl: FTADPController, sim: Simulator, k: int,
         for r in range(R):
             add(f"robots/error_norm_{r}", float(z[r].norm()), k)
     h = int(cfg.logger.histograms_every)
-    if h and k % h == 0:
+    if h and k % h == 0 and ctrl.critic is not None:
         logger.add_histogram("critic/weights", ctrl.critic.weight, k)
         logger.add_histogram("actor/weights", ctrl.actor.weight, k)
     return err_mean
@@ -533,18 +589,16 @@ def _log(logger, cfg: DictConfig, ctrl: FTADPController, sim: Simulator, k: int,
 def _log_hparams(logger, cfg: DictConfig, metrics: dict) -> None:
     c, t = cfg.controller, cfg.trainer
     hp = {
-        "b": c.b,
+        "controller": c._target_.rsplit(".", 1)[-1],
         "eps": c.eps,
-        "alpha_c": c.alpha_c,
-        "alpha_a": c.alpha_a,
-        "eta": c.eta,
-        "chi": c.chi,
-        "window": c.window,
         "delay": float(cfg.system.get("delay", 0.0) or 0.0),
         "dt": t.dt,
         "batch_size": t.batch_size,
         "seed": t.seed,
     }
+    for key in ("b", "alpha_c", "alpha_a", "eta", "chi", "window"):
+        if key in c:
+            hp[key] = c[key]
     final = {
         f"final/{k}": float(v)
         for k, v in metrics.items()
@@ -572,8 +626,8 @@ def _save_checkpoint(
         "sim": run.sim.state_dict(),
         "controller": ctrl.state_dict(),
         "controller_buffers": ctrl.buffers_state(),
-        "critic_opt": ctrl.critic_opt.state_dict(),
-        "actor_opt": ctrl.actor_opt.state_dict(),
+        "critic_opt": None if ctrl.critic_opt is None else ctrl.critic_opt.state_dict(),
+        "actor_opt": None if ctrl.actor_opt is None else ctrl.actor_opt.state_dict(),
         "basis_opt": None if ctrl.basis_opt is None else ctrl.basis_opt.state_dict(),
         "last": {k: v.clone() for k, v in ctrl.last.items()},
         "recorder": rec.state(),
@@ -590,8 +644,9 @@ def _restore(ckpt: dict, run: Run, rec: Recorder) -> int:
     ctrl = run.controller
     ctrl.load_state_dict(ckpt["controller"])
     ctrl.load_buffers_state(ckpt["controller_buffers"])
-    ctrl.critic_opt.load_state_dict(ckpt["critic_opt"])
-    ctrl.actor_opt.load_state_dict(ckpt["actor_opt"])
+    if ctrl.critic_opt is not None:
+        ctrl.critic_opt.load_state_dict(ckpt["critic_opt"])
+        ctrl.actor_opt.load_state_dict(ckpt["actor_opt"])
     if ctrl.basis_opt is not None and ckpt["basis_opt"] is not None:
         ctrl.basis_opt.load_state_dict(ckpt["basis_opt"])
     ctrl.last = {k: v.to(ctrl.R.device) for k, v in ckpt["last"].items()}
@@ -662,8 +717,7 @@ def compute_metrics(
         "wall_time_s": wall,
         "steps_per_s": steps_per_s,
         "robot_steps_per_s": steps_per_s * B,
-        "critic_weights": ctrl.critic.weight.detach().cpu().tolist(),
-        "actor_weights": ctrl.actor.weight.detach().cpu().tolist(),
+        "controller": type(ctrl).__name__,
         "per_robot": {
             "rms_error_tail": per(rms),
             "max_error_tail": per(mx),
@@ -673,6 +727,9 @@ def compute_metrics(
             "diverged_at": per(diverged_at),
         },
     }
+    if ctrl.critic is not None:
+        out["critic_weights"] = ctrl.critic.weight.detach().cpu().tolist()
+        out["actor_weights"] = ctrl.actor.weight.detach().cpu().tolist()
     optimum = _optimum(cfg, ctrl)
     if optimum is not None:
         w_star = torch.tensor(optimum, dtype=torch.float64)
@@ -688,7 +745,7 @@ def compute_metrics(
 def _optimum(cfg: DictConfig, ctrl: FTADPController) -> list[float] | None:
     """The known optimal weights of the SPEC section 9 checks (``check.optimum``)."""
     check = cfg.get("check")
-    if check is None:
+    if check is None or ctrl.critic is None:
         return None
     if check.optimum == "riccati":
         from scipy.linalg import solve_continuous_are

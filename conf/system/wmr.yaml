@@ -22,3 +22,4 @@ ripple_phase: [0.0, 0.0]          # xi_i, rad
 normal_load: null                 # F_N,i, N (null = m g0 cos(theta_s) / 2)
 delay: 0.5                        # t1, true state delay, s
 D: [[-0.2, 0.0], [0.0, -0.2]]     # delayed coupling h(v) = D tanh(v), 1/s^2 (v row), rad/s^2 (omega row)
+disturbance: null                 # w_ext(t), e.g. {_target_: ftadp_torch.systems.SinusoidDisturbance, amplitude: 0.5}

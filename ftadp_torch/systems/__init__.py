@@ -1,6 +1,7 @@
 """Plants (delay differential equations, batched over robots) and reference generators."""
 
 from .base import DelaySystem
+from .disturbances import SinusoidDisturbance
 from .linear import LinearSystem, VamvoudakisLewis2010
 from .references import ConstantReference, FunctionReference, Reference, SinusoidReference
 from .wmr import WheeledMobileRobot
@@ -14,4 +15,5 @@ __all__ = [
     "SinusoidReference",
     "ConstantReference",
     "FunctionReference",
+    "SinusoidDisturbance",
 ]

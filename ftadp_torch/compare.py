@@ -1,0 +1,130 @@
+"""Compare controllers on the same plant: ``ftadp-compare [options] [overrides]``.
+
+Runs ``ftadp-train -m experiment=compare`` (the controllers x seeds of
+``conf/experiment/compare.yaml``, or those given) into one sweep directory, then writes
+``comparison.md`` and ``comparison.csv`` (each metric as mean +- std over seeds, one row
+per controller) and ``comparison.png`` (the tracking-error norm over time, mean over seeds
+with the min-max band, and the tail RMS per controller).  ``--table-only`` redoes the
+table and plot of an existing sweep.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .sweep import DEFAULT_METRICS, tabulate, to_csv, to_markdown
+
+METRICS = (
+    "rms_error_tail",
+    "max_error_tail",
+    "settling_time.0.05",
+    "settling_time.0.01",
+    "control_energy",
+    "max_abs_u",
+)
+
+
+def run_sweep(out: Path, controllers: str | None, seeds: str | None, jobs: int, extra: list[str]):
+    cmd = [sys.executable, "-m", "ftadp_torch.train", "-m", "experiment=compare"]
+    if controllers:
+        cmd.append(f"controller={controllers}")
+    if seeds:
+        cmd.append(f"trainer.seed={seeds}")
+    if jobs > 1:
+        cmd += ["hydra/launcher=joblib", f"hydra.launcher.n_jobs={jobs}"]
+    cmd += [f"hydra.sweep.dir={out}", "trainer.progress=false", *extra]
+    print("running:", " ".join(cmd), file=sys.stderr)
+    rc = subprocess.call(cmd)
+    if rc != 0:
+        raise SystemExit(f"the sweep failed with exit status {rc}")
+
+
+def _curves(sweep: Path) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """``controller -> [(t [K], mean error norm over the job's robots [K])]``."""
+    out: dict[str, list] = {}
+    for traj in sorted(sweep.rglob("trajectory.npz")):
+        ov_file = traj.parent / ".hydra" / "overrides.yaml"
+        ov = yaml.safe_load(ov_file.read_text()) if ov_file.exists() else []
+        name = dict(o.split("=", 1) for o in ov if "=" in o).get("controller", "default")
+        d = np.load(traj)
+        out.setdefault(name, []).append((d["t"], np.nanmean(d["err"], axis=1)))
+    return out
+
+
+def plot(sweep: Path, rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = _curves(sweep)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [2, 1]})
+    for name, runs in sorted(curves.items()):
+        k = min(len(t) for t, _ in runs)
+        t = runs[0][0][:k]
+        e = np.stack([r[1][:k] for r in runs])
+        (line,) = ax.semilogy(t, e.mean(0), lw=1.2, label=name)
+        ax.fill_between(t, e.min(0), e.max(0), color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("|z| (mean over seeds, min-max band)")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", lw=0.3)
+    names = [str(s.get("controller", "-")) for s, _, _ in rows]
+    mu = [st["rms_error_tail"][0] for _, _, st in rows]
+    sd = [st["rms_error_tail"][1] for _, _, st in rows]
+    bx.bar(range(len(names)), mu, yerr=sd, color="C0", capsize=3)
+    bx.set_yscale("log")
+    bx.set_xticks(range(len(names)), names, rotation=35, ha="right", fontsize=8)
+    bx.set_ylabel("tail RMS of |z| (mean +- std)")
+    fig.suptitle("controllers on the delayed WMR")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write(sweep: Path, metrics=METRICS) -> str:
+    """Table (md, csv) and plot of a comparison sweep; returns the markdown."""
+    rows = tabulate(sweep, metrics, ["controller"])
+    md = to_markdown(rows, metrics)
+    (sweep / "comparison.md").write_text(md)
+    to_csv(rows, sweep / "comparison.csv", metrics)
+    plot(sweep, rows, sweep / "comparison.png")
+    return md
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("overrides", nargs="*", help="Hydra overrides for every job")
+    p.add_argument(
+        "--out", type=Path, default=None, help="the sweep directory (default runs/compare/<time>)"
+    )
+    p.add_argument("--controllers", default=None, help="e.g. ftadp,pi,lqr (default: all six)")
+    p.add_argument("--seeds", default=None, help="e.g. 0,1,2 (default: the experiment's)")
+    p.add_argument("--jobs", type=int, default=1, help="parallel jobs (joblib launcher)")
+    p.add_argument("--table-only", action="store_true", help="only tabulate an existing sweep")
+    p.add_argument("--metrics", nargs="+", default=list(METRICS), help=f"e.g. {DEFAULT_METRICS}")
+    a = p.parse_args(argv)
+    if a.out is None:
+        if a.table_only:
+            p.error("--table-only needs --out")
+        a.out = Path("runs/compare") / time.strftime("%Y-%m-%d_%H-%M-%S")
+    out = a.out.resolve()
+    if not a.table_only:
+        run_sweep(out, a.controllers, a.seeds, a.jobs, a.overrides)
+    try:
+        md = write(out, tuple(a.metrics))
+    except FileNotFoundError as e:
+        p.error(str(e))
+    print(md, end="")
+    print(f"wrote {out / 'comparison.md'}, comparison.csv and comparison.png")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,246 @@
+"""The PI and LQR baselines against closed forms, and every baseline through the trainer."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from scipy.linalg import expm, solve_continuous_are
+from test_train import CONF, ftadp_train, read_metrics
+
+from ftadp_torch.baselines import LQRController, PIController, linearize
+from ftadp_torch.config import validate
+from ftadp_torch.sim import simulate
+from ftadp_torch.systems import (
+    ConstantReference,
+    LinearSystem,
+    SinusoidDisturbance,
+    SinusoidReference,
+    WheeledMobileRobot,
+)
+from ftadp_torch.train import build
+
+
+def test_linearize_a_linear_delay_system_is_exact():
+    A = [[0.0, 1.0], [-2.0, -0.5]]
+    Ad = [[0.1, 0.0], [0.3, -0.2]]
+    B = [[0.0], [1.5]]
+    sys_ = LinearSystem(A, B, delay=0.3, A_delay=Ad)
+    x_op = torch.tensor([0.4, -0.7], dtype=torch.float64)
+    f0, A_l, B_l = linearize(sys_, x_op)
+    A_sum = torch.tensor(A, dtype=torch.float64) + torch.tensor(Ad, dtype=torch.float64)
+    torch.testing.assert_close(A_l, A_sum, rtol=0, atol=1e-14)
+    torch.testing.assert_close(B_l, torch.tensor(B, dtype=torch.float64), rtol=0, atol=1e-14)
+    torch.testing.assert_close(f0, A_sum @ x_op, rtol=0, atol=1e-14)
+
+
+def test_linearize_the_robot_by_hand():
+    """(104) differentiated by hand at (v, omega): the delayed row D sech^2, the
+    centripetal term -2 d_w omega / cos(b_w) on the speed row, the input matrix M^-1 B."""
+    D = [[-0.2, 0.05], [0.1, -0.3]]
+    robot = WheeledMobileRobot(D=D, com_offset=0.05, slip_angle=0.1)
+    v, w = 1.1, -0.4
+    _, A, B = linearize(robot, torch.tensor([v, w], dtype=torch.float64))
+    sech2 = lambda s: 1 / math.cosh(s) ** 2  # noqa: E731
+    expected = [
+        [D[0][0] * sech2(v), D[0][1] * sech2(w) - 2 * 0.05 * w / math.cos(0.1)],
+        [D[1][0] * sech2(v), D[1][1] * sech2(w)],
+    ]
+    torch.testing.assert_close(A, torch.tensor(expected, dtype=torch.float64), rtol=0, atol=1e-14)
+    torch.testing.assert_close(B, robot.Minv_B, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("a,b,q,r", [(1.0, 2.0, 3.0, 0.5), (-0.5, 1.0, 10.0, 1.0)])
+def test_lqr_gain_is_the_scalar_riccati_solution(a, b, q, r):
+    """x' = a x + b u: P = r (a + sqrt(a^2 + b^2 q / r)) / b^2, K = b P / r."""
+    ctrl = LQRController(
+        LinearSystem([[a]], [[b]]), ConstantReference([0.0]), dt=0.01, eps=1e9, Q=q, R=r
+    )
+    P = r * (a + math.sqrt(a * a + b * b * q / r)) / (b * b)
+    assert ctrl.P.item() == pytest.approx(P, rel=1e-12)
+    assert ctrl.K.item() == pytest.approx(b * P / r, rel=1e-12)
+
+
+def _lqr_error(dt):
+    A = np.array([[0.0, 1.0], [-1.0, -0.3]])
+    plant = LinearSystem(A.tolist(), np.eye(2).tolist())
+    ref = SinusoidReference(offset=(0.2, 0.0), amplitude=(0.5, 0.3), frequency=1.5)
+    ctrl = LQRController(plant, ref, dt=dt, eps=1e9, Q=[4.0, 1.0], R=1.0)
+    z0 = np.array([0.5, -0.3])
+    x0 = torch.tensor(z0, dtype=torch.float64) + ref(0.0)[0]
+    traj = simulate(plant, 2.0, dt, history=x0.unsqueeze(0), controller=ctrl)
+    z = (traj.x[-1, 0] - ref(2.0)[0]).numpy()
+    exact = expm((A - ctrl.K.numpy()) * 2.0) @ z0  # with the feed-forward: z' = (A - BK) z
+    return float(np.abs(z - exact).max())
+
+
+def test_lqr_feedforward_gives_the_design_error_dynamics():
+    """On its own (linear, undelayed) model the tracking error of the LQR obeys
+    z' = (A - BK) z exactly in continuous time; the zero-order hold of the input makes the
+    sampled loop first order in dt, so the error to expm((A - BK) t) z0 halves with dt."""
+    e1, e2 = _lqr_error(0.01), _lqr_error(0.005)
+    assert e1 < 1e-2
+    assert e1 / e2 == pytest.approx(2.0, rel=0.1)
+
+
+def _pi_error(dt, a=-0.5, r=1.0, kp=3.0, ki=4.0):
+    plant = LinearSystem([[a]], [[2.0]])
+    ctrl = PIController(plant, ConstantReference([r]), dt=dt, eps=1e9, kp=kp, ki=ki)
+    traj = simulate(plant, 3.0, dt, history=torch.zeros(1, 1, dtype=torch.float64), controller=ctrl)
+    # z' = a z + a r - kp z - ki q, q' = z: a linear system in (z, q, 1)
+    M = np.array([[a - kp, -ki, a * r], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    exact = (expm(M * 3.0) @ np.array([-r, 0.0, 1.0]))[0]
+    return abs(float(traj.x[-1, 0, 0]) - r - exact)
+
+
+def test_pi_matches_its_closed_loop_and_rejects_the_drift():
+    e1, e2 = _pi_error(0.01), _pi_error(0.005)
+    assert e1 < 1e-2
+    assert e1 / e2 == pytest.approx(2.0, rel=0.1)
+    # the constant drift a r is rejected: with ki = 0 the error settles at a r / (kp - a)
+    # (= -0.143 here), with the integral it goes to zero
+    p_only = _pi_error(0.005, ki=0.0)
+    assert p_only < 1e-2  # the same closed form holds for the P law
+    plant = LinearSystem([[-0.5]], [[2.0]])
+    for ki, z_inf in ((0.0, -0.5 / 3.5), (4.0, 0.0)):
+        ctrl = PIController(plant, ConstantReference([1.0]), dt=0.005, eps=1e9, kp=3.0, ki=ki)
+        x = simulate(plant, 30.0, 0.005, history=torch.zeros(1, 1), controller=ctrl).x
+        # the equilibria of the sampled loop are the continuous ones; transients ~e^-50
+        assert float(x[-1, 0, 0]) - 1.0 == pytest.approx(z_inf, abs=1e-9)
+
+
+def test_pi_anti_windup_and_state_round_trip():
+    plant = LinearSystem([[0.0]], [[1.0]])
+    ctrl = PIController(plant, ConstantReference([0.0]), dt=0.1, eps=1.0, kp=1.0, ki=1.0)
+    ctrl.reset(2, 0.0)
+    y = torch.tensor([[100.0], [0.5]], dtype=torch.float64)
+    u = ctrl(0.0, y)
+    assert u[0].item() == -1.0  # clipped
+    assert u[1].item() == pytest.approx(-0.5)
+    torch.testing.assert_close(ctrl.integral, torch.tensor([[0.0], [0.05]], dtype=torch.float64))
+    state = ctrl.buffers_state()
+    other = PIController(plant, ConstantReference([0.0]), dt=0.1, eps=1.0, kp=1.0, ki=1.0)
+    other.reset(2, 0.0)
+    other.load_buffers_state(state)
+    torch.testing.assert_close(other(0.1, y), ctrl(0.1, y))
+
+
+def test_bad_baseline_arguments_raise():
+    plant, ref = LinearSystem([[0.0]], [[1.0]]), ConstantReference([0.0])
+    with pytest.raises(ValueError, match="kp"):
+        PIController(plant, ref, dt=0.1, eps=1.0, kp=-1.0)
+    with pytest.raises(ValueError, match="operating_point"):
+        LQRController(plant, ref, dt=0.1, eps=1.0, operating_point=[1.0, 2.0])
+    with pytest.raises(ValueError, match="eps"):
+        LQRController(plant, ref, dt=0.1, eps=0.0)
+
+
+def _compose(*overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+def test_lqr_initial_weights_give_the_lqr_policy():
+    """``init: lqr`` (controller=asymptotic_l1zero): for small errors the ADP's first
+    input is the discounted LQR law -R^-1 G^T P z of its own cost (tanh(a) = a (1 + O(a^2)))."""
+    cfg = validate(_compose("controller=asymptotic_l1zero"))
+    run = build(cfg)
+    ctrl = run.controller
+    robot = WheeledMobileRobot()
+    xd = SinusoidReference()(0.0)
+    _, A, B = linearize(robot, xd[0])
+    P = solve_continuous_are(A.numpy() - 0.05 * np.eye(2), B.numpy(), np.eye(2), np.eye(2))
+    z = torch.tensor([[1e-4, -2e-4]], dtype=torch.float64)
+    u = ctrl(0.0, xd + z)
+    expected = -(B.numpy().T @ P @ z[0].numpy())
+    np.testing.assert_allclose(u[0].numpy(), expected, rtol=1e-6)
+
+
+def test_disturbance_enters_the_plant_not_the_model():
+    d = SinusoidDisturbance(amplitude=[0.5, 0.2], frequency=[1.0, 2.0], phase=0.3, bias=0.1)
+    robot, bare = WheeledMobileRobot(disturbance=d), WheeledMobileRobot()
+    x = torch.tensor([[1.0, 0.2, 0.0, 0.0, 0.1, 0.3, 0.4]], dtype=torch.float64)
+    xd, u = x[:, :2] * 0.9, torch.tensor([[0.5, -0.5]], dtype=torch.float64)
+    t = 0.7
+    diff = robot.f(t, x, xd, u) - bare.f(t, x, xd, u)
+    expected = [0.5 * math.sin(0.7 + 0.3) + 0.1, 0.2 * math.sin(1.4 + 0.3) + 0.1]
+    torch.testing.assert_close(diff[0, :2], torch.tensor(expected, dtype=torch.float64))
+    assert bool((diff[0, 2:] == 0).all())
+    run = build(validate(_compose("experiment=robust_disturbance", "trainer.t_final=0.1")))
+    assert isinstance(run.plant.disturbance, SinusoidDisturbance)
+    assert run.controller.nominal.disturbance is None
+
+
+BASELINES = ["pi", "lqr", "undelayed", "asymptotic", "asymptotic_l1zero"]
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_baseline_through_ftadp_train(tmp_path, name):
+    run = tmp_path / name
+    tb = ["logger.histograms_every=100"] if name == "pi" else ["logger=none"]
+    ftadp_train(run, f"controller={name}", "trainer.t_final=0.2", "trainer.batch_size=2", *tb)
+    m = read_metrics(run)
+    assert m["status"] == "ok"
+    assert m["max_abs_u_all"] <= 10.0
+    assert math.isfinite(m["rms_error_tail"])
+    learns = name not in ("pi", "lqr")
+    assert ("critic_weights" in m) == learns
+    expected = {"pi": "PIController", "lqr": "LQRController"}.get(name, "FTADPController")
+    assert m["controller"] == expected
+    figs = {p.name for p in (run / "figures").glob("*.png")}
+    assert ("fig6_critic.png" in figs) == learns and "fig4_errors.png" in figs
+    assert (run / "checkpoint.pt").exists() and (run / "trajectory.npz").exists()
+    if name == "pi":
+        from test_train import tb_scalars
+
+        tags = tb_scalars(run).Tags()["scalars"]
+        assert "tracking/error_norm" in tags and "control/utility" in tags
+        assert not any(t.startswith("critic/") for t in tags)
+    if name == "undelayed":
+        cfg = validate(_compose("controller=undelayed"))
+        ctrl = build(cfg).controller
+        assert ctrl.delay_estimate == 0.0 and ctrl.critic.inputs == ("z",)
+
+
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        ("controller.kp=-1", "controller.kp"),
+        ("controller.ki=[1,2,3]", "controller.ki"),
+        ("+controller.b=0.7", "controller.b"),
+        ("controller.eps=0", "controller.eps"),
+    ],
+)
+def test_bad_baseline_value_is_one_line_exit_2(tmp_path, override, key):
+    proc = ftadp_train(tmp_path / "r", "controller=pi", override, check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0], proc.stderr
+
+
+def test_comparison_on_a_tiny_multirun(tmp_path):
+    out = tmp_path / "cmp"
+    cmd = [sys.executable, "-m", "ftadp_torch.compare", "--out", str(out)]
+    cmd += ["--controllers", "ftadp,pi", "--seeds", "0,1"]
+    cmd += ["trainer.t_final=0.2", "logger=none", "trainer.figures=false"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    md = (out / "comparison.md").read_text()
+    rows = [line for line in md.splitlines()[2:] if line.startswith("|")]
+    assert [r.split("|")[1].strip() for r in rows] == ["ftadp", "pi"]
+    assert (out / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the table's mean is the mean over the two seeds' metrics.json
+    import yaml
+
+    vals = []
+    for f in out.rglob("metrics.json"):
+        ov = yaml.safe_load((f.parent / ".hydra" / "overrides.yaml").read_text())
+        if "controller=pi" in ov:
+            vals.append(json.loads(f.read_text())["rms_error_tail"])
+    assert len(vals) == 2
+    cell = rows[1].split("|")[3].strip()
+    assert cell.startswith(f"{np.mean(vals):.4g} ± ")
