@@ -67,23 +67,50 @@ def state_bytes(sim: Simulator) -> int:
     return sum(t.numel() * t.element_size() for t in tensors if t is not None)
 
 
-def time_torch(batch: int, steps: int, device: str, dtype: torch.dtype) -> dict:
+def time_torch(
+    batch: int,
+    steps: int,
+    device: str,
+    dtype: torch.dtype,
+    backend: str = "eager",
+    chunk: int = 5,
+) -> dict:
+    """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
+    (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (chunks of ``chunk``
+    steps through ``torch.compile``; the first chunk, which compiles, is timed apart)."""
+    from .fused import FusedLoop
+
     sim = torch_loop(batch, device, dtype)
-    for _ in range(min(50, steps)):  # warm-up
-        sim.step()
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    warm = 0.0
+    if backend == "eager":
+        advance = lambda k: [sim.step() for _ in range(k)]  # noqa: E731
+        unit = 1
+    else:
+        loop = FusedLoop(sim, compile=backend == "compiled", chunk=chunk)
+        advance, unit = loop.advance, chunk if backend == "compiled" else 10
+    t0 = time.perf_counter()
+    advance(unit)  # warm-up (the compilation)
+    sync()
+    warm = time.perf_counter() - t0
+    for _ in range(max(1, 50 // unit)):
+        advance(unit)
+    steps = max(unit, steps // unit * unit)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
     sync()
     t0 = time.perf_counter()
-    for _ in range(steps):
-        sim.step()
+    with torch.no_grad():
+        for _ in range(steps // unit):
+            advance(unit)
     sync()
     wall = time.perf_counter() - t0
     out = {
+        "backend": backend,
         "batch": batch,
         "steps": steps,
         "wall_s": wall,
+        "warmup_s": warm,
         "steps_per_s": steps / wall,
         "robot_steps_per_s": steps * batch / wall,
         "state_MiB": state_bytes(sim) / 2**20,
@@ -238,6 +265,18 @@ def main(argv=None) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument(
+        "--backends",
+        nargs="+",
+        default=["eager", "fused", "compiled"],
+        choices=["eager", "fused", "compiled"],
+    )
+    p.add_argument(
+        "--compile-chunk",
+        type=int,
+        default=5,
+        help="steps per compiled graph (0 = skip the compiled rows); compiled on first use",
+    )
     p.add_argument("--json", default="bench.json")
     a = p.parse_args(argv)
     if a.threads:
@@ -253,22 +292,41 @@ def main(argv=None) -> None:
     if a.device.startswith("cuda"):
         results["gpu"] = torch.cuda.get_device_name()
     results["numpy_B1"] = time_numpy(a.steps)
-    results["torch_B1"] = time_torch(1, a.steps, a.device, dtype)
-    results["torch_batches"] = [time_torch(b, a.batch_steps, a.device, dtype) for b in a.sizes]
+    runs = []
+    for backend in a.backends:
+        if backend == "compiled" and not a.compile_chunk:
+            continue
+        sizes = [1] + (a.sizes if backend != "compiled" else a.sizes[-1:])
+        for b in sizes:
+            runs.append(
+                time_torch(
+                    b,
+                    a.steps if b == 1 else a.batch_steps,
+                    a.device,
+                    dtype,
+                    backend,
+                    a.compile_chunk,
+                )
+            )
+    results["torch"] = runs
     results["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     base = results["numpy_B1"]["steps_per_s"]
     print(
         f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
         f"{a.device}, {a.dtype}"
     )
-    print(f"{'loop':<22}{'B':>6}{'steps/s':>12}{'robot-steps/s':>16}{'x NumPy':>10}{'MiB':>9}")
-    rows = [("numpy per-step", results["numpy_B1"])] + [("torch eager", results["torch_B1"])]
-    rows += [("torch eager batch", r) for r in results["torch_batches"]]
+    head = f"{'loop':<24}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
+    print(head + f"{'MiB':>8}{'warm-up s':>11}")
+    rows = [("numpy per-step", results["numpy_B1"])]
+    rows += [(f"torch {r['backend']}", r) for r in runs]
     for name, r in rows:
         rs = r.get("robot_steps_per_s", r["steps_per_s"])
+        if r.get("backend") == "compiled":
+            name += f" (chunk {a.compile_chunk})"
         print(
-            f"{name:<22}{r['batch']:>6}{r['steps_per_s']:>12.0f}{rs:>16.3g}"
-            f"{rs / base:>10.2f}{r.get('state_MiB', float('nan')):>9.1f}"
+            f"{name:<24}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
+            f"{rs / base:>9.2f}{r.get('state_MiB', float('nan')):>8.1f}"
+            f"{r.get('warmup_s', float('nan')):>11.2f}"
         )
     print(f"peak RSS {results['peak_rss_MiB']:.0f} MiB")
     with open(a.json, "w") as f:

@@ -121,6 +121,8 @@ class TrainerConfig:
     x0: list | None = None  # initial controlled state, None = zeros
     x0_spread: float = 0.0  # half-width of U(-s, s) added per robot
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
+    backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
+    compile_chunk: int = 5  # steps per compiled graph (backend=compiled)
     progress: bool = True
     figures: bool = True
     divergence_threshold: float = 1e6
@@ -136,6 +138,7 @@ class LoggerConfig:
 
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
+BACKENDS = ("auto", "eager", "fused", "compiled")
 
 
 def _merge(schema: type, node: Any, key: str) -> DictConfig:
@@ -241,6 +244,17 @@ def validate(
     if t.method not in INTEGRATORS:
         raise ConfigError("trainer.method", t.method, f"must be one of {', '.join(INTEGRATORS)}")
     check_device("trainer.device", t.device)
+    if t.backend not in BACKENDS:
+        raise ConfigError("trainer.backend", t.backend, f"must be one of {', '.join(BACKENDS)}")
+    if t.compile_chunk < 1:
+        raise ConfigError("trainer.compile_chunk", t.compile_chunk, "must be an integer >= 1")
+    events = math.gcd(t.record_every, t.log_every, t.checkpoint_every or t.record_every)
+    if t.backend == "compiled" and events % t.compile_chunk:
+        raise ConfigError(
+            "trainer.compile_chunk",
+            t.compile_chunk,
+            f"must divide record_every, log_every and checkpoint_every (their gcd is {events})",
+        )
     _num("trainer.x0_spread", t.x0_spread, 0)
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)

@@ -384,16 +384,30 @@ def train(cfg: DictConfig) -> dict:
     ck_every = t_cfg.checkpoint_every
     loop_t0, loop_steps = None, 0
     thr = float(t_cfg.divergence_threshold)
+    fused, backend = _backend(cfg, sim)
+    # the fused loop runs whole intervals between the loop's events (records, logs, ...)
+    chunk = math.gcd(rec_every, log_every, ck_every or rec_every)  # compile_chunk divides it
+    compile_s = 0.0
     try:
-        for step in range(start, run.steps):
-            u = sim.step()
-            energy.add_((u * u).sum(-1), alpha=dt)
-            torch.maximum(max_u, u.abs().amax(-1), out=max_u)
-            k = step + 1
-            if loop_t0 is None:
-                loop_t0 = time.perf_counter()  # the first step (warm-up) is not timed
+        step = start
+        while step < run.steps:
+            if fused is None:
+                u = sim.step()
+                energy.add_((u * u).sum(-1), alpha=dt)
+                torch.maximum(max_u, u.abs().amax(-1), out=max_u)
+                k = step + 1
             else:
-                loop_steps += 1
+                c = min(chunk - step % chunk, run.steps - step)
+                t_c = time.perf_counter()
+                u = fused.advance(c, energy, max_u)
+                if loop_t0 is None:
+                    compile_s = time.perf_counter() - t_c
+                k = step + c
+            if loop_t0 is None:
+                loop_t0 = time.perf_counter()  # the first step/chunk (warm-up) is not timed
+            else:
+                loop_steps += k - step
+            step = k
             if k % rec_every == 0:
                 rec.record(sim.t, sim.x, ctrl.reference(sim.t), u, *_weights(ctrl, sim.x), n)
             if k % log_every == 0 or k == run.steps:
@@ -450,6 +464,8 @@ def train(cfg: DictConfig) -> dict:
         state_names=np.array(plant.state_names),
         state_units=np.array(plant.state_units),
     )
+    metrics["backend"] = backend
+    metrics["warmup_s"] = compile_s  # the first chunk (the compilation with backend=compiled)
     save_json(run_dir / "metrics.json", metrics)
     if t_cfg.figures and rec.k > 1:
         from .plots import save_figures
@@ -476,6 +492,25 @@ def train(cfg: DictConfig) -> dict:
         print(f"every robot diverged; the last good checkpoint is in {run_dir}", file=sys.stderr)
         raise SystemExit(3)
     return metrics
+
+
+def _backend(cfg: DictConfig, sim: Simulator):
+    """``(FusedLoop or None, the backend used)`` for ``trainer.backend``: ``auto`` takes the
+    fused loop where it supports the run (:meth:`FusedLoop.supports`), else the eager one;
+    ``fused``/``compiled`` on a run it does not support is a config error with the reason."""
+    from .fused import FusedLoop
+
+    want = cfg.trainer.backend
+    if want == "eager":
+        return None, "eager"
+    why = FusedLoop.supports(sim)
+    if why:
+        if want == "auto":
+            return None, "eager"
+        raise ConfigError("trainer.backend", want, f"not for this run: {why}; use eager or auto")
+    compiled = want == "compiled"
+    fused = FusedLoop(sim, compile=compiled, chunk=int(cfg.trainer.compile_chunk))
+    return fused, "compiled" if compiled else "fused"
 
 
 def _weights(ctrl, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -23,7 +23,12 @@ def test_numpy_baseline_is_the_same_workload():
 
 def test_bench_writes_its_table(tmp_path, capsys):
     out = tmp_path / "b.json"
-    main(["--sizes", "4", "--steps", "20", "--batch-steps", "10", "--json", str(out)])
+    main(
+        ["--sizes", "4", "--steps", "20", "--batch-steps", "10", "--json", str(out)]
+        + ["--backends", "eager", "fused"]
+    )
     res = json.loads(out.read_text())
-    assert res["torch_batches"][0]["batch"] == 4 and res["numpy_B1"]["steps_per_s"] > 0
+    rows = [(r["backend"], r["batch"]) for r in res["torch"]]
+    assert rows == [("eager", 1), ("eager", 4), ("fused", 1), ("fused", 4)]
+    assert res["numpy_B1"]["steps_per_s"] > 0 and all(r["finite"] for r in res["torch"])
     assert "robot-steps/s" in capsys.readouterr().out

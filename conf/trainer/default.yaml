@@ -12,6 +12,8 @@ resume: null         # a run directory to continue
 x0: null             # initial controlled state, null = zeros (units of the plant)
 x0_spread: 0.0       # each robot adds U(-s, s) per state
 num_threads: null     # torch threads; null = 1 below 256 robots
+backend: auto         # auto (fused where supported) | eager | fused | compiled
+compile_chunk: 5      # steps per torch.compile graph (backend=compiled; compiled once, cached)
 progress: true
 figures: true
 divergence_threshold: 1.0e6

@@ -1,0 +1,127 @@
+"""The fused (and compiled) closed loop equals the generic one."""
+
+import pytest
+import torch
+from helpers import noise, wmr_controller
+
+from ftadp_torch.bench import torch_loop
+from ftadp_torch.fused import FusedLoop
+from ftadp_torch.sim import Simulator
+
+
+def _pair(batch=3, delay=0.5, **kw):
+    """Two identical (simulator, controller) runs from distinct random initial states."""
+    x0 = torch.rand(batch, 2, generator=torch.Generator().manual_seed(1)) * 0.4
+    sims = []
+    for _ in range(2):
+        plant, ctrl = wmr_controller(batch=batch, delay=delay, **kw)
+        sims.append(Simulator(plant, 1e-3, history=x0.clone(), controller=ctrl))
+    return sims
+
+
+def _assert_same(a: Simulator, b: Simulator, tol: float) -> None:
+    ca, cb = a.controller, b.controller
+    assert (a.n, a.buffer.count, ca.count, ca.r_buf.count) == (
+        b.n,
+        b.buffer.count,
+        cb.count,
+        cb.r_buf.count,
+    )
+    for x, y in (
+        (a.x, b.x),
+        (ca.critic.weight, cb.critic.weight),
+        (ca.actor.weight, cb.actor.weight),
+        (a.buffer.values, b.buffer.values),
+        (a.buffer.rates, b.buffer.rates),
+        (ca.psi_buf.values, cb.psi_buf.values),
+        (ca.gamma_buf.values, cb.gamma_buf.values),
+        (ca.r_buf.values, cb.r_buf.values),
+        (a.u, b.u),
+    ):
+        torch.testing.assert_close(x, y, rtol=tol, atol=tol)
+    assert set(ca.last) == set(cb.last)
+    for key in ca.last:
+        torch.testing.assert_close(ca.last[key], cb.last[key], rtol=tol, atol=tol)
+
+
+CASES = {
+    "default": {},
+    "estimate_differs": {"delay_estimate": 0.3},
+    "no_estimate": {"delay_estimate": 0.0},
+    "leak_to_critic": {"eta": 0.5, "actor_leak_target": "critic"},
+    "delayed_cost": {"Q_delay": 0.5},
+    "one_step_delay": {"delay_estimate": 1e-3},
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_fused_equals_the_generic_loop(case):
+    """With b = 1 the loop is Lipschitz, and the fused step does the same operations, a
+    few summed in another order (acceleration terms up to ~50 m/s^2: ~50 * 2.2e-16 = 1e-14
+    per step): equal to 1e-12 past the IRL window (50 steps) and the delay (500 steps),
+    chunked at uneven lengths."""
+    a, b = _pair(b=1.0, **CASES[case])
+    fused = FusedLoop(b)
+    with torch.no_grad():
+        for _ in range(620):
+            a.step()
+    for k in (1, 7, 100, 512):
+        fused.advance(k)
+    _assert_same(a, b, 1e-12)
+
+
+def test_fused_equals_the_generic_loop_with_the_finite_time_term():
+    """With b < 1, sig(z)^(2b-1) has an infinite slope at z = 0: once the error reaches
+    the band where the sampled loop chatters (|z| ~ 1e-3, after ~0.15 s here), rounding
+    decides signs and two correct runs part within that band.  Before it the loop is
+    Lipschitz and the two agree as with b = 1."""
+    a, b = _pair(delay_estimate=0.3)
+    fused = FusedLoop(b)
+    with torch.no_grad():
+        for _ in range(100):
+            a.step()
+    fused.advance(100)
+    assert float(a.controller.last["z"].abs().min()) > 1e-2  # not yet in the band
+    _assert_same(a, b, 1e-12)
+
+
+def test_fused_on_the_whole_gamma_and_a_frozen_robot():
+    a, b = torch_loop(4, "cpu", torch.float64), torch_loop(4, "cpu", torch.float64)
+    mask = torch.tensor([True, False, True, True])
+    for s in (a, b):
+        s.controller.diverged_mask = mask
+        s.controller.b = 1.0  # Lipschitz (see the test above)
+    fused = FusedLoop(b)
+    with torch.no_grad():
+        for _ in range(560):
+            a.step()
+    fused.advance(560)
+    _assert_same(a, b, 1e-12)
+    w0 = torch_loop(4, "cpu", torch.float64).controller.actor.weight[1]
+    assert torch.equal(b.controller.actor.weight[1], w0)  # the frozen robot did not learn
+
+
+def test_compiled_chunks_equal_the_generic_loop():
+    """torch.compile may reorder floating-point sums: each step then differs by a few ulp,
+    and the (b = 1, Lipschitz) loop amplifies a perturbation by at most exp(L t), with
+    L ~ eps Xi_i l1_i |G_i| over both wheels: 0.4 * 100 * 1 = 40 1/s (speed) and
+    1.98 * 5 * 5 = 50 1/s (yaw): over 0.2 s e^10 ~ 2e4 times
+    ulp-level errors (~1e-14 on accelerations up to 50), i.e. < 1e-10."""
+    a, b = _pair(batch=2, b=1.0)
+    fused = FusedLoop(b, compile=True, chunk=1)
+    with torch.no_grad():
+        for _ in range(200):
+            a.step()
+    fused.advance(200)
+    _assert_same(a, b, 1e-10)
+
+
+def test_supports_names_what_it_cannot_run():
+    (sim, _) = _pair(batch=1, probing=noise())
+    assert "probing" in FusedLoop.supports(sim)
+    (sim, _) = _pair(batch=1, delay=0.3305)
+    assert "delay" in FusedLoop.supports(sim)
+    (sim, _) = _pair(batch=1, mode="sampled")
+    assert "sampled" in FusedLoop.supports(sim)
+    with pytest.raises(ValueError, match="sampled"):
+        FusedLoop(sim)
