@@ -140,7 +140,8 @@ class FusedLoop:
     def _mm(self, a: Tensor, b: Tensor) -> Tensor:
         """``a @ b`` for a small constant ``b [k, j]``; compiled, as a fused multiply-sum
         (an external matmul kernel per product would dominate a one-robot step)."""
-        return (a.unsqueeze(-1) * b).sum(-2) if torch.compiler.is_compiling() else a @ b
+        small = a.shape[-2] <= 64  # static under torch.compile: decided when tracing
+        return (a.unsqueeze(-1) * b).sum(-2) if small and torch.compiler.is_compiling() else a @ b
 
     def _f(self, x: Tensor, x_del: Tensor, u: Tensor) -> Tensor:
         """(104) and the kinematics, as :meth:`WheeledMobileRobot.f`."""

@@ -125,3 +125,34 @@ def test_supports_names_what_it_cannot_run():
     assert "sampled" in FusedLoop.supports(sim)
     with pytest.raises(ValueError, match="sampled"):
         FusedLoop(sim)
+
+
+def test_trainer_backends_agree_and_report(tmp_path):
+    from test_train import ftadp_train, read_metrics
+
+    common = ["trainer.t_final=0.1", "trainer.batch_size=2", "logger=none"]
+    common += ["trainer.figures=false", "trainer.x0_spread=0.1"]
+    out = {}
+    for backend in ("eager", "auto"):
+        ftadp_train(tmp_path / backend, f"trainer.backend={backend}", *common)
+        out[backend] = read_metrics(tmp_path / backend)
+    assert out["eager"]["backend"] == "eager" and out["auto"]["backend"] == "fused"
+    for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u"):
+        assert out["auto"][key] == pytest.approx(out["eager"][key], rel=1e-12)
+    torch.testing.assert_close(
+        torch.tensor(out["auto"]["actor_weights"]),
+        torch.tensor(out["eager"]["actor_weights"]),
+        rtol=1e-12,
+        atol=1e-12,
+    )
+    # a run the fused loop cannot take: auto falls back, an explicit request is refused
+    ftadp_train(tmp_path / "probe", "controller.probing.amplitude=0.5", *common)
+    assert read_metrics(tmp_path / "probe")["backend"] == "eager"
+    for bad, key in (
+        (["trainer.backend=fused", "controller.probing.amplitude=0.5"], "trainer.backend"),
+        (["trainer.backend=compiled", "trainer.compile_chunk=3"], "trainer.compile_chunk"),
+        (["trainer.backend=jit"], "trainer.backend"),
+    ):
+        proc = ftadp_train(tmp_path / "bad", *bad, *common, check=False)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and key in lines[0], proc.stderr
