@@ -210,6 +210,7 @@ class FTADPController(nn.Module):
         self.register_buffer("Rinv", torch.linalg.inv(R_m))
         self.register_buffer("Q1", Q1)
         self.register_buffer("Q2", Q2)
+        self.has_q2 = bool(Q2.any())  # decided once: a test of a device tensor would sync
         self.register_buffer("window_c", window_weights(steps, self.dt, self.chi))
         self.discount_T = math.exp(-self.chi * self.window)
         self.share_basis = actor.basis is critic.basis and actor.inputs == critic.inputs
@@ -332,7 +333,7 @@ class FTADPController(nn.Module):
             u = u_hat
         # the utility of the actor's input u_hat, as (64) has it (not of the probed u)
         r = quadratic(z, self.Q1) + saturation_cost(u_hat, self.eps, self.R)
-        if self.Q2.any():
+        if self.has_q2:
             r = r + quadratic(z_del, self.Q2)
         self.gamma_buf.push(G)
         self.r_buf.push(r.unsqueeze(-1))

@@ -95,6 +95,7 @@ class FusedLoop:
         self.mask_ones = torch.ones(x.shape[0], dtype=torch.bool, device=device)
         self.zero = torch.zeros((), dtype=dtype, device=device)
         self._compiled: dict[int, Callable] = {}
+        self._n_host, self._n_dev = -1, torch.zeros((), dtype=torch.long, device=device)
         self.compile = bool(compile)
         if int(chunk) < 1:
             raise ValueError(f"chunk must be >= 1 steps, got {chunk}")
@@ -285,9 +286,12 @@ class FusedLoop:
             ctrl.critic.weight,
             ctrl.actor.weight,
         )
-        for i in range(k // size):
-            n = torch.tensor(sim.n + i * size, device=x.device)
-            x, u, z, r, z_B, z_u, value = fn(n, x, *bufs, mask, energy, max_u)
+        if self._n_host != sim.n:  # the step counter lives on the device (no copy per chunk)
+            self._n_dev = torch.tensor(sim.n, device=x.device)
+        for _ in range(k // size):
+            x, u, z, r, z_B, z_u, value = fn(self._n_dev, x, *bufs, mask, energy, max_u)
+            self._n_dev = self._n_dev + size
+        self._n_host = sim.n + k
         sim.x, sim.u = x, u
         sim.n += k
         sim.buffer.count += k
