@@ -40,6 +40,7 @@ from .optim import critic_irl_rate
 from .sim import Simulator
 from .sim.integrators import RK4
 from .systems import SinusoidReference, WheeledMobileRobot
+from .systems.base import small_matmul
 
 
 def _row(buf: Tensor, i: Tensor) -> Tensor:
@@ -138,24 +139,6 @@ class FusedLoop:
         return ""
 
     # ----------------------------------------------------------------- the step
-    def _mm(self, a: Tensor, b: Tensor) -> Tensor:
-        """``a @ b`` for a small constant ``b [k, j]``; compiled, as a fused multiply-sum
-        (an external matmul kernel per product would dominate a one-robot step)."""
-        small = a.shape[-2] <= 64  # static under torch.compile: decided when tracing
-        return (a.unsqueeze(-1) * b).sum(-2) if small and torch.compiler.is_compiling() else a @ b
-
-    def _f(self, x: Tensor, x_del: Tensor, u: Tensor) -> Tensor:
-        """(104) and the kinematics, as :meth:`WheeledMobileRobot.f`."""
-        p = self.plant
-        v, omega, phi = x[:, 0:1], x[:, 1:2], x[:, 4:5]
-        ripple = torch.cos(x[:, 5:7] * p.ripple_lugs - p.ripple_phase)
-        mm = self._mm
-        acc = p._acc_const + mm(u, p._g_T) + mm(ripple, p._ripple_T) + mm(torch.tanh(x_del), p._D_T)
-        drag = (v * p.v_coeff + omega * omega * p.omega2_coeff) * p._minv0
-        acc = acc - torch.cat((drag, torch.zeros_like(drag)), dim=-1)
-        kin = torch.cat((v * torch.cos(phi), v * torch.sin(phi), omega), dim=-1)
-        return torch.cat((acc, kin, mm(x[:, :2], p.wheel_rate)), dim=-1)
-
     def _step(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
         """One step at grid index ``n`` (a 0-d int64 tensor); mutates the buffers and
         weights in place and returns the new ``x`` and the step's logged values."""
@@ -183,7 +166,7 @@ class FusedLoop:
         )  # d phi_j / d g_a = g_b and / d g_b = g_a
         phi = Pb * Pa
         W = torch.stack((w_c, w_a))  # [2, B, l]
-        mm = self._mm
+        mm = small_matmul
         grad = mm(W * Pa, self.Sa) + mm(W * Pb, self.Sb)  # [2, B, n]
         ft = sig(z, 2 * ctrl.b - 1) * ctrl.l1
         A = mm(grad + ft, self.XiT).clamp(-ctrl.a_max, ctrl.a_max)  # [2, B, m]
@@ -227,7 +210,7 @@ class FusedLoop:
         pre = n < K  # the look-ups of k1 and k2/k3 fall before t_start
         j1 = n - K
         d1 = torch.where(pre, h0, _row(hx, torch.clamp(j1, min=0) % cap))
-        k1 = self._f(x, d1, u)
+        k1 = self.plant.f(t, x, d1, u)
         idx = (n % cap).reshape(1)
         hx.index_copy_(0, idx, y.unsqueeze(0))
         hf.index_copy_(0, idx, k1[:, :2].unsqueeze(0))
@@ -236,9 +219,9 @@ class FusedLoop:
         dm = torch.where(pre, h0, herm)
         d4 = torch.where(n + 1 < K, h0, _row(hx, torch.clamp(j1 + 1, min=0) % cap))
         hstep = 0.5 * dt
-        k2 = self._f(x + hstep * k1, dm, u)
-        k3 = self._f(x + hstep * k2, dm, u)
-        k4 = self._f(x + dt * k3, d4, u)
+        k2 = self.plant.f(t, x + hstep * k1, dm, u)
+        k3 = self.plant.f(t, x + hstep * k2, dm, u)
+        k4 = self.plant.f(t, x + dt * k3, d4, u)
         x_new = x + (dt / 6.0) * ((k2 + k3) * 2.0 + k1 + k4)
         if energy is not None:
             energy.add_((u * u).sum(-1), alpha=dt)

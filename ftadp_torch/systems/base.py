@@ -111,3 +111,13 @@ def as_matrix(value: float | Sequence | Tensor, rows: int, cols: int, name: str)
     if tuple(t.shape) != (rows, cols):
         raise ValueError(f"{name} must be {rows}x{cols}, got shape {list(t.shape)}")
     return t
+
+
+def small_matmul(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b`` for a small constant ``b [k, j]`` (``a [..., B, k]``).  Under
+    :func:`torch.compile` with a small batch it is a multiply-sum that the compiler fuses
+    with its neighbours (an external matmul kernel per product dominates a one-robot
+    step); otherwise the matmul itself.  The batch size is static when tracing."""
+    if torch.compiler.is_compiling() and a.shape[-2] <= 64:
+        return (a.unsqueeze(-1) * b).sum(-2)
+    return a @ b

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .base import DelaySystem, as_matrix
+from .base import DelaySystem, as_matrix, small_matmul
 
 
 class WheeledMobileRobot(DelaySystem):
@@ -214,14 +214,16 @@ class WheeledMobileRobot(DelaySystem):
         form of the same drift."""
         v, omega, phi = x[:, 0:1], x[:, 1:2], x[:, 4:5]
         ripple = torch.cos(x[:, 5:7] * self.ripple_lugs - self.ripple_phase)
-        acc = torch.addmm(self._acc_const, u, self._g_T)
-        acc.addmm_(ripple, self._ripple_T).addmm_(torch.tanh(x_delayed), self._D_T)
+        mm = small_matmul
+        acc = mm(u, self._g_T) + self._acc_const
+        acc += mm(ripple, self._ripple_T)
+        acc += mm(torch.tanh(x_delayed), self._D_T)
         drag = v * self.v_coeff + omega * omega * self.omega2_coeff
         acc[:, 0:1].sub_(drag, alpha=self._minv0)
         if self.disturbance is not None:
             acc = acc + self.disturbance(t)
         return torch.cat(
-            (acc, v * torch.cos(phi), v * torch.sin(phi), omega, x[:, :2] @ self.wheel_rate),
+            (acc, v * torch.cos(phi), v * torch.sin(phi), omega, mm(x[:, :2], self.wheel_rate)),
             dim=-1,
         )
 
