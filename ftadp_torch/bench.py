@@ -275,7 +275,8 @@ def main(argv=None) -> None:
         "--compile-chunk",
         type=int,
         default=5,
-        help="steps per compiled graph (0 = skip the compiled rows); compiled on first use",
+        help="steps per compiled graph for one robot (0 = skip the compiled rows; the batch "
+        "row uses 1); compiled on first use, cached on disk",
     )
     p.add_argument("--json", default="bench.json")
     a = p.parse_args(argv)
@@ -305,7 +306,7 @@ def main(argv=None) -> None:
                     a.device,
                     dtype,
                     backend,
-                    a.compile_chunk,
+                    a.compile_chunk if b == 1 else 1,  # a batch step outweighs the call
                 )
             )
     results["torch"] = runs
@@ -322,7 +323,7 @@ def main(argv=None) -> None:
     for name, r in rows:
         rs = r.get("robot_steps_per_s", r["steps_per_s"])
         if r.get("backend") == "compiled":
-            name += f" (chunk {a.compile_chunk})"
+            name += f" (chunk {a.compile_chunk if r['batch'] == 1 else 1})"
         print(
             f"{name:<24}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
             f"{rs / base:>9.2f}{r.get('state_MiB', float('nan')):>8.1f}"

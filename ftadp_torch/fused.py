@@ -82,9 +82,13 @@ class FusedLoop:
         Sa = (ia.unsqueeze(1) == torch.tensor(zpos, device=device)).to(dtype)  # [l, n]
         Sb = (ib.unsqueeze(1) == torch.tensor(zpos, device=device)).to(dtype)
         self.ia, self.ib, self.Sa, self.Sb = ia, ib, Sa, Sb
+        # column gathers Gamma[:, cols[a_j]] as products with one-hot [4n, l] matrices
+        # (exact; a gather across the columns of a [B, d] tensor is slow for large B)
+        cols = ctrl.critic.cols.to(device)
+        width = 4 * ctrl.n
+        self.Ea = torch.nn.functional.one_hot(cols[ia], width).T.to(dtype).contiguous()
+        self.Eb = torch.nn.functional.one_hot(cols[ib], width).T.to(dtype).contiguous()
         self.SaT, self.SbT = Sa.T.contiguous(), Sb.T.contiguous()
-        self.cols = ctrl.critic.cols
-        self.select_all = ctrl.critic.select_all
         self.XiT = ctrl.Xi_const[0].T.contiguous()  # [n, m]
         self.Xi = ctrl.Xi_const[0]  # [m, n]
         self.RT = ctrl.R.T.contiguous()
@@ -159,14 +163,12 @@ class FusedLoop:
             j = n - Kc
             psi_del = _row(psi_b, torch.clamp(j, min=0) % capp)  # before t1hat: the first psi
         G = torch.cat((psi, psi_del), dim=-1)
-        g = G if self.select_all else G[:, self.cols]
-        Pa, Pb = (
-            g.index_select(1, self.ib),
-            g.index_select(1, self.ia),
-        )  # d phi_j / d g_a = g_b and / d g_b = g_a
+        mm = small_matmul
+        # the basis inputs g = Gamma[:, cols]; Pa = g[:, b_j], Pb = g[:, a_j] (so that
+        # d phi_j / d g_a = Pa_j and d phi_j / d g_b = Pb_j), straight from Gamma
+        Pa, Pb = mm(G, self.Eb), mm(G, self.Ea)
         phi = Pb * Pa
         W = torch.stack((w_c, w_a))  # [2, B, l]
-        mm = small_matmul
         grad = mm(W * Pa, self.Sa) + mm(W * Pb, self.Sb)  # [2, B, n]
         ft = sig(z, 2 * ctrl.b - 1) * ctrl.l1
         A = mm(grad + ft, self.XiT).clamp(-ctrl.a_max, ctrl.a_max)  # [2, B, m]
@@ -182,12 +184,9 @@ class FusedLoop:
         r_b.index_copy_(0, slot, r.unsqueeze(0))
         active = mask & (n >= M)
         if ctrl.learn_critic:
-            integral = (_row(ctrl.window_table, n % Mp).unsqueeze(-1) * r_b).sum(0)  # [B]
+            integral = mm(_row(ctrl.window_table, n % Mp).unsqueeze(0), r_b)[0]  # [B]
             G_old = _row(gam_b, (n + 1) % Mp)
-            g_old = G_old if self.select_all else G_old[:, self.cols]
-            dphi = phi * ctrl.discount_T - g_old.index_select(1, self.ia) * g_old.index_select(
-                1, self.ib
-            )
+            dphi = phi * ctrl.discount_T - mm(G_old, self.Ea) * mm(G_old, self.Eb)
             z_B = integral * ctrl.kappa + (w_c * dphi).sum(-1)
             rate = critic_irl_rate(dphi, z_B, ctrl.critic_opt.param_groups[0]["lr"])
             w_c.add_(torch.where(active.unsqueeze(-1), rate, self.zero), alpha=dt)

@@ -113,11 +113,14 @@ def as_matrix(value: float | Sequence | Tensor, rows: int, cols: int, name: str)
     return t
 
 
+SMALL_BATCH = 64  # up to this batch, small_matmul fuses under torch.compile
+
+
 def small_matmul(a: Tensor, b: Tensor) -> Tensor:
     """``a @ b`` for a small constant ``b [k, j]`` (``a [..., B, k]``).  Under
     :func:`torch.compile` with a small batch it is a multiply-sum that the compiler fuses
     with its neighbours (an external matmul kernel per product dominates a one-robot
     step); otherwise the matmul itself.  The batch size is static when tracing."""
-    if torch.compiler.is_compiling() and a.shape[-2] <= 64:
+    if torch.compiler.is_compiling() and a.shape[-2] <= SMALL_BATCH:
         return (a.unsqueeze(-1) * b).sum(-2)
     return a @ b
