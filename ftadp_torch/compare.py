@@ -59,32 +59,9 @@ def _curves(sweep: Path) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
 
 
 def plot(sweep: Path, rows, path: Path) -> None:
-    import matplotlib
+    from .plots import comparison_figure, plt
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    curves = _curves(sweep)
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [2, 1]})
-    for name, runs in sorted(curves.items()):
-        k = min(len(t) for t, _ in runs)
-        t = runs[0][0][:k]
-        e = np.stack([r[1][:k] for r in runs])
-        (line,) = ax.semilogy(t, e.mean(0), lw=1.2, label=name)
-        ax.fill_between(t, e.min(0), e.max(0), color=line.get_color(), alpha=0.2, lw=0)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("|z| (mean over seeds, min-max band)")
-    ax.legend(fontsize=8)
-    ax.grid(True, which="both", lw=0.3)
-    names = [str(s.get("controller", "-")) for s, _, _ in rows]
-    mu = [st["rms_error_tail"][0] for _, _, st in rows]
-    sd = [st["rms_error_tail"][1] for _, _, st in rows]
-    bx.bar(range(len(names)), mu, yerr=sd, color="C0", capsize=3)
-    bx.set_yscale("log")
-    bx.set_xticks(range(len(names)), names, rotation=35, ha="right", fontsize=8)
-    bx.set_ylabel("tail RMS of |z| (mean +- std)")
-    fig.suptitle("controllers on the delayed WMR")
-    fig.tight_layout()
+    fig = comparison_figure(_curves(sweep), rows)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
