@@ -5,18 +5,20 @@ r"""The closed loop of the robot and the FT-ADP controller as one fixed-shape st
 buffers: it works in place on the simulator's and controller's tensors), written for
 speed in the common case:
 
-* the quadratic polynomial basis is specialised: ``phi_j = g_{a_j} g_{b_j}``, and
-  ``grad_z (w^T phi)`` and the actor's gradient (68) are two gathers and two small
-  matrix products instead of the generic ``[B, l, d]`` Jacobian;
+* the quadratic polynomial basis is specialised: ``phi_j = g_{a_j} g_{b_j}`` (48), and
+  ``grad_z (w^T phi)`` of (62) and the actor's gradient (67)-(68) come from the two
+  factors ``g_{a_j}``, ``g_{b_j}`` (products of Gamma with one-hot ``[4n, l]`` matrices)
+  and two ``[l, n]`` selections, instead of the generic ``[B, l, d]`` Jacobian;
 * the delays are whole numbers of steps, so every history look-up of RK4 is a stored
   point or the Hermite midpoint (fixed weights), and every ring index is computed from
   a step-counter tensor: the step has no Python branch on data and no host sync;
 * the critic and actor share their gathers and matrix products (stacked ``[2, B, ...]``).
 
-Because the step is a pure function of tensors with fixed shapes, ``compile=True`` hands
-a chunk of steps to :func:`torch.compile` (one graph per chunk length, cached; the
-first call pays the compilation, reported apart by ``ftadp-bench``); the eager fused step
-is the fallback.  :meth:`FusedLoop.supports` says whether a (simulator, controller) pair
+Because the step is one function of fixed-shape tensors (it updates the buffers and
+weights in place), ``compile=True`` hands a chunk of ``chunk`` steps to
+:func:`torch.compile` (one graph, cached on disk across runs; the first call pays the
+compilation, which ``ftadp-bench`` and ``metrics.json`` report apart); other lengths run
+the same step eagerly.  :meth:`FusedLoop.supports` says whether a (simulator, controller) pair
 has the structure; anything else runs on the generic eager loop.
 
 Every step equals the generic loop's to rounding (``tests/test_fused.py``).  With
@@ -144,8 +146,12 @@ class FusedLoop:
 
     # ----------------------------------------------------------------- the step
     def _step(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
-        """One step at grid index ``n`` (a 0-d int64 tensor); mutates the buffers and
-        weights in place and returns the new ``x`` and the step's logged values."""
+        """One step at grid index ``n`` (a 0-d int64 tensor): the control (62) with the
+        finite-time term, the utility (8)-(9) of ``u_hat``, the IRL residual (63) and the
+        critic law (65) once the window has filled, the input error (66) and the actor law
+        (68), then RK4 over the plant (104) with the delayed state from the history.
+        Mutates the buffers and weights in place; returns the new ``x [B, N]`` and the
+        step's ``u [B, m]``, ``z [B, n]``, ``r [B]``, ``z_B [B]``, ``z_u [B, m]``, ``L_hat [B]``."""
         ctrl, dt = self.ctrl, self.dt
         K, Kc, M = self.K, self.Kc, self.M
         cap, capp, Mp = hx.shape[0], psi_b.shape[0], M + 1
@@ -287,8 +293,3 @@ class FusedLoop:
             last["z_u"] = z_u
         ctrl.last.update(last)
         return u
-
-
-def fused_or_none(sim: Simulator, compile: bool = False) -> FusedLoop | None:
-    """A :class:`FusedLoop` for ``sim`` if it is supported, else ``None``."""
-    return None if FusedLoop.supports(sim) else FusedLoop(sim, compile=compile)
