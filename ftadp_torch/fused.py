@@ -88,8 +88,12 @@ class FusedLoop:
         # (exact; a gather across the columns of a [B, d] tensor is slow for large B)
         cols = ctrl.critic.cols.to(device)
         width = 4 * ctrl.n
-        self.Ea = torch.nn.functional.one_hot(cols[ia], width).T.to(dtype).contiguous()
-        self.Eb = torch.nn.functional.one_hot(cols[ib], width).T.to(dtype).contiguous()
+        self.ca, self.cb = cols[ia], cols[ib]
+        self.Ea = torch.nn.functional.one_hot(self.ca, width).T.to(dtype).contiguous()
+        self.Eb = torch.nn.functional.one_hot(self.cb, width).T.to(dtype).contiguous()
+        # for each z_i, the monomials whose first (second) factor is z_i
+        self.ja = [torch.nonzero(Sa[:, i]).flatten() for i in range(ctrl.n)]
+        self.jb = [torch.nonzero(Sb[:, i]).flatten() for i in range(ctrl.n)]
         self.SaT, self.SbT = Sa.T.contiguous(), Sb.T.contiguous()
         self.XiT = ctrl.Xi_const[0].T.contiguous()  # [n, m]
         self.Xi = ctrl.Xi_const[0]  # [m, n]
@@ -145,6 +149,21 @@ class FusedLoop:
         return ""
 
     # ----------------------------------------------------------------- the step
+    # Two forms of the same sums: eager, products with constant 0/1 matrices (a gather
+    # across the columns of a large [B, d] tensor is slow); compiled, gathers (which the
+    # compiler fuses into their consumers, where a matmul stays an external kernel).
+    @staticmethod
+    def _columns(G: Tensor, idx: Tensor, E: Tensor) -> Tensor:
+        """``G[:, idx]`` (= ``G @ E``, ``E`` one-hot ``[d, l]``)."""
+        return G.index_select(-1, idx) if torch.compiler.is_compiling() else G @ E
+
+    @staticmethod
+    def _select_sum(V: Tensor, S: Tensor, groups: list[Tensor]) -> Tensor:
+        """``V @ S`` for a one-hot ``S [l, n]``: column ``i`` sums ``V[..., groups[i]]``."""
+        if not torch.compiler.is_compiling():
+            return V @ S
+        return torch.stack([V.index_select(-1, g).sum(-1) for g in groups], dim=-1)
+
     def _step(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
         """One step at grid index ``n`` (a 0-d int64 tensor): the control (62) with the
         finite-time term, the utility (8)-(9) of ``u_hat``, the IRL residual (63) and the
@@ -172,10 +191,12 @@ class FusedLoop:
         mm = small_matmul
         # the basis inputs g = Gamma[:, cols]; Pa = g[:, b_j], Pb = g[:, a_j] (so that
         # d phi_j / d g_a = Pa_j and d phi_j / d g_b = Pb_j), straight from Gamma
-        Pa, Pb = mm(G, self.Eb), mm(G, self.Ea)
+        Pa, Pb = self._columns(G, self.cb, self.Eb), self._columns(G, self.ca, self.Ea)
         phi = Pb * Pa
         W = torch.stack((w_c, w_a))  # [2, B, l]
-        grad = mm(W * Pa, self.Sa) + mm(W * Pb, self.Sb)  # [2, B, n]
+        grad = self._select_sum(W * Pa, self.Sa, self.ja) + self._select_sum(
+            W * Pb, self.Sb, self.jb
+        )  # [2, B, n]
         ft = sig(z, 2 * ctrl.b - 1) * ctrl.l1
         A = mm(grad + ft, self.XiT).clamp(-ctrl.a_max, ctrl.a_max)  # [2, B, m]
         T = torch.tanh(A)
@@ -192,7 +213,9 @@ class FusedLoop:
         if ctrl.learn_critic:
             integral = mm(_row(ctrl.window_table, n % Mp).unsqueeze(0), r_b)[0]  # [B]
             G_old = _row(gam_b, (n + 1) % Mp)
-            dphi = phi * ctrl.discount_T - mm(G_old, self.Ea) * mm(G_old, self.Eb)
+            dphi = phi * ctrl.discount_T - self._columns(G_old, self.ca, self.Ea) * self._columns(
+                G_old, self.cb, self.Eb
+            )
             z_B = integral * ctrl.kappa + (w_c * dphi).sum(-1)
             rate = critic_irl_rate(dphi, z_B, ctrl.critic_opt.param_groups[0]["lr"])
             w_c.add_(torch.where(active.unsqueeze(-1), rate, self.zero), alpha=dt)

@@ -113,14 +113,15 @@ def as_matrix(value: float | Sequence | Tensor, rows: int, cols: int, name: str)
     return t
 
 
-SMALL_BATCH = 64  # up to this batch, small_matmul fuses under torch.compile
-
-
 def small_matmul(a: Tensor, b: Tensor) -> Tensor:
-    """``a @ b`` for a small constant ``b [k, j]`` (``a [..., B, k]``).  Under
-    :func:`torch.compile` with a small batch it is a multiply-sum that the compiler fuses
-    with its neighbours (an external matmul kernel per product dominates a one-robot
-    step); otherwise the matmul itself.  The batch size is static when tracing."""
-    if torch.compiler.is_compiling() and a.shape[-2] <= SMALL_BATCH:
-        return (a.unsqueeze(-1) * b).sum(-2)
+    """``a @ b`` for a small constant ``b [k, j]`` (``a [..., k]``).  Under
+    :func:`torch.compile`, with ``k <= 8``, it is the unrolled sum ``sum_i a[..., i] b[i]``:
+    pointwise work that the compiler fuses with its neighbours (an external matmul kernel
+    per tiny product dominates a compiled step); otherwise the matmul itself."""
+    k = b.shape[0]
+    if torch.compiler.is_compiling() and k <= 8:
+        out = a[..., 0:1] * b[0]
+        for i in range(1, k):
+            out = out + a[..., i : i + 1] * b[i]
+        return out
     return a @ b
