@@ -30,6 +30,7 @@ to rounding; the metrics agree (the default run: tail RMS equal to 4e-7 relative
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 
 import torch
@@ -106,6 +107,7 @@ class FusedLoop:
         self.mask_ones = torch.ones(x.shape[0], dtype=torch.bool, device=device)
         self.zero = torch.zeros((), dtype=dtype, device=device)
         self._compiled: dict[int, Callable] = {}
+        self._pending: Callable | None = None  # compiled, not yet called
         self._n_host, self._n_dev = -1, torch.zeros((), dtype=torch.long, device=device)
         self.compile = bool(compile)
         if int(chunk) < 1:
@@ -268,7 +270,7 @@ class FusedLoop:
 
     def _compiled_chunk(self) -> Callable:
         if self.chunk not in self._compiled:
-            self._compiled[self.chunk] = torch.compile(
+            self._compiled[self.chunk] = self._pending = torch.compile(
                 self._chunk(self.chunk), fullgraph=True, dynamic=False, options=self.options
             )
         return self._compiled[self.chunk]
@@ -300,7 +302,23 @@ class FusedLoop:
         if self._n_host != sim.n:  # the step counter lives on the device (no copy per chunk)
             self._n_dev = torch.tensor(sim.n, device=x.device)
         for _ in range(k // size):
-            x, u, z, r, z_B, z_u, value = fn(self._n_dev, x, *bufs, mask, energy, max_u)
+            args = (self._n_dev, x, *bufs, mask, energy, max_u)
+            if fn is self._pending:  # the first call compiles: a failure falls back to eager
+                try:
+                    out = fn(*args)
+                except Exception as e:  # a compiler error is raised before the graph runs
+                    warnings.warn(
+                        f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
+                        "running the fused loop eagerly",
+                        stacklevel=2,
+                    )
+                    self.compile = False
+                    fn = self._chunk(size)
+                    out = fn(*args)
+                self._pending = None
+            else:
+                out = fn(*args)
+            x, u, z, r, z_B, z_u, value = out
             self._n_dev = self._n_dev + size
         self._n_host = sim.n + k
         sim.x, sim.u = x, u

@@ -156,3 +156,25 @@ def test_trainer_backends_agree_and_report(tmp_path):
         proc = ftadp_train(tmp_path / "bad", *bad, *common, check=False)
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and key in lines[0], proc.stderr
+
+
+def test_a_failing_compiler_falls_back_to_the_eager_step(monkeypatch):
+    """If torch.compile cannot build the graph (no C++ compiler, say), the first call
+    warns and runs the same step eagerly: the run goes on with the same results."""
+
+    def broken(fn, **kw):
+        def call(*args):
+            raise RuntimeError("no compiler here")
+
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken)
+    a, b = _pair(batch=2, b=1.0)
+    fused = FusedLoop(b, compile=True, chunk=5)
+    with pytest.warns(UserWarning, match="no compiler here"):
+        fused.advance(10)
+    assert not fused.compile
+    with torch.no_grad():
+        for _ in range(10):
+            a.step()
+    _assert_same(a, b, 1e-12)
