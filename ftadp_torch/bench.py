@@ -297,7 +297,7 @@ def main(argv=None) -> None:
     for backend in a.backends:
         if backend == "compiled" and not a.compile_chunk:
             continue
-        sizes = [1] + (a.sizes if backend != "compiled" else a.sizes[-1:])
+        sizes = [1] + a.sizes
         for b in sizes:
             runs.append(
                 time_torch(
