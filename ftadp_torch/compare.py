@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .sweep import DEFAULT_METRICS, tabulate, to_csv, to_markdown
+from .sweep import tabulate, to_csv, to_markdown
 
 METRICS = (
     "rms_error_tail",
@@ -86,7 +86,9 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", default=None, help="e.g. 0,1,2 (default: the experiment's)")
     p.add_argument("--jobs", type=int, default=1, help="parallel jobs (joblib launcher)")
     p.add_argument("--table-only", action="store_true", help="only tabulate an existing sweep")
-    p.add_argument("--metrics", nargs="+", default=list(METRICS), help=f"e.g. {DEFAULT_METRICS}")
+    p.add_argument(
+        "--metrics", nargs="+", default=list(METRICS), help="metrics.json keys (dotted for nested)"
+    )
     a = p.parse_args(argv)
     if a.out is None:
         if a.table_only:

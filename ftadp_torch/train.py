@@ -120,7 +120,9 @@ def build(cfg: DictConfig) -> Run:
     return Run(plant, ctrl, sim, n_steps(t.t_final, t.dt), x0)
 
 
-def _lqr_weights(cfg: DictConfig, nominal, basis: Basis, inputs: tuple, n: int) -> list[float]:
+def _lqr_weights(
+    cfg: DictConfig, nominal, reference, basis: Basis, inputs: tuple, n: int, key: str
+) -> list[float]:
     r"""Initial weights that make the ADP's first policy the LQR of its own cost (a
     stabilising initial policy): ``L = kappa z^T P z`` with ``P`` the discounted Riccati
     solution of the nominal model linearised without its delay at ``x_d(0)``
@@ -136,10 +138,7 @@ def _lqr_weights(cfg: DictConfig, nominal, basis: Basis, inputs: tuple, n: int) 
     c = cfg.controller
     mono = getattr(basis, "monomials", None)
     if mono is None or any(len(mn) != 2 for mn in mono):
-        raise ConfigError(
-            "controller.critic_init.init", "lqr", "needs a polynomial basis of degree 2 only"
-        )
-    reference = _instantiate(cfg.reference, "reference")
+        raise ConfigError(f"{key}.init", "lqr", "needs a polynomial basis of degree 2 only")
     _, A, Bm = linearize(nominal, reference(0.0).detach().to(torch.float64).reshape(-1))
     Q = as_matrix(_plain(c.Q), n, n, "Q").numpy()
     R = as_matrix(_plain(c.R), nominal.input_dim, nominal.input_dim, "R").numpy()
@@ -160,22 +159,36 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
         actor_basis, a_inputs = critic_basis, c_inputs
     else:
         actor_basis, a_inputs = build_basis(cfg.actor_basis, n, "actor_basis")
+    lqr: dict = {}  # one Riccati solution per (basis, inputs): a shared basis solves once
+
+    def init_of(node, basis: Basis, inputs: tuple, key: str):
+        if node.init != "lqr":
+            return _plain(node.init)
+        if (id(basis), inputs) not in lqr:
+            lqr[id(basis), inputs] = _lqr_weights(cfg, nominal, reference, basis, inputs, n, key)
+        return lqr[id(basis), inputs]
+
     critic, actor = (
         cls(
             basis,
             n,
             inputs=inputs,
             batch_size=B,
-            init=_lqr_weights(cfg, nominal, basis, inputs, n)
-            if init.init == "lqr"
-            else _plain(init.init),
+            init=init_of(init, basis, inputs, key),
             init_low=init.low,
             init_high=init.high,
             seed=seed,
         )
-        for cls, basis, inputs, init, seed in (
-            (Critic, critic_basis, c_inputs, c.critic_init, t.seed),
-            (Actor, actor_basis, a_inputs, c.actor_init, t.seed + 1_000_003),
+        for cls, basis, inputs, init, seed, key in (
+            (Critic, critic_basis, c_inputs, c.critic_init, t.seed, "controller.critic_init"),
+            (
+                Actor,
+                actor_basis,
+                a_inputs,
+                c.actor_init,
+                t.seed + 1_000_003,
+                "controller.actor_init",
+            ),
         )
     )
     probing = None

@@ -244,3 +244,11 @@ def test_comparison_on_a_tiny_multirun(tmp_path):
     assert len(vals) == 2
     cell = rows[1].split("|")[3].strip()
     assert cell.startswith(f"{np.mean(vals):.4g} ± ")
+
+
+def test_lqr_init_needs_a_quadratic_basis():
+    from ftadp_torch.config import ConfigError
+
+    cfg = validate(_compose("controller=asymptotic_l1zero", "basis@critic_basis=rbf"))
+    with pytest.raises(ConfigError, match=r"controller\.critic_init\.init"):
+        build(cfg)
