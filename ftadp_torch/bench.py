@@ -76,19 +76,23 @@ def time_torch(
     chunk: int = 5,
 ) -> dict:
     """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
-    (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (chunks of ``chunk``
-    steps through ``torch.compile``; the first chunk, which compiles, is timed apart)."""
+    (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``: for
+    ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost step, one graph per step, else
+    chunks of ``chunk`` steps; the first call, which compiles, is timed apart)."""
     from .fused import FusedLoop
 
     sim = torch_loop(batch, device, dtype)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     warm = 0.0
+    layout = "batch"
     if backend == "eager":
         advance = lambda k: [sim.step() for _ in range(k)]  # noqa: E731
         unit = 1
     else:
         loop = FusedLoop(sim, compile=backend == "compiled", chunk=chunk)
-        advance, unit = loop.advance, chunk if backend == "compiled" else 10
+        layout = loop.layout
+        advance = loop.advance
+        unit = chunk if backend == "compiled" and layout == "batch" else 10
     t0 = time.perf_counter()
     advance(unit)  # warm-up (the compilation)
     sync()
@@ -107,6 +111,7 @@ def time_torch(
     wall = time.perf_counter() - t0
     out = {
         "backend": backend,
+        "layout": layout,
         "batch": batch,
         "steps": steps,
         "wall_s": wall,
@@ -275,8 +280,9 @@ def main(argv=None) -> None:
         "--compile-chunk",
         type=int,
         default=5,
-        help="steps per compiled graph for one robot (0 = skip the compiled rows; the batch "
-        "row uses 1); compiled on first use, cached on disk",
+        help="steps per compiled graph for one robot (0 = skip the compiled rows; batches "
+        "of 16 or more run the robots-innermost step, one graph per step); compiled on "
+        "first use, cached on disk",
     )
     p.add_argument("--json", default="bench.json")
     a = p.parse_args(argv)
@@ -323,7 +329,8 @@ def main(argv=None) -> None:
     for name, r in rows:
         rs = r.get("robot_steps_per_s", r["steps_per_s"])
         if r.get("backend") == "compiled":
-            name += f" (chunk {a.compile_chunk if r['batch'] == 1 else 1})"
+            rows_ = r.get("layout") == "rows"
+            name += " (rows)" if rows_ else f" (chunk {a.compile_chunk if r['batch'] == 1 else 1})"
         print(
             f"{name:<24}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
             f"{rs / base:>9.2f}{r.get('state_MiB', float('nan')):>8.1f}"

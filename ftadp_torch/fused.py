@@ -15,11 +15,22 @@ speed in the common case:
 * the critic and actor share their gathers and matrix products (stacked ``[2, B, ...]``).
 
 Because the step is one function of fixed-shape tensors (it updates the buffers and
-weights in place), ``compile=True`` hands a chunk of ``chunk`` steps to
-:func:`torch.compile` (one graph, cached on disk across runs; the first call pays the
-compilation, which ``ftadp-bench`` and ``metrics.json`` report apart); other lengths run
-the same step eagerly.  :meth:`FusedLoop.supports` says whether a (simulator, controller) pair
-has the structure; anything else runs on the generic eager loop.
+weights in place), ``compile=True`` hands it to :func:`torch.compile` (cached on disk
+across runs; the first call pays the compilation, which ``ftadp-bench`` and
+``metrics.json`` report apart), in one of two layouts:
+
+* ``layout="batch"`` (one robot, small batches): the tensors as the simulator holds them,
+  ``[B, ...]``; a chunk of ``chunk`` steps is one graph, other lengths run eagerly;
+* ``layout="rows"`` (``B >= ROWS_MIN_BATCH``, the default there): the run's per-robot
+  tensors are re-laid robots-innermost (:func:`robots_innermost`: the same ``[B, ...]``
+  tensors to every reader, strided views of ``[..., B]`` stores) and
+  :meth:`FusedLoop._step_rows` runs on the stores, every per-monomial quantity a static
+  row ``[B]``: the compiler then emits loops over the robots with the robots in the vector
+  lanes (in the batch layout it vectorises over the 2-36 values of one robot).  One graph
+  per step (a longer graph compiles for minutes and saves only the call).
+
+:meth:`FusedLoop.supports` says whether a (simulator, controller) pair has the structure;
+anything else runs on the generic eager loop.
 
 Every step equals the generic loop's to rounding (``tests/test_fused.py``).  With
 ``b < 1`` the sampled loop chatters in a small band around ``z = 0``, where
@@ -51,6 +62,31 @@ def _row(buf: Tensor, i: Tensor) -> Tensor:
     return buf.index_select(0, i.reshape(1)).squeeze(0)
 
 
+def _rowsum(terms: list[Tensor]) -> Tensor | float:
+    """``terms[0] + terms[1] + ...`` (``0.0`` for none): a sum over rows the compiler fuses
+    into one pointwise loop over the robots (a reduction over a ``[l, B]`` tensor makes it
+    write and re-read the whole tensor)."""
+    out: Tensor | float = 0.0
+    for i, q in enumerate(terms):
+        out = q if i == 0 else out + q
+    return out
+
+
+def _perm_rows(t: Tensor, bdim: int) -> list[int]:
+    return [d for d in range(t.ndim) if d != bdim] + [bdim]
+
+
+def robots_innermost(t: Tensor, bdim: int) -> Tensor:
+    """``t`` (same shape and values) with its robot axis ``bdim`` innermost in memory: a
+    strided view of a ``[..., B]`` store (``t`` itself if already so).  Every op sees the
+    same ``[B, ...]`` tensor; :meth:`FusedLoop.advance` works on the contiguous store."""
+    perm = _perm_rows(t, bdim)
+    if t.permute(perm).is_contiguous():
+        return t
+    inv = sorted(range(t.ndim), key=perm.__getitem__)
+    return t.permute(perm).contiguous().permute(inv)
+
+
 def _steps_of(delay: float, dt: float) -> int | None:
     k = round(delay / dt)
     return k if abs(k * dt - delay) <= 1e-9 * max(1.0, delay) else None
@@ -65,7 +101,12 @@ class FusedLoop:
     accumulate ``int |u|^2 dt`` and ``max |u|`` over the steps when given.
     """
 
-    def __init__(self, sim: Simulator, *, compile: bool = False, chunk: int = 10) -> None:
+    #: the smallest batch for which ``layout="auto"`` takes the robots-innermost step
+    ROWS_MIN_BATCH = 16
+
+    def __init__(
+        self, sim: Simulator, *, compile: bool = False, chunk: int = 10, layout: str = "auto"
+    ) -> None:
         why = self.supports(sim)
         if why:
             raise ValueError(f"the fused loop does not support this run: {why}")
@@ -113,6 +154,24 @@ class FusedLoop:
         if int(chunk) < 1:
             raise ValueError(f"chunk must be >= 1 steps, got {chunk}")
         self.chunk = int(chunk)
+        if layout not in ("auto", "batch", "rows"):
+            raise ValueError(f"layout must be auto, batch or rows, got {layout!r}")
+        if layout == "rows" and not self.compile:
+            raise ValueError("layout='rows' is the compiled step's: it needs compile=True")
+        if layout == "auto":
+            big = x.shape[0] >= self.ROWS_MIN_BATCH
+            layout = "rows" if self.compile and big else "batch"
+        self.layout = layout
+        # the robots-innermost step's constants: Python indices (static rows of the graph)
+        self.ca_l, self.cb_l = self.ca.tolist(), self.cb.tolist()
+        self.ja_l = [g.tolist() for g in self.ja]
+        self.jb_l = [g.tolist() for g in self.jb]
+        self.hist0_rows = (
+            self.hist0.T.contiguous() if self.hist0.ndim == 2 else self.hist0.reshape(-1, 1)
+        )
+        self._rows_fn: Callable | None = None
+        if layout == "rows":
+            self._relayout()
         # a C++ wrapper around the kernels: the Python one costs more than a small step
         self.options = {"cpp_wrapper": True} if x.device.type == "cpu" else {}
 
@@ -258,6 +317,144 @@ class FusedLoop:
             torch.maximum(max_u, u.abs().amax(-1), out=max_u)
         return x_new, u, z, r, z_B, z_u, value
 
+    # ------------------------------------------------------ robots innermost
+    def _relayout(self) -> None:
+        """Store the run's per-robot tensors robots-innermost (:func:`robots_innermost`),
+        in place of the simulator's and controller's own: the same ``[B, ...]`` tensors to
+        every reader (logs, checkpoints, the generic step), whose memory the compiled
+        step runs through with the robots in the vector lanes.  Idempotent."""
+        sim, ctrl = self.sim, self.ctrl
+        sim.buffer.values = robots_innermost(sim.buffer.values, 1)
+        sim.buffer.rates = robots_innermost(sim.buffer.rates, 1)
+        ctrl.psi_buf.values = robots_innermost(ctrl.psi_buf.values, 1)
+        ctrl.gamma_buf.values = robots_innermost(ctrl.gamma_buf.values, 1)
+        ctrl.r_buf.values = robots_innermost(ctrl.r_buf.values, 1)
+        for p in (ctrl.critic.weight, ctrl.actor.weight):  # the optimisers keep the Parameter
+            p.data = robots_innermost(p.data, 0)
+
+    def _rows_args(self) -> tuple:
+        """The robots-innermost views ``[..., B]`` of the run's tensors (re-laid first if
+        something replaced one)."""
+        sim, ctrl = self.sim, self.ctrl
+        self._relayout()
+        T = lambda t: t.permute(_perm_rows(t, 1))  # noqa: E731
+        return (
+            T(sim.buffer.values),
+            T(sim.buffer.rates),
+            T(ctrl.psi_buf.values),
+            T(ctrl.gamma_buf.values),
+            ctrl.r_buf.values[..., 0],
+            ctrl.critic.weight.T,
+            ctrl.actor.weight.T,
+        )
+
+    def _step_rows(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
+        """:meth:`_step` on robots-innermost tensors (``x [N, B]``, ``hx [cap, n, B]``,
+        ``w_c [l, B]``, ...), written for the compiler: every per-monomial quantity is a
+        static row ``[B]`` and every sum over the monomials a sum of rows, so the step
+        compiles to a few loops over the robots with the robots in the vector lanes and
+        no ``[l, B]`` temporaries.  Same equations, same order; returns the step's outputs
+        with the robots last and the next step index."""
+        ctrl, dt, nz = self.ctrl, self.dt, self.ctrl.n
+        K, Kc, M = self.K, self.Kc, self.M
+        cap, capp, Mp = hx.shape[0], psi_b.shape[0], M + 1
+        t = n.to(x.dtype) * dt + self.t_start
+        mm = small_matmul
+        # ---- the controller at t_n: Gamma (6)-(7), the features (48), the control (62)
+        ref = self.ref
+        xd = (ref.offset + ref.amplitude * torch.sin(ref.phase + ref.frequency * t)).reshape(-1, 1)
+        y = x[:nz]
+        z = y - xd  # [n, B]
+        psi = torch.cat((z, xd.expand_as(z)), dim=0)
+        psi_b.index_copy_(0, (n % capp).reshape(1), psi.unsqueeze(0))
+        psi_del = psi if Kc == 0 else _row(psi_b, torch.clamp(n - Kc, min=0) % capp)
+        G = torch.cat((psi, psi_del), dim=0)  # [4n, B]
+        g = G.unbind(0)
+        Pa = [g[c] for c in self.cb_l]  # d phi_j / d g_{a_j}
+        Pb = [g[c] for c in self.ca_l]  # d phi_j / d g_{b_j}
+        Pa_t, Pb_t = G.index_select(0, self.cb), G.index_select(0, self.ca)  # the same, [l, B]
+        L = len(Pa)
+        phi = [Pa[j] * Pb[j] for j in range(L)]
+        ft = sig(z, 2 * ctrl.b - 1) * ctrl.l1.unsqueeze(-1)  # [n, B]
+        Xi = self.Xi  # [m, n]
+
+        def preactivation(w: tuple[Tensor, ...]) -> Tensor:  # Xi (grad_z(w^T phi) + ft), [m, B]
+            gz = [
+                _rowsum([w[j] * Pa[j] for j in self.ja_l[i]])
+                + _rowsum([w[j] * Pb[j] for j in self.jb_l[i]])
+                + ft[i]
+                for i in range(nz)
+            ]
+            rows = [_rowsum([Xi[k, i] * gz[i] for i in range(nz)]) for k in range(Xi.shape[0])]
+            return torch.stack(rows).clamp(-ctrl.a_max, ctrl.a_max)
+
+        wc, wa = w_c.unbind(0), w_a.unbind(0)
+        tanh_c, tanh_a = torch.tanh(preactivation(wc)), torch.tanh(preactivation(wa))
+        u = tanh_a * (-ctrl.eps)  # [m, B]
+        r = _rowsum((mm(z, ctrl.Q1, 0) * z).unbind(0)) + saturation_cost(u.T, ctrl.eps, ctrl.R)
+        if self.has_q2:
+            z_del = G[2 * nz : 3 * nz]
+            r = r + _rowsum((mm(z_del, ctrl.Q2, 0) * z_del).unbind(0))
+        slot = (n % Mp).reshape(1)
+        gam_b.index_copy_(0, slot, G.unsqueeze(0))
+        r_b.index_copy_(0, slot, r.unsqueeze(0))
+        active = mask & (n >= M)
+        # ---- the IRL residual (63) and the critic law (65)
+        value = _rowsum([q * p for q, p in zip(wc, phi)])  # w_c^T phi (before the update)
+        if ctrl.learn_critic:
+            integral = (_row(ctrl.window_table, n % Mp).unsqueeze(-1) * r_b).sum(0)  # [B]
+            go = _row(gam_b, (n + 1) % Mp).unbind(0)
+            dphi = [
+                phi[j] * ctrl.discount_T - go[self.ca_l[j]] * go[self.cb_l[j]] for j in range(L)
+            ]
+            z_B = integral * ctrl.kappa + _rowsum([wc[j] * dphi[j] for j in range(L)])
+            norm = 1.0 + _rowsum([d * d for d in dphi])
+            lr = ctrl.critic_opt.param_groups[0]["lr"]
+            coef = torch.where(active, z_B / (norm * norm) * (-lr * dt), self.zero)
+            # the update as one [l, B] expression (the rows only feed the sums above)
+            Go = _row(gam_b, (n + 1) % Mp)
+            Go_a, Go_b = Go.index_select(0, self.ca), Go.index_select(0, self.cb)
+            w_c.add_((Pa_t * Pb_t * ctrl.discount_T - Go_a * Go_b) * coef)
+            # w_c^T phi with the updated weights, from the old ones (no re-read of w_c)
+            value = value + coef * _rowsum([d * p for d, p in zip(dphi, phi)])
+        else:
+            z_B = None
+        # ---- the input error (66) and the actor law (68)
+        z_u = u + tanh_c * ctrl.eps
+        if ctrl.learn_actor:
+            v = (1 - tanh_a * tanh_a) * mm(z_u, self.RT, 0)  # R z_u, [m, B]
+            xtv = mm(v, self.Xi, 0)  # Xi^T v, [n, B]
+            g_w = Pa_t * mm(xtv, self.SaT, 0) + Pb_t * mm(xtv, self.SbT, 0)  # (67), [l, B]
+            rate_a = g_w * (-ctrl.eps)
+            grp = ctrl.actor_opt.param_groups[0]
+            if grp["eta"]:
+                rate_a = rate_a + grp["eta"] * (w_a - w_c if ctrl.leak_to_critic else w_a)
+            rate_a = rate_a * (-grp["lr"])
+            w_a.add_(torch.where(mask, rate_a, self.zero), alpha=dt)
+        # ---- the plant over [t_n, t_n + dt] (RK4 on (104), the delayed state from history)
+        h0 = self.hist0_rows
+        pre = n < K
+        j1 = n - K
+        d1 = torch.where(pre, h0, _row(hx, torch.clamp(j1, min=0) % cap))
+        f = self.plant.f
+        k1 = f(t, x, d1, u, dim=0)
+        idx = (n % cap).reshape(1)
+        hx.index_copy_(0, idx, y.unsqueeze(0))
+        hf.index_copy_(0, idx, k1[:nz].unsqueeze(0))
+        i0, i1 = torch.clamp(j1, min=0) % cap, torch.clamp(j1 + 1, min=0) % cap
+        herm = (_row(hx, i0) + _row(hx, i1)) * 0.5 + (_row(hf, i0) - _row(hf, i1)) * (0.125 * dt)
+        dm = torch.where(pre, h0, herm)
+        d4 = torch.where(n + 1 < K, h0, _row(hx, torch.clamp(j1 + 1, min=0) % cap))
+        hstep = 0.5 * dt
+        k2 = f(t, x + hstep * k1, dm, u, dim=0)
+        k3 = f(t, x + hstep * k2, dm, u, dim=0)
+        k4 = f(t, x + dt * k3, d4, u, dim=0)
+        x_new = x + (dt / 6.0) * ((k2 + k3) * 2.0 + k1 + k4)
+        if energy is not None:
+            energy.add_((u * u).sum(0), alpha=dt)
+            torch.maximum(max_u, u.abs().amax(0), out=max_u)
+        return x_new, u, z, r, z_B, z_u, value, n + 1
+
     def _chunk(self, k: int) -> Callable:
         def run(n, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
             out = None
@@ -275,51 +472,64 @@ class FusedLoop:
             )
         return self._compiled[self.chunk]
 
+    def _rows_compiled(self) -> Callable:
+        if self._rows_fn is None:
+            self._rows_fn = self._pending = torch.compile(
+                self._step_rows, fullgraph=True, dynamic=False, options=self.options
+            )
+        return self._rows_fn
+
+    def _fallback(self, e: Exception) -> None:
+        warnings.warn(
+            f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
+            "running the fused loop eagerly",
+            stacklevel=3,
+        )
+        self.compile, self.layout, self._pending = False, "batch", None
+
+    def _advance_rows(self, k: int, mask: Tensor, energy, max_u) -> tuple | None:
+        """``k`` compiled robots-innermost steps (one graph per step); ``None`` if the
+        compiler failed (then nothing has run)."""
+        sim = self.sim
+        fn = self._rows_compiled()
+        bufs = self._rows_args()
+        x = sim.x.T.contiguous()  # [N, B]: a view of the last step's output, no copy
+        n = self._n_dev
+        out = None
+        for _ in range(k):
+            args = (n, x, *bufs, mask, energy, max_u)
+            if fn is self._pending:  # the first call compiles
+                try:
+                    out = fn(*args)
+                except Exception as e:  # a compiler error is raised before the graph runs
+                    self._fallback(e)
+                    return None
+                self._pending = None
+            else:
+                out = fn(*args)
+            x, n = out[0], out[-1]
+        self._n_dev = n
+        x, u, z, r, z_B, z_u, value, _ = out
+        t = lambda a: None if a is None else a.T  # noqa: E731
+        return x.T, u.T, z.T, r, z_B, t(z_u), value
+
     @torch.no_grad()
     def advance(self, k: int, energy: Tensor | None = None, max_u: Tensor | None = None):
         """Run ``k >= 1`` steps; returns the input of the last one ``[B, m]``.  With
-        ``compile=True`` a multiple of ``chunk`` steps runs as compiled chunks; any other
-        ``k`` runs the same step eagerly."""
+        ``compile=True`` the robots-innermost layout runs every step compiled (a graph of
+        one step); the batch layout runs a multiple of ``chunk`` steps as compiled chunks
+        and any other ``k`` eagerly."""
         sim, ctrl = self.sim, self.ctrl
         k = int(k)
         if k < 1:
             raise ValueError(f"k must be >= 1 steps, got {k}")
         mask = self.mask_ones if ctrl.diverged_mask is None else ctrl.diverged_mask
-        if self.compile and k % self.chunk == 0:
-            fn, size = self._compiled_chunk(), self.chunk
-        else:
-            fn, size = self._chunk(k), k
-        x = sim.x
-        bufs = (
-            sim.buffer.values,
-            sim.buffer.rates,
-            ctrl.psi_buf.values,
-            ctrl.gamma_buf.values,
-            ctrl.r_buf.values[..., 0],
-            ctrl.critic.weight,
-            ctrl.actor.weight,
-        )
         if self._n_host != sim.n:  # the step counter lives on the device (no copy per chunk)
-            self._n_dev = torch.tensor(sim.n, device=x.device)
-        for _ in range(k // size):
-            args = (self._n_dev, x, *bufs, mask, energy, max_u)
-            if fn is self._pending:  # the first call compiles: a failure falls back to eager
-                try:
-                    out = fn(*args)
-                except Exception as e:  # a compiler error is raised before the graph runs
-                    warnings.warn(
-                        f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
-                        "running the fused loop eagerly",
-                        stacklevel=2,
-                    )
-                    self.compile = False
-                    fn = self._chunk(size)
-                    out = fn(*args)
-                self._pending = None
-            else:
-                out = fn(*args)
-            x, u, z, r, z_B, z_u, value = out
-            self._n_dev = self._n_dev + size
+            self._n_dev = torch.tensor(sim.n, device=sim.x.device)
+        res = self._advance_rows(k, mask, energy, max_u) if self.layout == "rows" else None
+        if res is None:
+            res = self._advance_batch(k, mask, energy, max_u)
+        x, u, z, r, z_B, z_u, value = res
         self._n_host = sim.n + k
         sim.x, sim.u = x, u
         sim.n += k
@@ -334,3 +544,35 @@ class FusedLoop:
             last["z_u"] = z_u
         ctrl.last.update(last)
         return u
+
+    def _advance_batch(self, k: int, mask: Tensor, energy, max_u) -> tuple:
+        sim, ctrl = self.sim, self.ctrl
+        if self.compile and k % self.chunk == 0:
+            fn, size = self._compiled_chunk(), self.chunk
+        else:
+            fn, size = self._chunk(k), k
+        x = sim.x
+        bufs = (
+            sim.buffer.values,
+            sim.buffer.rates,
+            ctrl.psi_buf.values,
+            ctrl.gamma_buf.values,
+            ctrl.r_buf.values[..., 0],
+            ctrl.critic.weight,
+            ctrl.actor.weight,
+        )
+        for _ in range(k // size):
+            args = (self._n_dev, x, *bufs, mask, energy, max_u)
+            if fn is self._pending:  # the first call compiles: a failure falls back to eager
+                try:
+                    out = fn(*args)
+                except Exception as e:  # a compiler error is raised before the graph runs
+                    self._fallback(e)
+                    fn = self._chunk(size)
+                    out = fn(*args)
+                self._pending = None
+            else:
+                out = fn(*args)
+            x = out[0]
+            self._n_dev = self._n_dev + size
+        return out

@@ -478,6 +478,7 @@ def train(cfg: DictConfig) -> dict:
         state_units=np.array(plant.state_units),
     )
     metrics["backend"] = backend
+    metrics["layout"] = fused.layout if fused is not None else "batch"
     metrics["warmup_s"] = compile_s  # the first chunk (the compilation with backend=compiled)
     save_json(run_dir / "metrics.json", metrics)
     if t_cfg.figures and rec.k > 1:

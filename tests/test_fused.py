@@ -5,7 +5,7 @@ import torch
 from helpers import noise, wmr_controller
 
 from ftadp_torch.bench import torch_loop
-from ftadp_torch.fused import FusedLoop
+from ftadp_torch.fused import FusedLoop, robots_innermost
 from ftadp_torch.sim import Simulator
 
 
@@ -116,6 +116,70 @@ def test_compiled_chunks_equal_the_generic_loop():
     _assert_same(a, b, 1e-10)
 
 
+def test_robots_innermost_keeps_shape_and_values():
+    t = torch.randn(5, 3, 4, dtype=torch.float64)
+    r = robots_innermost(t, 1)
+    assert r.shape == t.shape and torch.equal(r, t)
+    assert r.permute(0, 2, 1).is_contiguous() and not r.is_contiguous()
+    assert robots_innermost(r, 1) is r  # already so: no copy
+    w = robots_innermost(torch.randn(3, 36), 0)
+    assert w.T.is_contiguous()
+
+
+ROWS_CASES = {
+    "default": ({}, False),
+    # no delayed psi (Kc = 0), a delayed cost, leakage to the critic, the accumulators
+    "branches": (
+        {"delay_estimate": 0.0, "Q_delay": 0.5, "eta": 0.5, "actor_leak_target": "critic"},
+        True,
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(ROWS_CASES))
+def test_rows_layout_equals_the_generic_loop(case):
+    """The compiled robots-innermost step (one graph per step, in uneven calls) equals the
+    generic loop to the tolerance derived in test_compiled_chunks_equal_the_generic_loop
+    (b = 1, 0.2 s); the run's tensors keep their [B, ...] shapes and values, and the
+    generic step goes on from them."""
+    kw, accumulate = ROWS_CASES[case]
+    a, b = _pair(batch=3, b=1.0, **kw)
+    fused = FusedLoop(b, compile=True, layout="rows")
+    assert fused.layout == "rows"
+    assert b.controller.critic.weight.T.is_contiguous()
+    assert b.buffer.values.permute(0, 2, 1).is_contiguous()
+    energy = torch.zeros(3, dtype=torch.float64) if accumulate else None
+    max_u = torch.zeros(3, dtype=torch.float64) if accumulate else None
+    e_ref, m_ref = torch.zeros(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    with torch.no_grad():
+        for _ in range(200):
+            u = a.step()
+            e_ref += (u * u).sum(-1) * 1e-3
+            m_ref = torch.maximum(m_ref, u.abs().amax(-1))
+    fused.advance(77, energy, max_u)
+    fused.advance(123, energy, max_u)
+    _assert_same(a, b, 1e-10)
+    if accumulate:
+        torch.testing.assert_close(energy, e_ref, rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(max_u, m_ref, rtol=1e-9, atol=1e-12)
+    with torch.no_grad():  # the generic step on the re-laid tensors
+        for _ in range(5):
+            a.step()
+            b.step()
+    _assert_same(a, b, 1e-10)
+
+
+def test_layout_choice_and_errors():
+    sim = torch_loop(16, "cpu", torch.float64)
+    assert FusedLoop(sim, compile=True).layout == "rows"  # auto: rows from 16 robots
+    assert FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True).layout == "batch"
+    assert FusedLoop(sim).layout == "batch"  # eager: the batch layout's matrix forms
+    with pytest.raises(ValueError, match="compile=True"):
+        FusedLoop(sim, layout="rows")
+    with pytest.raises(ValueError, match="layout"):
+        FusedLoop(sim, compile=True, layout="columns")
+
+
 def test_supports_names_what_it_cannot_run():
     (sim, _) = _pair(batch=1, probing=noise())
     assert "probing" in FusedLoop.supports(sim)
@@ -169,12 +233,14 @@ def test_a_failing_compiler_falls_back_to_the_eager_step(monkeypatch):
         return call
 
     monkeypatch.setattr(torch, "compile", broken)
-    a, b = _pair(batch=2, b=1.0)
-    fused = FusedLoop(b, compile=True, chunk=5)
-    with pytest.warns(UserWarning, match="no compiler here"):
-        fused.advance(10)
-    assert not fused.compile
-    with torch.no_grad():
-        for _ in range(10):
-            a.step()
-    _assert_same(a, b, 1e-12)
+    for layout in ("batch", "rows"):
+        a, b = _pair(batch=2, b=1.0)
+        fused = FusedLoop(b, compile=True, chunk=5, layout=layout)
+        with pytest.warns(UserWarning, match="no compiler here"):
+            fused.advance(10)
+        assert not fused.compile and fused.layout == "batch"
+        fused.advance(3)
+        with torch.no_grad():
+            for _ in range(13):
+                a.step()
+        _assert_same(a, b, 1e-12)

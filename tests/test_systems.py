@@ -174,3 +174,43 @@ def test_references():
     assert torch.equal(ConstantReference([1.0, 2.0])(5.0), torch.tensor([[1.0, 2.0]]))
     f = FunctionReference(lambda t: [t, t * t], dim=2)
     assert torch.allclose(f.rate(2.0), torch.tensor([[1.0, 4.0]]), atol=1e-6)
+
+
+@pytest.mark.parametrize("disturbed", [False, True])
+def test_wmr_f_in_both_layouts_and_both_forms(monkeypatch, disturbed):
+    """(104) four ways: the matrix form on ``[B, 7]`` and on robots-innermost ``[7, B]``
+    (``dim=0``), and the per-state form the compiler sees (``torch.compile`` is faked by
+    ``is_compiling``), in both layouts.  They are the same sums in another order: with
+    terms up to ~50 m/s^2 they agree to a few ulp of 50, 1e-13."""
+    from ftadp_torch.systems import SinusoidDisturbance
+
+    gen = torch.Generator().manual_seed(3)
+    plant = WheeledMobileRobot(disturbance=SinusoidDisturbance() if disturbed else None)
+    x = torch.randn(5, 7, generator=gen, dtype=torch.float64)
+    xd = torch.randn(5, 2, generator=gen, dtype=torch.float64)
+    u = torch.randn(5, 2, generator=gen, dtype=torch.float64) * 10
+    t = torch.tensor(0.37, dtype=torch.float64)
+    ref = plant.f(t, x, xd, u)
+    rows = plant.f(t, x.T.contiguous(), xd.T.contiguous(), u.T.contiguous(), dim=0)
+    torch.testing.assert_close(rows.T, ref, rtol=0, atol=1e-13)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    torch.testing.assert_close(plant.f(t, x, xd, u), ref, rtol=0, atol=1e-13)
+    rows_c = plant.f(t, x.T.contiguous(), xd.T.contiguous(), u.T.contiguous(), dim=0)
+    torch.testing.assert_close(rows_c.T, ref, rtol=0, atol=1e-13)
+    with pytest.raises(ValueError, match="dim"):
+        plant.f(t, x, xd, u, dim=1)
+
+
+def test_small_matmul_both_layouts_and_forms(monkeypatch):
+    from ftadp_torch.systems.base import small_matmul
+
+    gen = torch.Generator().manual_seed(4)
+    a = torch.randn(6, 3, generator=gen, dtype=torch.float64)
+    b = torch.randn(3, 2, generator=gen, dtype=torch.float64)
+    ref = a @ b
+    for compiling in (False, True):
+        monkeypatch.setattr(torch.compiler, "is_compiling", lambda c=compiling: c)
+        torch.testing.assert_close(small_matmul(a, b), ref, rtol=0, atol=1e-14)
+        torch.testing.assert_close(small_matmul(a.T, b, dim=0).T, ref, rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="dim"):
+        small_matmul(a, b, dim=1)

@@ -113,15 +113,23 @@ def as_matrix(value: float | Sequence | Tensor, rows: int, cols: int, name: str)
     return t
 
 
-def small_matmul(a: Tensor, b: Tensor) -> Tensor:
-    """``a @ b`` for a small constant ``b [k, j]`` (``a [..., k]``).  Under
-    :func:`torch.compile`, with ``k <= 8``, it is the unrolled sum ``sum_i a[..., i] b[i]``:
+def small_matmul(a: Tensor, b: Tensor, dim: int = -1) -> Tensor:
+    """``a @ b`` for a small constant ``b [k, j]``: ``a [..., k] -> [..., j]`` (``dim=-1``),
+    or on robots-innermost rows ``a [k, B] -> b^T a [j, B]`` (``dim=0``).  Under
+    :func:`torch.compile`, with ``k <= 8``, it is the unrolled sum ``sum_i a_i b[i]``:
     pointwise work that the compiler fuses with its neighbours (an external matmul kernel
     per tiny product dominates a compiled step); otherwise the matmul itself."""
     k = b.shape[0]
+    if dim not in (-1, 0):
+        raise ValueError(f"dim must be -1 ([..., k]) or 0 ([k, B]), got {dim}")
     if torch.compiler.is_compiling() and k <= 8:
+        if dim == 0:
+            out = a[0:1] * b[0].unsqueeze(-1)
+            for i in range(1, k):
+                out = out + a[i : i + 1] * b[i].unsqueeze(-1)
+            return out
         out = a[..., 0:1] * b[0]
         for i in range(1, k):
             out = out + a[..., i : i + 1] * b[i]
         return out
-    return a @ b
+    return b.T @ a if dim == 0 else a @ b

@@ -190,6 +190,15 @@ class WheeledMobileRobot(DelaySystem):
         self._ripple_T = (-(self.Minv_B * self.T_ripple)).T.contiguous()
         self._D_T = self.D.T.contiguous()
         self._minv0 = float(self.Minv[0, 0])
+        # the same constants as Python numbers, for the per-row form of f
+        self._k = {
+            "c": self._acc_const.tolist(),
+            "g": self._g_T.T.tolist(),
+            "P": self._ripple_T.T.tolist(),
+            "D": self._D_T.T.tolist(),
+            "W": self.wheel_rate.T.tolist(),
+            "xi": self.ripple_phase.tolist(),
+        }
 
     def rolling_torque(self, wheel_angles: Tensor) -> Tensor:
         """``T_De`` of (103) in N m, ``[B, 2]`` from the wheel angles ``[B, 2]`` (rad)."""
@@ -206,26 +215,76 @@ class WheeledMobileRobot(DelaySystem):
         forces = vv + self.G_vec + self.rolling_torque(x[:, 5:7]) @ self.B_in.T + self.F_R
         return -forces @ self.Minv.T
 
-    def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
+    def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor, dim: int = -1) -> Tensor:
         """(104) for ``v = x[:, :2]`` plus the kinematics; ``[B, 7]``.
 
         Evaluated in the folded form of :meth:`_fold_constants` (M is diagonal, so the
         ``V v`` term acts on the speed row only); :meth:`resistance` is the term-by-term
-        form of the same drift."""
-        v, omega, phi = x[:, 0:1], x[:, 1:2], x[:, 4:5]
-        ripple = torch.cos(x[:, 5:7] * self.ripple_lugs - self.ripple_phase)
+        form of the same drift.  ``dim=0`` evaluates the same expression on
+        robots-innermost tensors (``x [7, B]``, ``x_delayed [2, B]``, ``u [2, B]`` ->
+        ``[7, B]``), the layout of :class:`~ftadp_torch.fused.FusedLoop`'s compiled step."""
+        if dim not in (-1, 0):
+            raise ValueError(f"dim must be -1 ([B, 7]) or 0 ([7, B]), got {dim}")
+        if torch.compiler.is_compiling():
+            return self._f_rows(t, x, x_delayed, u, dim)
+
+        def col(a: Tensor, i: int, k: int = 1) -> Tensor:
+            return a.narrow(dim, i, k)
+
+        def const(c: Tensor) -> Tensor:  # a per-state constant [k] along the state axis
+            return c if dim == -1 else c.unsqueeze(-1)
+
+        v, omega, phi = col(x, 0), col(x, 1), col(x, 4)
+        ripple = torch.cos(col(x, 5, 2) * self.ripple_lugs - const(self.ripple_phase))
         mm = small_matmul
-        acc = mm(u, self._g_T) + self._acc_const
-        acc += mm(ripple, self._ripple_T)
-        acc += mm(torch.tanh(x_delayed), self._D_T)
+        acc = mm(u, self._g_T, dim) + const(self._acc_const)
+        acc += mm(ripple, self._ripple_T, dim)
+        acc += mm(torch.tanh(x_delayed), self._D_T, dim)
         drag = v * self.v_coeff + omega * omega * self.omega2_coeff
-        acc[:, 0:1].sub_(drag, alpha=self._minv0)
+        col(acc, 0).sub_(drag, alpha=self._minv0)
         if self.disturbance is not None:
-            acc = acc + self.disturbance(t)
+            w = self.disturbance(t)  # [B, 2] or [2]
+            acc = acc + (w if dim == -1 else (w.T if w.ndim == 2 else w.unsqueeze(-1)))
         return torch.cat(
-            (acc, v * torch.cos(phi), v * torch.sin(phi), omega, mm(x[:, :2], self.wheel_rate)),
-            dim=-1,
+            (
+                acc,
+                v * torch.cos(phi),
+                v * torch.sin(phi),
+                omega,
+                mm(col(x, 0, 2), self.wheel_rate, dim),
+            ),
+            dim=dim,
         )
+
+    def _f_rows(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor, dim: int) -> Tensor:
+        """:meth:`f` state by state, the constants as numbers: what ``f`` evaluates under
+        :func:`torch.compile`, where it fuses into one pointwise loop (the matrix form
+        launches the fewest kernels when eager)."""
+        k = self._k
+        v, omega, _, _, phi, th1, th2 = x.unbind(dim)
+        u1, u2 = u.unbind(dim)
+        d1, d2 = torch.tanh(x_delayed).unbind(dim)
+        r1 = torch.cos(th1 * self.ripple_lugs - k["xi"][0])
+        r2 = torch.cos(th2 * self.ripple_lugs - k["xi"][1])
+        drag = (v * self.v_coeff + omega * omega * self.omega2_coeff) * self._minv0
+        acc = [
+            k["c"][i]
+            + k["g"][i][0] * u1
+            + k["g"][i][1] * u2
+            + k["P"][i][0] * r1
+            + k["P"][i][1] * r2
+            + k["D"][i][0] * d1
+            + k["D"][i][1] * d2
+            for i in range(2)
+        ]
+        acc[0] = acc[0] - drag
+        if self.disturbance is not None:
+            w = self.disturbance(t)  # [B, 2] or [2]
+            acc = [acc[i] + w[..., i] for i in range(2)]
+        W = k["W"]
+        rows = (v * torch.cos(phi), v * torch.sin(phi), omega)
+        rows += (W[0][0] * v + W[0][1] * omega, W[1][0] * v + W[1][1] * omega)
+        return torch.stack((*acc, *rows), dim=dim)
 
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         """``g = M^-1 B`` of (104), ``[B, 2, 2]`` (1/(kg m) and 1/(kg m^2) blocks)."""
