@@ -103,6 +103,8 @@ class FusedLoop:
 
     #: the smallest batch for which ``layout="auto"`` takes the robots-innermost step
     ROWS_MIN_BATCH = 16
+    #: below this batch the robots-innermost step runs on one CPU thread
+    ROWS_THREADED_BATCH = 512
 
     def __init__(
         self, sim: Simulator, *, compile: bool = False, chunk: int = 10, layout: str = "auto"
@@ -174,6 +176,11 @@ class FusedLoop:
             self._relayout()
         # a C++ wrapper around the kernels: the Python one costs more than a small step
         self.options = {"cpp_wrapper": True} if x.device.type == "cpu" else {}
+        if layout == "rows" and x.device.type == "cpu" and x.shape[0] < self.ROWS_THREADED_BATCH:
+            # a step of a few hundred robots is shorter than the hand-offs of its ~20
+            # parallel loops between threads: one thread (B = 256: 2415 vs 1918 steps/s;
+            # B = 1024: 1037 vs 1174, the other way)
+            self.options["cpp.threads"] = 1
 
     # ----------------------------------------------------------------- support
     @staticmethod
