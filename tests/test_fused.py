@@ -107,7 +107,7 @@ def test_compiled_chunks_equal_the_generic_loop():
     L ~ eps Xi_i l1_i |G_i| over both wheels: 0.4 * 100 * 1 = 40 1/s (speed) and
     1.98 * 5 * 5 = 50 1/s (yaw): over 0.2 s e^10 ~ 2e4 times
     ulp-level errors (~1e-14 on accelerations up to 50), i.e. < 1e-10."""
-    a, b = _pair(batch=2, b=1.0)
+    a, b = _pair(batch=2, b=1.0, delay=0.05)  # the delay of 50 steps is reached
     fused = FusedLoop(b, compile=True, chunk=1)
     with torch.no_grad():
         for _ in range(200):
@@ -128,9 +128,16 @@ def test_robots_innermost_keeps_shape_and_values():
 
 ROWS_CASES = {
     "default": ({}, False),
-    # no delayed psi (Kc = 0), a delayed cost, leakage to the critic, the accumulators
+    # a delay of 50 steps (the look-ups leave the constant history inside the run), no
+    # delayed psi (Kc = 0), a delayed cost, leakage to the critic, the accumulators
     "branches": (
-        {"delay_estimate": 0.0, "Q_delay": 0.5, "eta": 0.5, "actor_leak_target": "critic"},
+        {
+            "delay": 0.05,
+            "delay_estimate": 0.0,
+            "Q_delay": 0.5,
+            "eta": 0.5,
+            "actor_leak_target": "critic",
+        },
         True,
     ),
 }
