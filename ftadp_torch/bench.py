@@ -245,6 +245,22 @@ class NumpyLoop:
         self.x = x + self.dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def compiled_call_floor(device: str, dtype: torch.dtype, calls: int = 2000) -> float:
+    """Microseconds per call of a compiled graph that only adds four 16-element tensors:
+    what every compiled call costs before any work (the step's fixed cost starts here)."""
+    xs = [torch.ones(16, dtype=dtype, device=device) for _ in range(4)]
+    options = {"cpp_wrapper": True} if device == "cpu" else {}
+    fn = torch.compile(lambda a, b, c, d: a + b + c + d, fullgraph=True, options=options)
+    fn(*xs)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn(*xs)
+    sync()
+    return (time.perf_counter() - t0) / calls * 1e6
+
+
 def time_numpy(steps: int) -> dict:
     loop = NumpyLoop()
     for _ in range(50):
@@ -316,6 +332,8 @@ def main(argv=None) -> None:
                 )
             )
     results["torch"] = runs
+    if "compiled" in a.backends and a.compile_chunk:
+        results["compiled_call_floor_us"] = compiled_call_floor(a.device, dtype)
     results["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     base = results["numpy_B1"]["steps_per_s"]
     print(
@@ -335,6 +353,11 @@ def main(argv=None) -> None:
             f"{name:<24}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
             f"{rs / base:>9.2f}{r.get('state_MiB', float('nan')):>8.1f}"
             f"{r.get('warmup_s', float('nan')):>11.2f}"
+        )
+    if "compiled_call_floor_us" in results:
+        print(
+            f"one compiled call with no work: {results['compiled_call_floor_us']:.0f} us "
+            "(a floor under every compiled step)"
         )
     print(f"peak RSS {results['peak_rss_MiB']:.0f} MiB")
     with open(a.json, "w") as f:

@@ -32,3 +32,10 @@ def test_bench_writes_its_table(tmp_path, capsys):
     assert rows == [("eager", 1), ("eager", 4), ("fused", 1), ("fused", 4)]
     assert res["numpy_B1"]["steps_per_s"] > 0 and all(r["finite"] for r in res["torch"])
     assert "robot-steps/s" in capsys.readouterr().out
+
+
+def test_compiled_call_floor_is_a_positive_time():
+    from ftadp_torch.bench import compiled_call_floor
+
+    us = compiled_call_floor("cpu", torch.float64, calls=20)
+    assert 0 < us < 1e6
