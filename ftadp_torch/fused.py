@@ -355,13 +355,15 @@ class FusedLoop:
             ctrl.actor.weight.T,
         )
 
-    def _step_rows(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
+    def _step_rows(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u):
         """:meth:`_step` on robots-innermost tensors (``x [N, B]``, ``hx [cap, n, B]``,
         ``w_c [l, B]``, ...), written for the compiler: every per-monomial quantity is a
         static row ``[B]`` and every sum over the monomials a sum of rows, so the step
         compiles to a few loops over the robots with the robots in the vector lanes and
         no ``[l, B]`` temporaries.  Same equations, same order; returns the step's outputs
-        with the robots last and the next step index."""
+        with the robots last and the next step index.  ``live [B]`` is the learning mask as
+        numbers (1 learns, 0 frozen): a compare of numbers vectorises where a mask of bools
+        is read byte by byte in every ``[l, B]`` loop."""
         ctrl, dt, nz = self.ctrl, self.dt, self.ctrl.n
         K, Kc, M = self.K, self.Kc, self.M
         cap, capp, Mp = hx.shape[0], psi_b.shape[0], M + 1
@@ -405,7 +407,8 @@ class FusedLoop:
         slot = (n % Mp).reshape(1)
         gam_b.index_copy_(0, slot, G.unsqueeze(0))
         r_b.index_copy_(0, slot, r.unsqueeze(0))
-        active = mask & (n >= M)
+        learns = live > 0
+        active = live * (n >= M).to(live.dtype) > 0  # (compares of numbers only, see above)
         # ---- the IRL residual (63) and the critic law (65)
         value = _rowsum([q * p for q, p in zip(wc, phi)])  # w_c^T phi (before the update)
         if ctrl.learn_critic:
@@ -437,7 +440,7 @@ class FusedLoop:
             if grp["eta"]:
                 rate_a = rate_a + grp["eta"] * (w_a - w_c if ctrl.leak_to_critic else w_a)
             rate_a = rate_a * (-grp["lr"])
-            w_a.add_(torch.where(mask, rate_a, self.zero), alpha=dt)
+            w_a.add_(torch.where(learns, rate_a, self.zero), alpha=dt)
         # ---- the plant over [t_n, t_n + dt] (RK4 on (104), the delayed state from history)
         h0 = self.hist0_rows
         pre = n < K
@@ -501,10 +504,11 @@ class FusedLoop:
         fn = self._rows_compiled()
         bufs = self._rows_args()
         x = sim.x.T.contiguous()  # [N, B]: a view of the last step's output, no copy
+        live = mask.to(x.dtype)
         n = self._n_dev
         out = None
         for _ in range(k):
-            args = (n, x, *bufs, mask, energy, max_u)
+            args = (n, x, *bufs, live, energy, max_u)
             if fn is self._pending:  # the first call compiles
                 try:
                     out = fn(*args)
