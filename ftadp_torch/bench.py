@@ -74,6 +74,7 @@ def time_torch(
     dtype: torch.dtype,
     backend: str = "eager",
     chunk: int = 5,
+    repeats: int = 1,
 ) -> dict:
     """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
     (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``: for
@@ -102,19 +103,23 @@ def time_torch(
     steps = max(unit, steps // unit * unit)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    sync()
-    t0 = time.perf_counter()
-    with torch.no_grad():
-        for _ in range(steps // unit):
-            advance(unit)
-    sync()
-    wall = time.perf_counter() - t0
+    walls = []
+    for _ in range(max(1, repeats)):  # the best of the repeats: the least disturbed
+        sync()
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            for _ in range(steps // unit):
+                advance(unit)
+        sync()
+        walls.append(time.perf_counter() - t0)
+    wall = min(walls)
     out = {
         "backend": backend,
         "layout": layout,
         "batch": batch,
         "steps": steps,
         "wall_s": wall,
+        "walls_s": walls,
         "warmup_s": warm,
         "steps_per_s": steps / wall,
         "robot_steps_per_s": steps * batch / wall,
@@ -261,18 +266,22 @@ def compiled_call_floor(device: str, dtype: torch.dtype, calls: int = 2000) -> f
     return (time.perf_counter() - t0) / calls * 1e6
 
 
-def time_numpy(steps: int) -> dict:
+def time_numpy(steps: int, repeats: int = 1) -> dict:
     loop = NumpyLoop()
     for _ in range(50):
         loop.step()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        loop.step()
-    wall = time.perf_counter() - t0
+    walls = []
+    for _ in range(max(1, repeats)):  # the best of the repeats, as for the torch loops
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            loop.step()
+        walls.append(time.perf_counter() - t0)
+    wall = min(walls)
     return {
         "batch": 1,
         "steps": steps,
         "wall_s": wall,
+        "walls_s": walls,
         "steps_per_s": steps / wall,
         "finite": bool(np.isfinite(loop.x).all()),
     }
@@ -283,6 +292,9 @@ def main(argv=None) -> None:
     p.add_argument("--sizes", type=int, nargs="+", default=[16, 256, 4096])
     p.add_argument("--steps", type=int, default=1000, help="timed steps for one robot")
     p.add_argument("--batch-steps", type=int, default=200, help="timed steps for the batches")
+    p.add_argument(
+        "--repeats", type=int, default=3, help="timed runs per row; the best is reported"
+    )
     p.add_argument("--device", default="cpu")
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     p.add_argument("--threads", type=int, default=None)
@@ -314,7 +326,9 @@ def main(argv=None) -> None:
     }
     if a.device.startswith("cuda"):
         results["gpu"] = torch.cuda.get_device_name()
-    results["numpy_B1"] = time_numpy(a.steps)
+    if a.repeats < 1:
+        p.error(f"--repeats must be >= 1, got {a.repeats}")
+    results["numpy_B1"] = time_numpy(a.steps, a.repeats)
     runs = []
     for backend in a.backends:
         if backend == "compiled" and not a.compile_chunk:
@@ -329,6 +343,7 @@ def main(argv=None) -> None:
                     dtype,
                     backend,
                     a.compile_chunk if b == 1 else 1,  # a batch step outweighs the call
+                    a.repeats,
                 )
             )
     results["torch"] = runs

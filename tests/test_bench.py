@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from ftadp_torch.bench import NumpyLoop, main, torch_loop
@@ -25,9 +26,11 @@ def test_bench_writes_its_table(tmp_path, capsys):
     out = tmp_path / "b.json"
     main(
         ["--sizes", "4", "--steps", "20", "--batch-steps", "10", "--json", str(out)]
-        + ["--backends", "eager", "fused"]
+        + ["--backends", "eager", "fused", "--repeats", "2"]
     )
     res = json.loads(out.read_text())
+    for r in [res["numpy_B1"], *res["torch"]]:  # the best of two timed runs
+        assert len(r["walls_s"]) == 2 and r["wall_s"] == min(r["walls_s"])
     rows = [(r["backend"], r["batch"]) for r in res["torch"]]
     assert rows == [("eager", 1), ("eager", 4), ("fused", 1), ("fused", 4)]
     assert res["numpy_B1"]["steps_per_s"] > 0 and all(r["finite"] for r in res["torch"])
@@ -39,3 +42,9 @@ def test_compiled_call_floor_is_a_positive_time():
 
     us = compiled_call_floor("cpu", torch.float64, calls=20)
     assert 0 < us < 1e6
+
+
+def test_bench_refuses_no_repeats():
+    with pytest.raises(SystemExit) as e:
+        main(["--repeats", "0"])
+    assert e.value.code == 2
