@@ -41,6 +41,7 @@ to rounding; the metrics agree (the default run: tail RMS equal to 4e-7 relative
 
 from __future__ import annotations
 
+import types
 import warnings
 from collections.abc import Callable
 
@@ -70,6 +71,18 @@ def _rowsum(terms: list[Tensor]) -> Tensor | float:
     for i, q in enumerate(terms):
         out = q if i == 0 else out + q
     return out
+
+
+def own_code(fn: Callable) -> Callable:
+    """``fn`` (a function or a bound method) with a code object of its own.  Dynamo keeps
+    the graphs it compiled per code object and allows ``recompile_limit`` (8) of them: with
+    one shared ``_step_rows``, the ninth loop of another shape in a process would fail to
+    compile.  A copy per :class:`FusedLoop` gives each its own graphs, freed with it."""
+    f = getattr(fn, "__func__", fn)
+    g = types.FunctionType(
+        f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__
+    )
+    return types.MethodType(g, fn.__self__) if hasattr(fn, "__func__") else g
 
 
 def _perm_rows(t: Tensor, bdim: int) -> list[int]:
@@ -478,14 +491,17 @@ class FusedLoop:
     def _compiled_chunk(self) -> Callable:
         if self.chunk not in self._compiled:
             self._compiled[self.chunk] = self._pending = torch.compile(
-                self._chunk(self.chunk), fullgraph=True, dynamic=False, options=self.options
+                own_code(self._chunk(self.chunk)),
+                fullgraph=True,
+                dynamic=False,
+                options=self.options,
             )
         return self._compiled[self.chunk]
 
     def _rows_compiled(self) -> Callable:
         if self._rows_fn is None:
             self._rows_fn = self._pending = torch.compile(
-                self._step_rows, fullgraph=True, dynamic=False, options=self.options
+                own_code(self._step_rows), fullgraph=True, dynamic=False, options=self.options
             )
         return self._rows_fn
 

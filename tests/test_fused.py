@@ -5,7 +5,7 @@ import torch
 from helpers import noise, wmr_controller
 
 from ftadp_torch.bench import torch_loop
-from ftadp_torch.fused import FusedLoop, robots_innermost
+from ftadp_torch.fused import FusedLoop, own_code, robots_innermost
 from ftadp_torch.sim import Simulator
 
 
@@ -251,3 +251,43 @@ def test_a_failing_compiler_falls_back_to_the_eager_step(monkeypatch):
             for _ in range(13):
                 a.step()
         _assert_same(a, b, 1e-12)
+
+
+def test_each_loop_compiles_its_own_code(monkeypatch):
+    """Dynamo allows 8 graphs per code object: every FusedLoop hands torch.compile a copy
+    of its step with a code object of its own, so a process may build any number."""
+    seen = []
+
+    def fake(fn, **kw):
+        seen.append(fn)
+        return fn
+
+    monkeypatch.setattr(torch, "compile", fake)
+    for batch, layout in ((16, "rows"), (24, "rows"), (2, "batch"), (3, "batch")):
+        FusedLoop(torch_loop(batch, "cpu", torch.float64), compile=True, layout=layout).advance(10)
+    codes = [getattr(f, "__func__", f).__code__ for f in seen]
+    assert len(seen) == 4 and len({id(c) for c in codes}) == 4
+    # the copy computes the same, as a method and as a function
+    loop = FusedLoop(torch_loop(2, "cpu", torch.float64))
+    assert own_code(loop.supports)(loop.sim) == ""
+    assert own_code(lambda a, b=2: a * b)(3) == 6
+
+
+def test_own_code_lifts_the_recompile_limit(monkeypatch):
+    """With a recompile limit of 1, a second shape fails on a shared code object and
+    compiles on a copy (tiny graphs: the mechanism, not the step)."""
+    import torch._dynamo
+
+    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
+
+    def step(x):
+        return x * 2 + 1
+
+    shared = [torch.compile(step, fullgraph=True, dynamic=False) for _ in range(2)]
+    shared[0](torch.ones(3))
+    with pytest.raises(Exception) as e:  # FailOnRecompileLimitHit
+        shared[1](torch.ones(4))
+    assert "RecompileLimit" in type(e.value).__name__
+    own = [torch.compile(own_code(step), fullgraph=True, dynamic=False) for _ in range(2)]
+    for n, fn in zip((3, 4), own):
+        assert torch.equal(fn(torch.ones(n)), torch.full((n,), 3.0))
