@@ -12,7 +12,8 @@ speed in the common case:
 * the delays are whole numbers of steps, so every history look-up of RK4 is a stored
   point or the Hermite midpoint (fixed weights), and every ring index is computed from
   a step-counter tensor: the step has no Python branch on data and no host sync;
-* the critic and actor share their gathers and matrix products (stacked ``[2, B, ...]``).
+* in the batch layout the critic and actor share their gathers and matrix products
+  (stacked ``[2, B, ...]``).
 
 Because the step is one function of fixed-shape tensors (it updates the buffers and
 weights in place), ``compile=True`` hands it to :func:`torch.compile` (cached on disk
@@ -426,7 +427,8 @@ class FusedLoop:
         value = _rowsum([q * p for q, p in zip(wc, phi)])  # w_c^T phi (before the update)
         if ctrl.learn_critic:
             integral = (_row(ctrl.window_table, n % Mp).unsqueeze(-1) * r_b).sum(0)  # [B]
-            go = _row(gam_b, (n + 1) % Mp).unbind(0)
+            Go = _row(gam_b, (n + 1) % Mp)  # Gamma one window back, [4n, B]
+            go = Go.unbind(0)
             dphi = [
                 phi[j] * ctrl.discount_T - go[self.ca_l[j]] * go[self.cb_l[j]] for j in range(L)
             ]
@@ -434,10 +436,11 @@ class FusedLoop:
             norm = 1.0 + _rowsum([d * d for d in dphi])
             lr = ctrl.critic_opt.param_groups[0]["lr"]
             coef = torch.where(active, z_B / (norm * norm) * (-lr * dt), self.zero)
-            # the update as one [l, B] expression (the rows only feed the sums above)
-            Go = _row(gam_b, (n + 1) % Mp)
+            # the update as one [l, B] expression (the rows only feed the sums above); a
+            # frozen robot keeps its weights exactly, even when its state is not finite
             Go_a, Go_b = Go.index_select(0, self.ca), Go.index_select(0, self.cb)
-            w_c.add_((Pa_t * Pb_t * ctrl.discount_T - Go_a * Go_b) * coef)
+            dphi_t = Pa_t * Pb_t * ctrl.discount_T - Go_a * Go_b
+            w_c.add_(torch.where(active, dphi_t * coef, self.zero))
             # w_c^T phi with the updated weights, from the old ones (no re-read of w_c)
             value = value + coef * _rowsum([d * p for d, p in zip(dphi, phi)])
         else:

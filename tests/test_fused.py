@@ -176,6 +176,31 @@ def test_rows_layout_equals_the_generic_loop(case):
     _assert_same(a, b, 1e-10)
 
 
+def test_rows_layout_freezes_a_diverged_robot_exactly():
+    """A robot the divergence guard froze keeps its weights bit for bit in the rows step,
+    even with a state that is not finite; the others equal the generic loop."""
+    a, b = _pair(batch=3, b=1.0)
+    mask = torch.tensor([True, False, True])
+    for s in (a, b):
+        s.controller.diverged_mask = mask
+        s.x[1] = float("nan")
+    w0 = [b.controller.critic.weight[1].clone(), b.controller.actor.weight[1].clone()]
+    fused = FusedLoop(b, compile=True, layout="rows")
+    with torch.no_grad():
+        for _ in range(120):
+            a.step()
+    fused.advance(120)
+    assert torch.equal(b.controller.critic.weight[1], w0[0])
+    assert torch.equal(b.controller.actor.weight[1], w0[1])
+    live = [0, 2]
+    for x, y in (
+        (a.x, b.x),
+        (a.controller.critic.weight, b.controller.critic.weight),
+        (a.controller.actor.weight, b.controller.actor.weight),
+    ):
+        torch.testing.assert_close(x[live], y[live], rtol=1e-10, atol=1e-10)
+
+
 def test_layout_choice_and_errors():
     sim = torch_loop(16, "cpu", torch.float64)
     assert FusedLoop(sim, compile=True).layout == "rows"  # auto: rows from 16 robots
