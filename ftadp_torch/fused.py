@@ -42,6 +42,7 @@ to rounding; the metrics agree (the default run: tail RMS equal to 4e-7 relative
 
 from __future__ import annotations
 
+import contextlib
 import types
 import warnings
 from collections.abc import Callable
@@ -58,10 +59,24 @@ from .sim.integrators import RK4
 from .systems import SinusoidReference, WheeledMobileRobot
 from .systems.base import small_matmul
 
+try:  # a loop of steps inside one compiled graph (torch >= 2.6)
+    from torch._higher_order_ops.while_loop import while_loop
+except ImportError:  # pragma: no cover - older torch: one graph per step
+    while_loop = None
+
 
 def _row(buf: Tensor, i: Tensor) -> Tensor:
     """``buf[i]`` for a 0-d index tensor, as a tensor op (no host read of ``i``)."""
     return buf.index_select(0, i.reshape(1)).squeeze(0)
+
+
+@contextlib.contextmanager
+def _quiet_compiler():
+    """Silence the deprecation notices that the compiler's own lowerings raise while it
+    compiles (``torch._prims_common.check``: about torch internals, not this code)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*_prims_common.check", category=FutureWarning)
+        yield
 
 
 def _rowsum(terms: list[Tensor]) -> Tensor | float:
@@ -72,6 +87,18 @@ def _rowsum(terms: list[Tensor]) -> Tensor | float:
     for i, q in enumerate(terms):
         out = q if i == 0 else out + q
     return out
+
+
+def _linear_rows(a: list[Tensor] | tuple[Tensor, ...], b: list[list[float]]) -> list[Tensor]:
+    """``b^T a`` on rows for a constant ``b [k][j]`` given as numbers: ``out_j = sum_i
+    a_i b[i][j]`` (``a``: ``k`` rows ``[B]``; ``j`` rows out)."""
+    return [_rowsum([a[i] * b[i][j] for i in range(len(a))]) for j in range(len(b[0]))]  # type: ignore[misc]
+
+
+def _quadratic_rows(z: list[Tensor] | tuple[Tensor, ...], Q: list[list[float]]) -> Tensor:
+    """``z^T Q z`` on rows ``z [n]`` of ``[B]``, ``Q`` as numbers."""
+    Qz = _linear_rows(z, Q)
+    return _rowsum([Qz[j] * z[j] for j in range(len(z))])  # type: ignore[return-value]
 
 
 def own_code(fn: Callable) -> Callable:
@@ -186,6 +213,30 @@ class FusedLoop:
             self.hist0.T.contiguous() if self.hist0.ndim == 2 else self.hist0.reshape(-1, 1)
         )
         self._rows_fn: Callable | None = None
+        #: the rows layout runs ``k`` steps as one compiled loop (else one graph per step)
+        self._rows_loop = while_loop is not None
+        self._c0: tuple[Tensor, ...] | None = None
+        self._rows_key: tuple | None = None
+        self._rows_bufs: tuple[Tensor, ...] = ()
+        # (the learning mask, its version, the mask as numbers): the mask is held, so a
+        # new one is never taken for it
+        self._live: tuple[Tensor, int, Tensor] | None = None
+        # the controller's constants as numbers, for the robots-innermost step
+        sref = ctrl.reference
+        self._c = {
+            "ref": (
+                sref.offset[0].tolist(),
+                sref.amplitude[0].tolist(),
+                sref.phase[0].tolist(),
+                float(sref.frequency),
+            ),
+            "Xi": self.Xi.tolist(),
+            "l1": ctrl.l1.tolist(),
+            "Q1": ctrl.Q1.tolist(),
+            "Q2": ctrl.Q2.tolist(),
+            "R": torch.diagonal(ctrl.R).tolist(),
+            "RT": self.RT.tolist(),
+        }
         if layout == "rows":
             self._relayout()
         # a C++ wrapper around the kernels: the Python one costs more than a small step
@@ -353,71 +404,94 @@ class FusedLoop:
         for p in (ctrl.critic.weight, ctrl.actor.weight):  # the optimisers keep the Parameter
             p.data = robots_innermost(p.data, 0)
 
-    def _rows_args(self) -> tuple:
-        """The robots-innermost views ``[..., B]`` of the run's tensors (re-laid first if
-        something replaced one)."""
+    def _run_tensors(self) -> tuple[Tensor, ...]:
         sim, ctrl = self.sim, self.ctrl
-        self._relayout()
-        T = lambda t: t.permute(_perm_rows(t, 1))  # noqa: E731
         return (
-            T(sim.buffer.values),
-            T(sim.buffer.rates),
-            T(ctrl.psi_buf.values),
-            T(ctrl.gamma_buf.values),
-            ctrl.r_buf.values[..., 0],
-            ctrl.critic.weight.T,
-            ctrl.actor.weight.T,
+            sim.buffer.values,
+            sim.buffer.rates,
+            ctrl.psi_buf.values,
+            ctrl.gamma_buf.values,
+            ctrl.r_buf.values,
+            ctrl.critic.weight,
+            ctrl.actor.weight,
         )
+
+    def _rows_args(self) -> tuple:
+        """The robots-innermost views ``[..., B]`` of the run's tensors, re-laid first if
+        something replaced one (a tensor, or a weight's ``.data``): reused while the same
+        tensors hold the run (checked by identity, storage and strides; the cached views
+        keep the storages alive, so a replacement never shares an address with them)."""
+        run = self._run_tensors()
+        key = tuple((id(t), t.data_ptr(), t.stride()) for t in run)
+        if self._rows_key != key:
+            sim, ctrl = self.sim, self.ctrl
+            self._relayout()
+            T = lambda t: t.permute(_perm_rows(t, 1))  # noqa: E731
+            self._rows_bufs = (
+                T(sim.buffer.values),
+                T(sim.buffer.rates),
+                T(ctrl.psi_buf.values),
+                T(ctrl.gamma_buf.values),
+                ctrl.r_buf.values[..., 0],
+                ctrl.critic.weight.T,
+                ctrl.actor.weight.T,
+            )
+            run = self._run_tensors()
+            self._rows_key = tuple((id(t), t.data_ptr(), t.stride()) for t in run)
+        return self._rows_bufs
 
     def _step_rows(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u):
         """:meth:`_step` on robots-innermost tensors (``x [N, B]``, ``hx [cap, n, B]``,
         ``w_c [l, B]``, ...), written for the compiler: every per-monomial quantity is a
-        static row ``[B]`` and every sum over the monomials a sum of rows, so the step
-        compiles to a few loops over the robots with the robots in the vector lanes and
-        no ``[l, B]`` temporaries.  Same equations, same order; returns the step's outputs
-        with the robots last and the next step index.  ``live [B]`` is the learning mask as
-        numbers (1 learns, 0 frozen): a compare of numbers vectorises where a mask of bools
-        is read byte by byte in every ``[l, B]`` loop."""
-        ctrl, dt, nz = self.ctrl, self.dt, self.ctrl.n
+        static row ``[B]``, every sum over the monomials a sum of rows, and the
+        controller's constant matrices (``Xi``, ``Q``, ``R``, the gains, the reference)
+        numbers in the expressions (:attr:`_c`), so the step compiles to a few loops over
+        the robots with the robots in the vector lanes, no ``[l, B]`` temporaries and no
+        constant tensors to pass.  Same equations, same order; returns the step's outputs
+        with the robots last and the next step index.  ``live [B]`` is the learning mask
+        as numbers (1 learns, 0 frozen): a compare of numbers vectorises where a mask of
+        bools is read byte by byte in every ``[l, B]`` loop."""
+        ctrl, dt, nz, c = self.ctrl, self.dt, self.ctrl.n, self._c
         K, Kc, M = self.K, self.Kc, self.M
         cap, capp, Mp = hx.shape[0], psi_b.shape[0], M + 1
         t = n.to(x.dtype) * dt + self.t_start
-        mm = small_matmul
         # ---- the controller at t_n: Gamma (6)-(7), the features (48), the control (62)
-        ref = self.ref
-        xd = (ref.offset + ref.amplitude * torch.sin(ref.phase + ref.frequency * t)).reshape(-1, 1)
-        y = x[:nz]
-        z = y - xd  # [n, B]
-        psi = torch.cat((z, xd.expand_as(z)), dim=0)
+        off, amp, ph, fr = c["ref"]
+        y = x[:nz].unbind(0)
+        xd = [off[i] + amp[i] * torch.sin(ph[i] + fr * t) for i in range(nz)]
+        zr = [y[i] - xd[i] for i in range(nz)]  # z, rows [B]
+        psi = torch.stack([*zr, *(xd[i].expand_as(zr[i]) for i in range(nz))])  # [2n, B]
         psi_b.index_copy_(0, (n % capp).reshape(1), psi.unsqueeze(0))
         psi_del = psi if Kc == 0 else _row(psi_b, torch.clamp(n - Kc, min=0) % capp)
         G = torch.cat((psi, psi_del), dim=0)  # [4n, B]
         g = G.unbind(0)
-        Pa = [g[c] for c in self.cb_l]  # d phi_j / d g_{a_j}
-        Pb = [g[c] for c in self.ca_l]  # d phi_j / d g_{b_j}
+        Pa = [g[j] for j in self.cb_l]  # d phi_j / d g_{a_j}
+        Pb = [g[j] for j in self.ca_l]  # d phi_j / d g_{b_j}
         Pa_t, Pb_t = G.index_select(0, self.cb), G.index_select(0, self.ca)  # the same, [l, B]
         L = len(Pa)
         phi = [Pa[j] * Pb[j] for j in range(L)]
-        ft = sig(z, 2 * ctrl.b - 1) * ctrl.l1.unsqueeze(-1)  # [n, B]
-        Xi = self.Xi  # [m, n]
+        z = torch.stack(zr)  # [n, B]
+        ft = (sig(z, 2 * ctrl.b - 1)).unbind(0)
+        Xi, l1 = c["Xi"], c["l1"]  # [m][n], [n]
 
         def preactivation(w: tuple[Tensor, ...]) -> Tensor:  # Xi (grad_z(w^T phi) + ft), [m, B]
             gz = [
                 _rowsum([w[j] * Pa[j] for j in self.ja_l[i]])
                 + _rowsum([w[j] * Pb[j] for j in self.jb_l[i]])
-                + ft[i]
+                + ft[i] * l1[i]
                 for i in range(nz)
             ]
-            rows = [_rowsum([Xi[k, i] * gz[i] for i in range(nz)]) for k in range(Xi.shape[0])]
+            rows = [_rowsum([Xi[k][i] * gz[i] for i in range(nz)]) for k in range(len(Xi))]
             return torch.stack(rows).clamp(-ctrl.a_max, ctrl.a_max)
 
         wc, wa = w_c.unbind(0), w_a.unbind(0)
         tanh_c, tanh_a = torch.tanh(preactivation(wc)), torch.tanh(preactivation(wa))
         u = tanh_a * (-ctrl.eps)  # [m, B]
-        r = _rowsum((mm(z, ctrl.Q1, 0) * z).unbind(0)) + saturation_cost(u.T, ctrl.eps, ctrl.R)
+        ur = u.unbind(0)
+        U = [saturation_cost(ur[k].unsqueeze(-1), ctrl.eps) * c["R"][k] for k in range(len(ur))]
+        r = _quadratic_rows(zr, c["Q1"]) + _rowsum(U)  # (9) per input, R diagonal
         if self.has_q2:
-            z_del = G[2 * nz : 3 * nz]
-            r = r + _rowsum((mm(z_del, ctrl.Q2, 0) * z_del).unbind(0))
+            r = r + _quadratic_rows(g[2 * nz : 3 * nz], c["Q2"])
         slot = (n % Mp).reshape(1)
         gam_b.index_copy_(0, slot, G.unsqueeze(0))
         r_b.index_copy_(0, slot, r.unsqueeze(0))
@@ -435,12 +509,12 @@ class FusedLoop:
             z_B = integral * ctrl.kappa + _rowsum([wc[j] * dphi[j] for j in range(L)])
             norm = 1.0 + _rowsum([d * d for d in dphi])
             lr = ctrl.critic_opt.param_groups[0]["lr"]
-            coef = torch.where(active, z_B / (norm * norm) * (-lr * dt), self.zero)
+            coef = torch.where(active, z_B / (norm * norm) * (-lr * dt), 0.0)
             # the update as one [l, B] expression (the rows only feed the sums above); a
             # frozen robot keeps its weights exactly, even when its state is not finite
             Go_a, Go_b = Go.index_select(0, self.ca), Go.index_select(0, self.cb)
             dphi_t = Pa_t * Pb_t * ctrl.discount_T - Go_a * Go_b
-            w_c.add_(torch.where(active, dphi_t * coef, self.zero))
+            w_c.add_(torch.where(active, dphi_t * coef, 0.0))
             # w_c^T phi with the updated weights, from the old ones (no re-read of w_c)
             value = value + coef * _rowsum([d * p for d, p in zip(dphi, phi)])
         else:
@@ -448,15 +522,18 @@ class FusedLoop:
         # ---- the input error (66) and the actor law (68)
         z_u = u + tanh_c * ctrl.eps
         if ctrl.learn_actor:
-            v = (1 - tanh_a * tanh_a) * mm(z_u, self.RT, 0)  # R z_u, [m, B]
-            xtv = mm(v, self.Xi, 0)  # Xi^T v, [n, B]
+            ta = tanh_a.unbind(0)
+            Rz = _linear_rows(z_u.unbind(0), c["RT"])  # R z_u
+            v = [(1 - ta[k] * ta[k]) * Rz[k] for k in range(len(ta))]
+            xtv = torch.stack(_linear_rows(v, Xi))  # Xi^T v, [n, B]
+            mm = small_matmul
             g_w = Pa_t * mm(xtv, self.SaT, 0) + Pb_t * mm(xtv, self.SbT, 0)  # (67), [l, B]
             rate_a = g_w * (-ctrl.eps)
             grp = ctrl.actor_opt.param_groups[0]
             if grp["eta"]:
                 rate_a = rate_a + grp["eta"] * (w_a - w_c if ctrl.leak_to_critic else w_a)
             rate_a = rate_a * (-grp["lr"])
-            w_a.add_(torch.where(learns, rate_a, self.zero), alpha=dt)
+            w_a.add_(torch.where(learns, rate_a, 0.0), alpha=dt)
         # ---- the plant over [t_n, t_n + dt] (RK4 on (104), the delayed state from history)
         h0 = self.hist0_rows
         pre = n < K
@@ -465,7 +542,7 @@ class FusedLoop:
         f = self.plant.f
         k1 = f(t, x, d1, u, dim=0)
         idx = (n % cap).reshape(1)
-        hx.index_copy_(0, idx, y.unsqueeze(0))
+        hx.index_copy_(0, idx, x[:nz].unsqueeze(0))
         hf.index_copy_(0, idx, k1[:nz].unsqueeze(0))
         i0, i1 = torch.clamp(j1, min=0) % cap, torch.clamp(j1 + 1, min=0) % cap
         herm = (_row(hx, i0) + _row(hx, i1)) * 0.5 + (_row(hf, i0) - _row(hf, i1)) * (0.125 * dt)
@@ -480,6 +557,24 @@ class FusedLoop:
             energy.add_((u * u).sum(0), alpha=dt)
             torch.maximum(max_u, u.abs().amax(0), out=max_u)
         return x_new, u, z, r, z_B, z_u, value, n + 1
+
+    def _loop_rows(self, n, stop, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, c0):
+        """:meth:`_step_rows` from step ``n`` to ``stop`` (0-d int64 tensors) as one
+        ``torch.while_loop``, the buffers and weights updated in place: one compiled call
+        runs any number of steps (a call costs ~80 us on a CPU before any work; a graph
+        of several unrolled steps compiles for minutes).  ``c0`` seeds the carried
+        outputs (their shapes); returns ``(stop, x, u, z, r, z_B, z_u, value)``."""
+
+        def cond(i, *_):
+            return i < stop
+
+        def body(i, xi, *_):
+            x1, u, z, r, z_B, z_u, value, i1 = self._step_rows(
+                i, xi, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u
+            )
+            return i1, x1, u, z, r, torch.zeros_like(r) if z_B is None else z_B, z_u, value
+
+        return while_loop(cond, body, (n, x, *c0))
 
     def _chunk(self, k: int) -> Callable:
         def run(n, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
@@ -501,10 +596,20 @@ class FusedLoop:
             )
         return self._compiled[self.chunk]
 
+    def _carry0(self, x: Tensor) -> tuple[Tensor, ...]:
+        """Seeds of the loop's carried outputs ``(u, z, r, z_B, z_u, value)``: only their
+        shapes matter (read, never written); made once."""
+        if self._c0 is None:
+            B, m, nz = x.shape[1], len(self._c["Xi"]), self.ctrl.n
+            shapes = ((m, B), (nz, B), (B,), (B,), (m, B), (B,))
+            self._c0 = tuple(x.new_zeros(s) for s in shapes)
+        return self._c0
+
     def _rows_compiled(self) -> Callable:
         if self._rows_fn is None:
+            fn = self._loop_rows if self._rows_loop else self._step_rows
             self._rows_fn = self._pending = torch.compile(
-                own_code(self._step_rows), fullgraph=True, dynamic=False, options=self.options
+                own_code(fn), fullgraph=True, dynamic=False, options=self.options
             )
         return self._rows_fn
 
@@ -517,29 +622,49 @@ class FusedLoop:
         self.compile, self.layout, self._pending = False, "batch", None
 
     def _advance_rows(self, k: int, mask: Tensor, energy, max_u) -> tuple | None:
-        """``k`` compiled robots-innermost steps (one graph per step); ``None`` if the
+        """``k`` compiled robots-innermost steps: one call of the loop graph (or, where
+        the loop does not compile, ``k`` calls of the one-step graph); ``None`` if the
         compiler failed (then nothing has run)."""
         sim = self.sim
-        fn = self._rows_compiled()
         bufs = self._rows_args()
         x = sim.x.T.contiguous()  # [N, B]: a view of the last step's output, no copy
-        live = mask.to(x.dtype)
+        if self._live is None or self._live[0] is not mask or self._live[1] != mask._version:
+            self._live = (mask, mask._version, mask.to(x.dtype))
+        live = self._live[2]
         n = self._n_dev
-        out = None
-        for _ in range(k):
-            args = (n, x, *bufs, live, energy, max_u)
-            if fn is self._pending:  # the first call compiles
-                try:
-                    out = fn(*args)
-                except Exception as e:  # a compiler error is raised before the graph runs
-                    self._fallback(e)
-                    return None
-                self._pending = None
-            else:
-                out = fn(*args)
-            x, n = out[0], out[-1]
+        while True:
+            fn = self._rows_compiled()
+            first = fn is self._pending  # this call compiles
+            try:
+                with _quiet_compiler() if first else contextlib.nullcontext():
+                    if self._rows_loop:
+                        out = fn(n, n + k, x, *bufs, live, energy, max_u, self._carry0(x))
+                    else:
+                        out = fn(n, x, *bufs, live, energy, max_u)
+            except Exception as e:  # a compiler error is raised before the graph runs
+                if not first:
+                    raise
+                if self._rows_loop:  # the loop did not compile: one graph per step
+                    warnings.warn(
+                        f"the compiled loop of steps failed ({type(e).__name__}: "
+                        f"{str(e)[:200]}); compiling one step per call",
+                        stacklevel=3,
+                    )
+                    self._rows_loop, self._rows_fn = False, None
+                    continue
+                self._fallback(e)
+                return None
+            self._pending = None
+            break
+        if self._rows_loop:
+            n, x, u, z, r, z_B, z_u, value = out
+        else:
+            for _ in range(k - 1):
+                out = fn(out[-1], out[0], *bufs, live, energy, max_u)
+            x, u, z, r, z_B, z_u, value, n = out
         self._n_dev = n
-        x, u, z, r, z_B, z_u, value, _ = out
+        if not self.ctrl.learn_critic:
+            z_B = None
         t = lambda a: None if a is None else a.T  # noqa: E731
         return x.T, u.T, z.T, r, z_B, t(z_u), value
 

@@ -201,6 +201,59 @@ def test_rows_layout_freezes_a_diverged_robot_exactly():
         torch.testing.assert_close(x[live], y[live], rtol=1e-10, atol=1e-10)
 
 
+def test_rows_loop_follows_replaced_tensors_and_masks():
+    """The rows layout reuses its views of the run's tensors and its mask between calls:
+    a weight's ``.data`` replaced, a new learning mask and one changed in place between
+    two calls all reach the next call (the generic loop given the same changes agrees)."""
+    a, b = _pair(batch=3, b=1.0)
+    fused = FusedLoop(b, compile=True, layout="rows")
+    assert fused._rows_loop  # k steps in one compiled call
+
+    def run(steps):
+        with torch.no_grad():
+            for _ in range(steps):
+                a.step()
+        fused.advance(steps)
+
+    run(40)
+    w = torch.rand(3, b.controller.critic.weight.shape[1], dtype=torch.float64) * 0.1
+    for s in (a, b):
+        s.controller.critic.weight.data = w.clone()  # a new, batch-major tensor
+        s.controller.diverged_mask = torch.tensor([True, False, True])
+    run(40)
+    frozen = [b.controller.critic.weight[1].clone(), b.controller.actor.weight[1].clone()]
+    run(20)
+    assert torch.equal(b.controller.critic.weight[1], frozen[0])
+    assert torch.equal(b.controller.actor.weight[1], frozen[1])
+    for s in (a, b):
+        s.controller.diverged_mask[1] = True  # changed in place: robot 1 learns again
+    run(40)
+    assert not torch.equal(b.controller.actor.weight[1], frozen[1])
+    _assert_same(a, b, 1e-10)
+
+
+def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
+    """Where torch.while_loop does not compile (an older torch), the rows layout warns
+    and compiles one step per call instead, with the same results."""
+    import ftadp_torch.fused as fused_mod
+
+    def no_loop(*args, **kw):
+        raise NotImplementedError("no loops here")
+
+    monkeypatch.setattr(fused_mod, "while_loop", no_loop)
+    a, b = _pair(batch=3, b=1.0, learn_critic=False)  # (and a critic that does not learn)
+    fused = FusedLoop(b, compile=True, layout="rows")
+    with pytest.warns(UserWarning, match="loop of steps failed"):
+        fused.advance(30)
+    assert not fused._rows_loop and fused.compile and fused.layout == "rows"
+    fused.advance(20)
+    with torch.no_grad():
+        for _ in range(50):
+            a.step()
+    _assert_same(a, b, 1e-10)
+    assert "z_B" not in b.controller.last
+
+
 def test_layout_choice_and_errors():
     sim = torch_loop(16, "cpu", torch.float64)
     assert FusedLoop(sim, compile=True).layout == "rows"  # auto: rows from 16 robots
@@ -284,7 +337,8 @@ def test_each_loop_compiles_its_own_code(monkeypatch):
     seen = []
 
     def fake(fn, **kw):
-        seen.append(fn)
+        if getattr(fn, "__func__", fn).__qualname__.startswith("FusedLoop."):
+            seen.append(fn)  # (run eagerly, the loop of steps compiles its own helpers)
         return fn
 
     monkeypatch.setattr(torch, "compile", fake)
