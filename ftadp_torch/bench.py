@@ -78,7 +78,7 @@ def time_torch(
 ) -> dict:
     """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
     (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``: for
-    ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost step, one graph per step, else
+    ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost loop, ``k`` steps per call, else
     chunks of ``chunk`` steps; the first call, which compiles, is timed apart)."""
     from .fused import FusedLoop
 
@@ -309,7 +309,7 @@ def main(argv=None) -> None:
         type=int,
         default=5,
         help="steps per compiled graph for one robot (0 = skip the compiled rows; batches "
-        "of 16 or more run the robots-innermost step, one graph per step); compiled on "
+        "of 16 or more run the robots-innermost loop, 10 steps per call); compiled on "
         "first use, cached on disk",
     )
     p.add_argument("--json", default="bench.json")
@@ -372,7 +372,7 @@ def main(argv=None) -> None:
     if "compiled_call_floor_us" in results:
         print(
             f"one compiled call with no work: {results['compiled_call_floor_us']:.0f} us "
-            "(a floor under every compiled step)"
+            "(a floor under every compiled call)"
         )
     print(f"peak RSS {results['peak_rss_MiB']:.0f} MiB")
     with open(a.json, "w") as f:

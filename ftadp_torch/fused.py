@@ -27,8 +27,11 @@ across runs; the first call pays the compilation, which ``ftadp-bench`` and
   tensors to every reader, strided views of ``[..., B]`` stores) and
   :meth:`FusedLoop._step_rows` runs on the stores, every per-monomial quantity a static
   row ``[B]``: the compiler then emits loops over the robots with the robots in the vector
-  lanes (in the batch layout it vectorises over the 2-36 values of one robot).  One graph
-  per step (a longer graph compiles for minutes and saves only the call).
+  lanes (in the batch layout it vectorises over the 2-36 values of one robot).  A call
+  of :meth:`FusedLoop.advance` runs its ``k`` steps as one ``torch.while_loop`` in one
+  compiled graph (:meth:`FusedLoop._loop_rows`): the cost of a call (~300 us on a slow
+  CPU) is paid once per ``k`` steps, and the graph compiles as fast as one step (an
+  unrolled graph of ``k`` steps compiles for minutes).
 
 :meth:`FusedLoop.supports` says whether a (simulator, controller) pair has the structure;
 anything else runs on the generic eager loop.
@@ -671,9 +674,9 @@ class FusedLoop:
     @torch.no_grad()
     def advance(self, k: int, energy: Tensor | None = None, max_u: Tensor | None = None):
         """Run ``k >= 1`` steps; returns the input of the last one ``[B, m]``.  With
-        ``compile=True`` the robots-innermost layout runs every step compiled (a graph of
-        one step); the batch layout runs a multiple of ``chunk`` steps as compiled chunks
-        and any other ``k`` eagerly."""
+        ``compile=True`` the robots-innermost layout runs the ``k`` steps in one compiled
+        call (any ``k``, one graph); the batch layout runs a multiple of ``chunk`` steps
+        as compiled chunks and any other ``k`` eagerly."""
         sim, ctrl = self.sim, self.ctrl
         k = int(k)
         if k < 1:

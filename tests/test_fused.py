@@ -145,7 +145,7 @@ ROWS_CASES = {
 
 @pytest.mark.parametrize("case", sorted(ROWS_CASES))
 def test_rows_layout_equals_the_generic_loop(case):
-    """The compiled robots-innermost step (one graph per step, in uneven calls) equals the
+    """The compiled robots-innermost loop (77 and 123 steps, one call each) equals the
     generic loop to the tolerance derived in test_compiled_chunks_equal_the_generic_loop
     (b = 1, 0.2 s); the run's tensors keep their [B, ...] shapes and values, and the
     generic step goes on from them."""
