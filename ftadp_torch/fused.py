@@ -27,11 +27,13 @@ across runs; the first call pays the compilation, which ``ftadp-bench`` and
   tensors to every reader, strided views of ``[..., B]`` stores) and
   :meth:`FusedLoop._step_rows` runs on the stores, every per-monomial quantity a static
   row ``[B]``: the compiler then emits loops over the robots with the robots in the vector
-  lanes (in the batch layout it vectorises over the 2-36 values of one robot).  A call
-  of :meth:`FusedLoop.advance` runs its ``k`` steps as one ``torch.while_loop`` in one
-  compiled graph (:meth:`FusedLoop._loop_rows`): the cost of a call (~300 us on a slow
-  CPU) is paid once per ``k`` steps, and the graph compiles as fast as one step (an
-  unrolled graph of ``k`` steps compiles for minutes).
+  lanes (in the batch layout it vectorises over the 2-36 values of one robot).  On a
+  CPU a call of :meth:`FusedLoop.advance` runs its ``k`` steps as one
+  ``torch.while_loop`` in one compiled graph (:meth:`FusedLoop._loop_rows`, looped in
+  the C++ wrapper): the cost of a call (~300 us on a slow CPU) is paid once per ``k``
+  steps, and the graph compiles as fast as one step (an unrolled graph of ``k`` steps
+  compiles for minutes).  On a GPU the loop's condition would be read on the host at
+  every step, so there each step is one graph (no host-device sync).
 
 :meth:`FusedLoop.supports` says whether a (simulator, controller) pair has the structure;
 anything else runs on the generic eager loop.
@@ -216,8 +218,10 @@ class FusedLoop:
             self.hist0.T.contiguous() if self.hist0.ndim == 2 else self.hist0.reshape(-1, 1)
         )
         self._rows_fn: Callable | None = None
-        #: the rows layout runs ``k`` steps as one compiled loop (else one graph per step)
-        self._rows_loop = while_loop is not None
+        #: the rows layout runs ``k`` steps as one compiled loop, else one graph per step:
+        #: on a CPU the loop runs in the C++ wrapper; on a GPU its condition would be read
+        #: on the host at every step (a sync), so there the step graph runs (no sync)
+        self._rows_loop = while_loop is not None and device.type == "cpu"
         self._c0: tuple[Tensor, ...] | None = None
         self._rows_key: tuple | None = None
         self._rows_bufs: tuple[Tensor, ...] = ()
