@@ -476,7 +476,8 @@ class FusedLoop:
         Pb = [g[j] for j in self.ca_l]  # d phi_j / d g_{b_j}
         Pa_t, Pb_t = G.index_select(0, self.cb), G.index_select(0, self.ca)  # the same, [l, B]
         L = len(Pa)
-        phi = [Pa[j] * Pb[j] for j in range(L)]
+        phi_t = Pa_t * Pb_t  # (48), [l, B]
+        phi = phi_t.unbind(0)
         z = torch.stack(zr)  # [n, B]
         ft = (sig(z, 2 * ctrl.b - 1)).unbind(0)
         Xi, l1 = c["Xi"], c["l1"]  # [m][n], [n]
@@ -509,18 +510,15 @@ class FusedLoop:
         if ctrl.learn_critic:
             integral = (_row(ctrl.window_table, n % Mp).unsqueeze(-1) * r_b).sum(0)  # [B]
             Go = _row(gam_b, (n + 1) % Mp)  # Gamma one window back, [4n, B]
-            go = Go.unbind(0)
-            dphi = [
-                phi[j] * ctrl.discount_T - go[self.ca_l[j]] * go[self.cb_l[j]] for j in range(L)
-            ]
+            Go_a, Go_b = Go.index_select(0, self.ca), Go.index_select(0, self.cb)
+            dphi_t = phi_t * ctrl.discount_T - Go_a * Go_b
+            dphi = dphi_t.unbind(0)
             z_B = integral * ctrl.kappa + _rowsum([wc[j] * dphi[j] for j in range(L)])
             norm = 1.0 + _rowsum([d * d for d in dphi])
             lr = ctrl.critic_opt.param_groups[0]["lr"]
             coef = torch.where(active, z_B / (norm * norm) * (-lr * dt), 0.0)
             # the update as one [l, B] expression (the rows only feed the sums above); a
             # frozen robot keeps its weights exactly, even when its state is not finite
-            Go_a, Go_b = Go.index_select(0, self.ca), Go.index_select(0, self.cb)
-            dphi_t = Pa_t * Pb_t * ctrl.discount_T - Go_a * Go_b
             w_c.add_(torch.where(active, dphi_t * coef, 0.0))
             # w_c^T phi with the updated weights, from the old ones (no re-read of w_c)
             value = value + coef * _rowsum([d * p for d, p in zip(dphi, phi)])
@@ -545,21 +543,26 @@ class FusedLoop:
         h0 = self.hist0_rows
         pre = n < K
         j1 = n - K
+        # (row by row: the stages stay in registers, only x_new is stored)
         d1 = torch.where(pre, h0, _row(hx, torch.clamp(j1, min=0) % cap))
-        f = self.plant.f
-        k1 = f(t, x, d1, u, dim=0)
+        f = self.plant.f_rows
+        xr, ur = x.unbind(0), u.unbind(0)
+        k1 = f(t, xr, d1.unbind(0), ur)
         idx = (n % cap).reshape(1)
         hx.index_copy_(0, idx, x[:nz].unsqueeze(0))
-        hf.index_copy_(0, idx, k1[:nz].unsqueeze(0))
+        hf.index_copy_(0, idx, torch.stack(k1[:nz]).unsqueeze(0))
         i0, i1 = torch.clamp(j1, min=0) % cap, torch.clamp(j1 + 1, min=0) % cap
         herm = (_row(hx, i0) + _row(hx, i1)) * 0.5 + (_row(hf, i0) - _row(hf, i1)) * (0.125 * dt)
-        dm = torch.where(pre, h0, herm)
-        d4 = torch.where(n + 1 < K, h0, _row(hx, torch.clamp(j1 + 1, min=0) % cap))
+        dm = torch.where(pre, h0, herm).unbind(0)
+        d4 = torch.where(n + 1 < K, h0, _row(hx, torch.clamp(j1 + 1, min=0) % cap)).unbind(0)
         hstep = 0.5 * dt
-        k2 = f(t, x + hstep * k1, dm, u, dim=0)
-        k3 = f(t, x + hstep * k2, dm, u, dim=0)
-        k4 = f(t, x + dt * k3, d4, u, dim=0)
-        x_new = x + (dt / 6.0) * ((k2 + k3) * 2.0 + k1 + k4)
+        N = len(xr)
+        k2 = f(t, [xr[i] + hstep * k1[i] for i in range(N)], dm, ur)
+        k3 = f(t, [xr[i] + hstep * k2[i] for i in range(N)], dm, ur)
+        k4 = f(t, [xr[i] + dt * k3[i] for i in range(N)], d4, ur)
+        x_new = torch.stack(
+            [xr[i] + (dt / 6.0) * ((k2[i] + k3[i]) * 2.0 + k1[i] + k4[i]) for i in range(N)]
+        )
         if energy is not None:
             energy.add_((u * u).sum(0), alpha=dt)
             torch.maximum(max_u, u.abs().amax(0), out=max_u)

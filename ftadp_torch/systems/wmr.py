@@ -260,10 +260,24 @@ class WheeledMobileRobot(DelaySystem):
         """:meth:`f` state by state, the constants as numbers: what ``f`` evaluates under
         :func:`torch.compile`, where it fuses into one pointwise loop (the matrix form
         launches the fewest kernels when eager)."""
+        rows = self.f_rows(t, x.unbind(dim), x_delayed.unbind(dim), u.unbind(dim))
+        return torch.stack(rows, dim=dim)
+
+    def f_rows(
+        self,
+        t: float | Tensor,
+        x: Sequence[Tensor],
+        x_delayed: Sequence[Tensor],
+        u: Sequence[Tensor],
+    ) -> list[Tensor]:
+        """(104) on rows: the 7 states, 2 delayed speeds and 2 inputs each a tensor of the
+        robots' values (``[B]``), the 7 rates back as a list of rows.  The form that
+        :class:`~ftadp_torch.fused.FusedLoop`'s compiled step integrates row by row (a
+        stacked ``[7, B]`` tensor between the RK4 stages would be stored and re-read)."""
         k = self._k
-        v, omega, _, _, phi, th1, th2 = x.unbind(dim)
-        u1, u2 = u.unbind(dim)
-        d1, d2 = torch.tanh(x_delayed).unbind(dim)
+        v, omega, _, _, phi, th1, th2 = x
+        u1, u2 = u
+        d1, d2 = torch.tanh(x_delayed[0]), torch.tanh(x_delayed[1])
         r1 = torch.cos(th1 * self.ripple_lugs - k["xi"][0])
         r2 = torch.cos(th2 * self.ripple_lugs - k["xi"][1])
         drag = (v * self.v_coeff + omega * omega * self.omega2_coeff) * self._minv0
@@ -282,9 +296,9 @@ class WheeledMobileRobot(DelaySystem):
             w = self.disturbance(t)  # [B, 2] or [2]
             acc = [acc[i] + w[..., i] for i in range(2)]
         W = k["W"]
-        rows = (v * torch.cos(phi), v * torch.sin(phi), omega)
-        rows += (W[0][0] * v + W[0][1] * omega, W[1][0] * v + W[1][1] * omega)
-        return torch.stack((*acc, *rows), dim=dim)
+        rows = [v * torch.cos(phi), v * torch.sin(phi), omega]
+        rows += [W[0][0] * v + W[0][1] * omega, W[1][0] * v + W[1][1] * omega]
+        return [*acc, *rows]
 
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         """``g = M^-1 B`` of (104), ``[B, 2, 2]`` (1/(kg m) and 1/(kg m^2) blocks)."""
