@@ -150,7 +150,7 @@ class FusedLoop:
     #: the smallest batch for which ``layout="auto"`` takes the robots-innermost step
     ROWS_MIN_BATCH = 16
     #: below this batch the robots-innermost step runs on one CPU thread
-    ROWS_THREADED_BATCH = 512
+    ROWS_THREADED_BATCH = 1024
 
     def __init__(
         self, sim: Simulator, *, compile: bool = False, chunk: int = 10, layout: str = "auto"
@@ -250,8 +250,8 @@ class FusedLoop:
         self.options = {"cpp_wrapper": True} if x.device.type == "cpu" else {}
         if layout == "rows" and x.device.type == "cpu" and x.shape[0] < self.ROWS_THREADED_BATCH:
             # a step of a few hundred robots is shorter than the hand-offs of its ~20
-            # parallel loops between threads: one thread (B = 256: 2415 vs 1918 steps/s;
-            # B = 1024: 1037 vs 1174, the other way)
+            # parallel loops between threads: one thread (us per step, 1 vs 2 threads, 2
+            # cores: B = 256: 202 vs 269; 512: 350 vs 447; 1024: 640 vs 527, the other way)
             self.options["cpp.threads"] = 1
 
     # ----------------------------------------------------------------- support
