@@ -730,7 +730,8 @@ class FusedLoop:
             args = (self._n_dev, x, *bufs, mask, energy, max_u)
             if fn is self._pending:  # the first call compiles: a failure falls back to eager
                 try:
-                    out = fn(*args)
+                    with _quiet_compiler():
+                        out = fn(*args)
                 except Exception as e:  # a compiler error is raised before the graph runs
                     self._fallback(e)
                     fn = self._chunk(size)
