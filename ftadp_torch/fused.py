@@ -450,11 +450,13 @@ class FusedLoop:
     def _step_rows(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u):
         """:meth:`_step` on robots-innermost tensors (``x [N, B]``, ``hx [cap, n, B]``,
         ``w_c [l, B]``, ...), written for the compiler: every per-monomial quantity is a
-        static row ``[B]``, every sum over the monomials a sum of rows, and the
-        controller's constant matrices (``Xi``, ``Q``, ``R``, the gains, the reference)
-        numbers in the expressions (:attr:`_c`), so the step compiles to a few loops over
-        the robots with the robots in the vector lanes, no ``[l, B]`` temporaries and no
-        constant tensors to pass.  Same equations, same order; returns the step's outputs
+        static row ``[B]`` (``phi`` and ``dphi``, which several loops read, computed once
+        as ``[l, B]`` and read as rows), every sum over the monomials a sum of rows, the
+        RK4 stages rows (:meth:`WheeledMobileRobot.f_rows`), and the controller's
+        constant matrices (``Xi``, ``Q``, ``R``, the gains, the reference) numbers in the
+        expressions (:attr:`_c`), so the step compiles to a few loops over the robots with
+        the robots in the vector lanes, few stored temporaries and no constant tensors to
+        pass.  Same equations, same order; returns the step's outputs
         with the robots last and the next step index.  ``live [B]`` is the learning mask
         as numbers (1 learns, 0 frozen): a compare of numbers vectorises where a mask of
         bools is read byte by byte in every ``[l, B]`` loop."""
