@@ -78,7 +78,7 @@ def time_torch(
 ) -> dict:
     """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
     (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``: for
-    ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost loop, ``k`` steps per call, else
+    ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost loop, 10 steps per call, else
     chunks of ``chunk`` steps; the first call, which compiles, is timed apart)."""
     from .fused import FusedLoop
 

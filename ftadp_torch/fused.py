@@ -573,8 +573,8 @@ class FusedLoop:
     def _loop_rows(self, n, stop, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, c0):
         """:meth:`_step_rows` from step ``n`` to ``stop`` (0-d int64 tensors) as one
         ``torch.while_loop``, the buffers and weights updated in place: one compiled call
-        runs any number of steps (a call costs ~80 us on a CPU before any work; a graph
-        of several unrolled steps compiles for minutes).  ``c0`` seeds the carried
+        runs any number of steps (a call costs 250-420 us on a slow CPU before any work;
+        a graph of several unrolled steps compiles for minutes).  ``c0`` seeds the carried
         outputs (their shapes); returns ``(stop, x, u, z, r, z_B, z_u, value)``."""
 
         def cond(i, *_):

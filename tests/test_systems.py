@@ -197,6 +197,10 @@ def test_wmr_f_in_both_layouts_and_both_forms(monkeypatch, disturbed):
     torch.testing.assert_close(plant.f(t, x, xd, u), ref, rtol=0, atol=1e-13)
     rows_c = plant.f(t, x.T.contiguous(), xd.T.contiguous(), u.T.contiguous(), dim=0)
     torch.testing.assert_close(rows_c.T, ref, rtol=0, atol=1e-13)
+    # the row form itself (what the compiled fused step integrates), eagerly
+    rates = plant.f_rows(t, x.unbind(1), xd.unbind(1), u.unbind(1))
+    assert len(rates) == 7 and all(q.shape == (5,) for q in rates)
+    torch.testing.assert_close(torch.stack(rates, dim=1), ref, rtol=0, atol=1e-13)
     with pytest.raises(ValueError, match="dim"):
         plant.f(t, x, xd, u, dim=1)
 

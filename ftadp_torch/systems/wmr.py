@@ -271,7 +271,8 @@ class WheeledMobileRobot(DelaySystem):
         u: Sequence[Tensor],
     ) -> list[Tensor]:
         """(104) on rows: the 7 states, 2 delayed speeds and 2 inputs each a tensor of the
-        robots' values (``[B]``), the 7 rates back as a list of rows.  The form that
+        robots' values (``[B]``), the 7 rates back as a list of rows, in the order and
+        units of :meth:`f`'s columns (m/s^2, rad/s^2, m/s, m/s, rad/s, rad/s, rad/s).  The form that
         :class:`~ftadp_torch.fused.FusedLoop`'s compiled step integrates row by row (a
         stacked ``[7, B]`` tensor between the RK4 stages would be stored and re-read)."""
         k = self._k
