@@ -56,6 +56,7 @@ import torch
 from torch import Tensor
 
 from .bases import PolynomialBasis
+from .compile_fixes import loop_buffers_dropped
 from .controller import FTADPController, sig
 from .cost import saturation_cost
 from .optim import critic_irl_rate
@@ -78,8 +79,10 @@ def _row(buf: Tensor, i: Tensor) -> Tensor:
 @contextlib.contextmanager
 def _quiet_compiler():
     """Silence the deprecation notices that the compiler's own lowerings raise while it
-    compiles (``torch._prims_common.check``: about torch internals, not this code)."""
-    with warnings.catch_warnings():
+    compiles (``torch._prims_common.check``: about torch internals, not this code), and
+    keep the compiled loop of steps from allocating buffers that none of its kernels uses
+    (:func:`~ftadp_torch.compile_fixes.loop_buffers_dropped`)."""
+    with warnings.catch_warnings(), loop_buffers_dropped():
         warnings.filterwarnings("ignore", message=".*_prims_common.check", category=FutureWarning)
         yield
 

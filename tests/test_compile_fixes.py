@@ -1,0 +1,89 @@
+"""The compiler workaround of ``ftadp_torch.compile_fixes``: a compiled ``while_loop``
+allocates only the buffers its kernels use, computes the same numbers, and torch's own
+planning is back once the last user leaves."""
+
+from __future__ import annotations
+
+import contextlib
+import re
+import warnings
+
+import pytest
+import torch
+
+from ftadp_torch import compile_fixes
+from ftadp_torch.compile_fixes import loop_buffers_dropped
+from ftadp_torch.fused import while_loop
+
+pytestmark = pytest.mark.skipif(while_loop is None, reason="torch without while_loop")
+
+
+def _loop(n, stop, x, w):
+    """A rows-style body like the rows step's: products of rows read by several sums, so
+    the body's kernel keeps some of them local (its graph lists them as removed)."""
+
+    def body(i, x):
+        r = x.unbind(0)
+        g = [r[k % 3] * (k + 1.0) + r[(k + 1) % 3] for k in range(4)]
+        p = [g[a] * g[b] for a in range(4) for b in range(a, 4)]
+        wr = w.unbind(0)
+        s = [sum(p[j] * wr[(j + k) % 3] for j in range(len(p))) for k in range(3)]
+        t = [torch.tanh(q) for q in s]
+        return i + 1, torch.stack([r[k] + t[k] * g[k] + t[(k + 1) % 3] * p[k] for k in range(3)])
+
+    return while_loop(lambda i, x: i < stop, body, (n, x))
+
+
+def _compiled_body(fix: bool):
+    """Compile ``_loop`` afresh (no cache) with the C++ wrapper; returns the output, the
+    buffers the loop body allocates and those of them that nothing reads or writes."""
+    from torch._inductor.utils import run_and_get_code
+
+    torch._dynamo.reset()
+    gen = torch.Generator().manual_seed(0)
+    x = 0.1 * torch.randn(3, 64, dtype=torch.float64, generator=gen)
+    w = 0.1 * torch.randn(3, 64, dtype=torch.float64, generator=gen)
+    n = torch.tensor(0)
+    with (
+        torch._inductor.config.patch(force_disable_caches=True),
+        torch.no_grad(),
+        warnings.catch_warnings(),
+        loop_buffers_dropped() if fix else contextlib.nullcontext(),
+    ):
+        warnings.simplefilter("ignore")
+        fn = torch.compile(_loop, fullgraph=True, options={"cpp_wrapper": True})
+        out, codes = run_and_get_code(fn, n, n + 7, x, w)
+    code = "\n".join(codes)
+    body = code[code.index("subgraph: while_loop_body") :]
+    allocated = re.findall(r"aoti_torch_empty_strided\([^;]*&(\w+)_handle\)", body)
+    # a buffer in use appears beyond its three declaration lines (handle, call, RAII)
+    unused = [b for b in allocated if len(re.findall(rf"\b{b}\b", body)) <= 2]
+    return out, allocated, unused
+
+
+def test_loop_body_allocates_only_the_buffers_its_kernels_use():
+    out0, alloc0, unused0 = _compiled_body(fix=False)
+    out1, alloc1, unused1 = _compiled_body(fix=True)
+    assert unused1 == []
+    # exactly the unused ones are gone (torch 2.13 allocates 3 of 5 for nothing here)
+    assert sorted(alloc1) == sorted(set(alloc0) - set(unused0))
+    # the same kernels: the same numbers, bit for bit
+    assert out1[0].item() == out0[0].item() == 7
+    assert torch.equal(out1[1], out0[1])
+
+
+def test_torch_planning_is_restored_after_the_last_user():
+    found = compile_fixes._wrapper_codegen()
+    assert found is not None  # torch 2.13 has the internals the fix works on
+    cls = found[0]
+    own = cls.memory_plan_reuse
+    with loop_buffers_dropped():
+        patched = cls.memory_plan_reuse
+        assert patched is not own
+        with loop_buffers_dropped():  # re-entrant: the same planning inside
+            assert cls.memory_plan_reuse is patched
+        assert cls.memory_plan_reuse is patched
+    assert cls.memory_plan_reuse is own
+    with pytest.raises(RuntimeError), loop_buffers_dropped():
+        raise RuntimeError("a compile that fails")
+    assert cls.memory_plan_reuse is own
