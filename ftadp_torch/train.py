@@ -582,57 +582,87 @@ def _make_logger(cfg: DictConfig, run_dir: Path, start: int):
     return SummaryWriter(str(run_dir), purge_step=start if start else None)
 
 
-def _stats(v: torch.Tensor) -> tuple[float, float]:
-    v = v[torch.isfinite(v)]
-    if v.numel() == 0:
-        return math.nan, math.nan
-    return float(v.mean()), float(v.std()) if v.numel() > 1 else 0.0
+def _add_scalars(logger, scalars: list[tuple[str, float]], step: int) -> None:
+    """``logger.add_scalar(tag, value, step)`` for each pair, as one TensorBoard event that
+    holds them all (one summary of many values, read back as the same scalars): an event
+    per scalar costs ~50 us on a slow CPU, ~7 ms per log of ~130 scalars, as much as 50
+    compiled steps of 64 robots."""
+    from tensorboard.compat.proto.summary_pb2 import Summary
+
+    values = [Summary.Value(tag=t, simple_value=float(v)) for t, v in scalars]
+    logger.file_writer.add_summary(Summary(value=values), step)
+
+
+def _finite_stats(V: torch.Tensor) -> tuple[list[float], list[float]]:
+    """Mean and standard deviation (unbiased) of the finite entries of each row of
+    ``V [T, B]``, as two lists of ``T`` numbers read from the device at once; ``nan``
+    for a row with no finite entry, a standard deviation of 0 for a row with one."""
+    fin = torch.isfinite(V)
+    cnt = fin.sum(-1)
+    mean = torch.where(fin, V, 0.0).sum(-1) / cnt
+    dev = torch.where(fin, V - mean.unsqueeze(-1), 0.0)
+    std = torch.where(cnt > 1, (dev * dev).sum(-1) / (cnt - 1).clamp(min=1), 0.0).sqrt()
+    both = torch.stack((mean, torch.where(cnt > 0, std, math.nan))).tolist()
+    return both[0], both[1]
 
 
 def _log(logger, cfg: DictConfig, ctrl: FTADPController, sim: Simulator, k: int, B: int) -> float:
+    """TensorBoard scalars at step ``k``: mean (and spread over the robots) of the tracking
+    error, states, inputs, utility, weight norms, residuals and Lyapunov terms, the first
+    64 weights' means, the first robots' errors; returns the mean error norm (the progress
+    bar's).  The statistics are computed together and read from the device in one go, and
+    the scalars written as one event (:func:`_add_scalars`)."""
     z = ctrl.last["z"]
-    err_mean, err_std = _stats(z.norm(dim=-1))
+    enorm = z.norm(dim=-1)
     if logger is None:
-        return err_mean
+        return _finite_stats(enorm.unsqueeze(0))[0][0]
     names = sim.system.state_names
-    add = logger.add_scalar
-
-    def both(tag: str, v: torch.Tensor) -> None:
-        mu, sd = _stats(v)
-        add(tag, mu, k)
-        if B > 1:
-            add(tag + "_std", sd, k)
-
-    both("tracking/error_norm", z.norm(dim=-1))
+    tags: list[str] = ["tracking/error_norm"]
+    rows: list[torch.Tensor] = [enorm]
     for i in range(z.shape[1]):
-        both(f"tracking/z_{names[i]}", z[:, i])
-        both(f"tracking/{names[i]}", sim.x[:, i])
+        tags += [f"tracking/z_{names[i]}", f"tracking/{names[i]}"]
+        rows += [z[:, i], sim.x[:, i]]
     u = ctrl.last["u"]
     for i in range(u.shape[1]):
-        both(f"control/{sim.system.input_names[i]}", u[:, i])
-    both("control/utility", ctrl.last["r"])
+        tags.append(f"control/{sim.system.input_names[i]}")
+        rows.append(u[:, i])
+    tags.append("control/utility")
+    rows.append(ctrl.last["r"])
+    means: list[tuple[str, torch.Tensor]] = []  # plain means over the robots
     for tag, w in zip(("critic", "actor"), _weights(ctrl, sim.x)):
         if w.shape[1] == 0:
             continue
-        both(f"{tag}/norm", w.norm(dim=-1))
-        for j in range(min(w.shape[1], 64)):
-            add(f"{tag}/w{j}", float(w[:, j].mean()), k)
+        tags.append(f"{tag}/norm")
+        rows.append(w.norm(dim=-1))
+        means.append((tag, w[:, :64].mean(0)))
     if "z_B" in ctrl.last:
-        both("critic/residual_abs", ctrl.last["z_B"].abs())
+        tags.append("critic/residual_abs")
+        rows.append(ctrl.last["z_B"].abs())
     if "z_u" in ctrl.last:
-        both("actor/input_error", ctrl.last["z_u"].norm(dim=-1))
+        tags.append("actor/input_error")
+        rows.append(ctrl.last["z_u"].norm(dim=-1))
     for key, v in ctrl.diagnostics().items():
         if v is not None:
-            both(f"lyapunov/{key}", v)
+            tags.append(f"lyapunov/{key}")
+            rows.append(v)
+    mu, sd = _finite_stats(torch.stack([r.to(enorm.dtype) for r in rows]))
+    scalars: list[tuple[str, float]] = []
+    for tag, m, s in zip(tags, mu, sd):
+        scalars.append((tag, m))
+        if B > 1:
+            scalars.append((tag + "_std", s))
+    if means:
+        values = iter(torch.cat([m for _, m in means]).tolist())
+        scalars += [(f"{tag}/w{j}", next(values)) for tag, m in means for j in range(m.numel())]
     R = min(B, int(cfg.logger.robots_logged))
     if B > 1:
-        for r in range(R):
-            add(f"robots/error_norm_{r}", float(z[r].norm()), k)
+        scalars += [(f"robots/error_norm_{r}", e) for r, e in enumerate(enorm[:R].tolist())]
+    _add_scalars(logger, scalars, k)
     h = int(cfg.logger.histograms_every)
     if h and k % h == 0 and ctrl.critic is not None:
         logger.add_histogram("critic/weights", ctrl.critic.weight, k)
         logger.add_histogram("actor/weights", ctrl.actor.weight, k)
-    return err_mean
+    return mu[0]
 
 
 def _log_hparams(logger, cfg: DictConfig, metrics: dict) -> None:

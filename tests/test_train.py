@@ -1,6 +1,7 @@
 """End-to-end: the real Hydra entry point into temporary directories."""
 
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -290,3 +291,24 @@ def test_all_diverged_exits_nonzero_and_keeps_the_good_checkpoint(tmp_path):
     assert m["per_robot"]["diverged_at"] == [pytest.approx(0.1), pytest.approx(0.1)]
     ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ckpt["step"] == 50  # the last one written before the divergence
+
+
+def test_finite_stats_equal_the_per_row_mean_and_std_of_the_finite_entries():
+    from ftadp_torch.train import _finite_stats
+
+    gen = torch.Generator().manual_seed(3)
+    V = torch.randn(6, 9, dtype=torch.float64, generator=gen) * 3 + 1
+    V[1, 2], V[1, 5], V[2, 0] = math.nan, math.inf, -math.inf
+    V[3] = math.nan  # no finite entry
+    V[4, 1:] = math.inf  # one finite entry
+    mu, sd = _finite_stats(V)
+    for i, row in enumerate(V):
+        v = row[torch.isfinite(row)]
+        if v.numel() == 0:
+            assert math.isnan(mu[i]) and math.isnan(sd[i])
+            continue
+        # the same sums in the same order; the spread two-pass as torch.std's to rounding
+        assert mu[i] == pytest.approx(float(v.mean()), rel=1e-15)
+        want = float(v.std()) if v.numel() > 1 else 0.0
+        assert sd[i] == pytest.approx(want, rel=1e-13, abs=1e-15)
+    assert sd[4] == 0.0 and mu[4] == V[4, 0].item()
