@@ -77,7 +77,7 @@ def _row(buf: Tensor, i: Tensor) -> Tensor:
 
 
 @contextlib.contextmanager
-def _quiet_compiler():
+def _compiling():
     """Silence the deprecation notices that the compiler's own lowerings raise while it
     compiles (``torch._prims_common.check``: about torch internals, not this code), and
     keep the compiled loop of steps from allocating buffers that none of its kernels uses
@@ -651,7 +651,7 @@ class FusedLoop:
             fn = self._rows_compiled()
             first = fn is self._pending  # this call compiles
             try:
-                with _quiet_compiler() if first else contextlib.nullcontext():
+                with _compiling() if first else contextlib.nullcontext():
                     if self._rows_loop:
                         out = fn(n, n + k, x, *bufs, live, energy, max_u, self._carry0(x))
                     else:
@@ -735,7 +735,7 @@ class FusedLoop:
             args = (self._n_dev, x, *bufs, mask, energy, max_u)
             if fn is self._pending:  # the first call compiles: a failure falls back to eager
                 try:
-                    with _quiet_compiler():
+                    with _compiling():
                         out = fn(*args)
                 except Exception as e:  # a compiler error is raised before the graph runs
                     self._fallback(e)

@@ -56,8 +56,9 @@ def _compiled_body(fix: bool):
     code = "\n".join(codes)
     body = code[code.index("subgraph: while_loop_body") :]
     allocated = re.findall(r"aoti_torch_empty_strided\([^;]*&(\w+)_handle\)", body)
-    # a buffer in use appears beyond its three declaration lines (handle, call, RAII)
-    unused = [b for b in allocated if len(re.findall(rf"\b{b}\b", body)) <= 2]
+    # the name alone (not ``<name>_handle``) is on its RAII declaration line; a buffer in
+    # use is also on a kernel call, an alias or a move into the loop's carried values
+    unused = [b for b in allocated if len(re.findall(rf"\b{b}\b", body)) == 1]
     return out, allocated, unused
 
 

@@ -307,8 +307,12 @@ def test_finite_stats_equal_the_per_row_mean_and_std_of_the_finite_entries():
         if v.numel() == 0:
             assert math.isnan(mu[i]) and math.isnan(sd[i])
             continue
-        # the same sums in the same order; the spread two-pass as torch.std's to rounding
-        assert mu[i] == pytest.approx(float(v.mean()), rel=1e-15)
-        want = float(v.std()) if v.numel() > 1 else 0.0
-        assert sd[i] == pytest.approx(want, rel=1e-13, abs=1e-15)
+        # a sum of n terms in any order is within (n - 1) eps sum|terms| of the exact one;
+        # two orders (here and torch's) differ by at most twice that; the deviations from
+        # the mean carry the mean's error, the sum of their squares its own
+        n, eps = v.numel(), torch.finfo(v.dtype).eps
+        tol_mu = 2 * n * eps * float(v.abs().mean())
+        assert abs(mu[i] - float(v.mean())) <= tol_mu
+        want = float(v.std()) if n > 1 else 0.0
+        assert abs(sd[i] - want) <= 2 * (tol_mu + n * eps * float(v.abs().max()))
     assert sd[4] == 0.0 and mu[4] == V[4, 0].item()
