@@ -75,11 +75,15 @@ def time_torch(
     backend: str = "eager",
     chunk: int = 5,
     repeats: int = 1,
+    call_steps: int = 10,
+    shards: int | None = None,
 ) -> dict:
     """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
     (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``: for
-    ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost loop, 10 steps per call, else
-    chunks of ``chunk`` steps; the first call, which compiles, is timed apart)."""
+    ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost loop, ``call_steps`` steps per
+    call (the trainer's: its ``record_every``) in ``shards`` shards (``None``: the loop's
+    choice), else chunks of ``chunk`` steps; the first call, which compiles, is timed
+    apart)."""
     from .fused import FusedLoop
 
     sim = torch_loop(batch, device, dtype)
@@ -88,12 +92,15 @@ def time_torch(
     layout = "batch"
     if backend == "eager":
         advance = lambda k: [sim.step() for _ in range(k)]  # noqa: E731
-        unit = 1
+        unit, loop = 1, None
     else:
-        loop = FusedLoop(sim, compile=backend == "compiled", chunk=chunk)
+        rows = backend == "compiled" and batch >= FusedLoop.ROWS_MIN_BATCH
+        loop = FusedLoop(
+            sim, compile=backend == "compiled", chunk=chunk, shards=shards if rows else None
+        )
         layout = loop.layout
         advance = loop.advance
-        unit = chunk if backend == "compiled" and layout == "batch" else 10
+        unit = chunk if backend == "compiled" and layout == "batch" else call_steps
     t0 = time.perf_counter()
     advance(unit)  # warm-up (the compilation)
     sync()
@@ -116,6 +123,8 @@ def time_torch(
     out = {
         "backend": backend,
         "layout": layout,
+        "shards": 1 if loop is None else loop.shards,
+        "steps_per_call": unit,
         "batch": batch,
         "steps": steps,
         "wall_s": wall,
@@ -309,8 +318,21 @@ def main(argv=None) -> None:
         type=int,
         default=5,
         help="steps per compiled graph for one robot (0 = skip the compiled rows; batches "
-        "of 16 or more run the robots-innermost loop, 10 steps per call); compiled on "
-        "first use, cached on disk",
+        "of 16 or more run the robots-innermost loop); compiled on first use, cached on disk",
+    )
+    p.add_argument(
+        "--call-steps",
+        type=int,
+        default=10,
+        help="steps per call of the compiled robots-innermost loop (the trainer makes one "
+        "call per trainer.record_every steps, default 10)",
+    )
+    p.add_argument(
+        "--shards",
+        type=int,
+        default=None,
+        help="shards of the compiled robots-innermost loop on a CPU (default: the loop's "
+        "choice, one per torch thread from 128 robots per shard; 1 = one loop)",
     )
     p.add_argument("--json", default="bench.json")
     a = p.parse_args(argv)
@@ -328,6 +350,10 @@ def main(argv=None) -> None:
         results["gpu"] = torch.cuda.get_device_name()
     if a.repeats < 1:
         p.error(f"--repeats must be >= 1, got {a.repeats}")
+    if a.call_steps < 1:
+        p.error(f"--call-steps must be >= 1, got {a.call_steps}")
+    if a.shards is not None and a.shards < 1:
+        p.error(f"--shards must be >= 1, got {a.shards}")
     results["numpy_B1"] = time_numpy(a.steps, a.repeats)
     runs = []
     for backend in a.backends:
@@ -344,6 +370,8 @@ def main(argv=None) -> None:
                     backend,
                     a.compile_chunk if b == 1 else 1,  # a batch step outweighs the call
                     a.repeats,
+                    a.call_steps,
+                    a.shards,
                 )
             )
     results["torch"] = runs
@@ -355,18 +383,21 @@ def main(argv=None) -> None:
         f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
         f"{a.device}, {a.dtype}"
     )
-    head = f"{'loop':<24}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
-    print(head + f"{'MiB':>8}{'warm-up s':>11}")
+    head = f"{'loop':<32}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
+    print(head + f"{'us/robot-step':>15}{'MiB':>8}{'warm-up s':>11}")
     rows = [("numpy per-step", results["numpy_B1"])]
     rows += [(f"torch {r['backend']}", r) for r in runs]
     for name, r in rows:
         rs = r.get("robot_steps_per_s", r["steps_per_s"])
         if r.get("backend") == "compiled":
-            rows_ = r.get("layout") == "rows"
-            name += " (rows)" if rows_ else f" (chunk {a.compile_chunk if r['batch'] == 1 else 1})"
+            if r.get("layout") == "rows":
+                name += f" (rows, {r['steps_per_call']}/call"
+                name += f", {r['shards']} shards)" if r["shards"] > 1 else ")"
+            else:
+                name += f" (chunk {a.compile_chunk if r['batch'] == 1 else 1})"
         print(
-            f"{name:<24}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
-            f"{rs / base:>9.2f}{r.get('state_MiB', float('nan')):>8.1f}"
+            f"{name:<32}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
+            f"{rs / base:>9.2f}{1e6 / rs:>15.2f}{r.get('state_MiB', float('nan')):>8.1f}"
             f"{r.get('warmup_s', float('nan')):>11.2f}"
         )
     if "compiled_call_floor_us" in results:

@@ -33,7 +33,14 @@ across runs; the first call pays the compilation, which ``ftadp-bench`` and
   the C++ wrapper): the cost of a call (~300 us on a slow CPU) is paid once per ``k``
   steps, and the graph compiles as fast as one step (an unrolled graph of ``k`` steps
   compiles for minutes).  On a GPU the loop's condition would be read on the host at
-  every step, so there each step is one graph (no host-device sync).
+  every step, so there each step is one graph (no host-device sync).  With several CPU
+  threads a large batch runs in shards (``shards``: by default one per thread, from
+  :attr:`FusedLoop.SHARD_MIN_ROBOTS` robots per shard): a shard is a block of columns of
+  the same stores, its ``k`` steps one call of the same graph compiled for one thread,
+  the shards' calls at the same time in a pool's threads (the compiled call releases the
+  GIL).  One batch on a team of threads meets at a barrier after each of a step's ~20
+  loops, which costs more than the work of a few hundred robots; shards never meet
+  inside a call, only at its end.
 
 :meth:`FusedLoop.supports` says whether a (simulator, controller) pair has the structure;
 anything else runs on the generic eager loop.
@@ -50,7 +57,9 @@ from __future__ import annotations
 import contextlib
 import types
 import warnings
+import weakref
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, wait
 
 import torch
 from torch import Tensor
@@ -85,6 +94,13 @@ def _compiling():
     with warnings.catch_warnings(), loop_buffers_dropped():
         warnings.filterwarnings("ignore", message=".*_prims_common.check", category=FutureWarning)
         yield
+
+
+def _no_grad_call(fn: Callable, *args):
+    """``fn(*args)`` with autograd off (grad mode is per thread: a pool's thread starts
+    with it on, and the compiled graph is guarded on it)."""
+    with torch.no_grad():
+        return fn(*args)
 
 
 def _rowsum(terms: list[Tensor]) -> Tensor | float:
@@ -148,15 +164,31 @@ class FusedLoop:
     ``sim.step()`` had run (counters, buffers, weights, ``sim.u`` and ``ctrl.last``), so
     logging, checkpoints and metrics read them as usual.  ``energy [B]`` and ``max_u [B]``
     accumulate ``int |u|^2 dt`` and ``max |u|`` over the steps when given.
+
+    ``shards`` (compiled rows layout on a CPU only): how many blocks of robots run their
+    loops in parallel threads, each on one thread; it must divide the batch.  ``None``
+    takes the most, up to ``torch.get_num_threads()``, that split the batch evenly into
+    shards of at least :attr:`SHARD_MIN_ROBOTS` robots (below that a shard's call costs
+    more in the threads' hand-over than it saves), else 1.
     """
 
     #: the smallest batch for which ``layout="auto"`` takes the robots-innermost step
     ROWS_MIN_BATCH = 16
-    #: below this batch the robots-innermost step runs on one CPU thread
+    #: below this batch the robots-innermost step runs on one CPU thread (unsharded)
     ROWS_THREADED_BATCH = 1024
+    #: the fewest robots per shard that ``shards=None`` splits a batch into (2 cores, 10
+    #: steps per call, us per step, 2 shards vs 1: B = 128: 159 vs 141; 256: 199 vs 206;
+    #: 512: 286 vs 366; 4096: 1644 vs 1800)
+    SHARD_MIN_ROBOTS = 128
 
     def __init__(
-        self, sim: Simulator, *, compile: bool = False, chunk: int = 10, layout: str = "auto"
+        self,
+        sim: Simulator,
+        *,
+        compile: bool = False,
+        chunk: int = 10,
+        layout: str = "auto",
+        shards: int | None = None,
     ) -> None:
         why = self.supports(sim)
         if why:
@@ -249,13 +281,44 @@ class FusedLoop:
         }
         if layout == "rows":
             self._relayout()
+        self.shards = self._shards_of(shards, x.shape[0], torch.get_num_threads())
+        self._pool: ThreadPoolExecutor | None = None
+        self._shard_key: tuple | None = None
+        self._shard_views: list[tuple] = []
+        self._shard_held: tuple = ()
         # a C++ wrapper around the kernels: the Python one costs more than a small step
         self.options = {"cpp_wrapper": True} if x.device.type == "cpu" else {}
-        if layout == "rows" and x.device.type == "cpu" and x.shape[0] < self.ROWS_THREADED_BATCH:
+        if self.shards > 1:  # one thread per shard, one shard per thread
+            self.options["cpp.threads"] = 1
+        elif layout == "rows" and x.device.type == "cpu" and x.shape[0] < self.ROWS_THREADED_BATCH:
             # a step of a few hundred robots is shorter than the hand-offs of its ~20
             # parallel loops between threads: one thread (us per step, 1 vs 2 threads, 2
             # cores: B = 256: 202 vs 269; 512: 350 vs 447; 1024: 640 vs 527, the other way)
             self.options["cpp.threads"] = 1
+
+    def _shards_of(self, shards: int | None, batch: int, threads: int) -> int:
+        """The number of shards the CPU rows loop splits the robots into (1: no split).
+        ``shards=None``: the most, up to ``threads``, that split the batch evenly into
+        shards of at least :attr:`SHARD_MIN_ROBOTS` robots; an int is taken as given."""
+        can = self.layout == "rows" and self._rows_loop
+        if shards is None:
+            if not can:
+                return 1
+            s = max(1, int(threads))
+            while s > 1 and (batch % s or batch // s < self.SHARD_MIN_ROBOTS):
+                s -= 1
+            return s
+        if isinstance(shards, bool) or not isinstance(shards, int) or shards < 1:
+            raise ValueError(f"shards must be an int >= 1 or None, got {shards!r}")
+        if shards > 1 and not can:
+            raise ValueError(
+                "shards > 1 splits the compiled loop of the rows layout on a CPU "
+                f"(compile=True, layout='rows', a CPU tensor); this loop is {self.layout!r}"
+                + ("" if self.layout != "rows" else " with one graph per step")
+            )
+        if batch % shards:
+            raise ValueError(f"shards={shards} must divide the batch of {batch} robots")
+        return shards
 
     # ----------------------------------------------------------------- support
     @staticmethod
@@ -450,7 +513,9 @@ class FusedLoop:
             self._rows_key = tuple((id(t), t.data_ptr(), t.stride()) for t in run)
         return self._rows_bufs
 
-    def _step_rows(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u):
+    def _step_rows(
+        self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0
+    ):
         """:meth:`_step` on robots-innermost tensors (``x [N, B]``, ``hx [cap, n, B]``,
         ``w_c [l, B]``, ...), written for the compiler: every per-monomial quantity is a
         static row ``[B]`` (``phi`` and ``dphi``, which several loops read, computed once
@@ -462,7 +527,9 @@ class FusedLoop:
         pass.  Same equations, same order; returns the step's outputs
         with the robots last and the next step index.  ``live [B]`` is the learning mask
         as numbers (1 learns, 0 frozen): a compare of numbers vectorises where a mask of
-        bools is read byte by byte in every ``[l, B]`` loop."""
+        bools is read byte by byte in every ``[l, B]`` loop.  ``h0 [n, B]`` (or ``[n, 1]``)
+        is the constant history before the run (an argument, so a shard gets its
+        columns)."""
         ctrl, dt, nz, c = self.ctrl, self.dt, self.ctrl.n, self._c
         K, Kc, M = self.K, self.Kc, self.M
         cap, capp, Mp = hx.shape[0], psi_b.shape[0], M + 1
@@ -545,7 +612,6 @@ class FusedLoop:
             rate_a = rate_a * (-grp["lr"])
             w_a.add_(torch.where(learns, rate_a, 0.0), alpha=dt)
         # ---- the plant over [t_n, t_n + dt] (RK4 on (104), the delayed state from history)
-        h0 = self.hist0_rows
         pre = n < K
         j1 = n - K
         # (row by row: the stages stay in registers, only x_new is stored)
@@ -573,7 +639,9 @@ class FusedLoop:
             torch.maximum(max_u, u.abs().amax(0), out=max_u)
         return x_new, u, z, r, z_B, z_u, value, n + 1
 
-    def _loop_rows(self, n, stop, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, c0):
+    def _loop_rows(
+        self, n, stop, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, c0
+    ):
         """:meth:`_step_rows` from step ``n`` to ``stop`` (0-d int64 tensors) as one
         ``torch.while_loop``, the buffers and weights updated in place: one compiled call
         runs any number of steps (a call costs 250-420 us on a slow CPU before any work;
@@ -585,7 +653,7 @@ class FusedLoop:
 
         def body(i, xi, *_):
             x1, u, z, r, z_B, z_u, value, i1 = self._step_rows(
-                i, xi, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u
+                i, xi, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0
             )
             return i1, x1, u, z, r, torch.zeros_like(r) if z_B is None else z_B, z_u, value
 
@@ -637,25 +705,27 @@ class FusedLoop:
         self.compile, self.layout, self._pending = False, "batch", None
 
     def _advance_rows(self, k: int, mask: Tensor, energy, max_u) -> tuple | None:
-        """``k`` compiled robots-innermost steps: one call of the loop graph (or, where
-        the loop does not compile, ``k`` calls of the one-step graph); ``None`` if the
-        compiler failed (then nothing has run)."""
+        """``k`` compiled robots-innermost steps: one call of the loop graph (per shard,
+        :meth:`_run_shards`; or, where the loop does not compile, ``k`` calls of the
+        one-step graph); ``None`` if the compiler failed (then nothing has run)."""
         sim = self.sim
         bufs = self._rows_args()
         x = sim.x.T.contiguous()  # [N, B]: a view of the last step's output, no copy
         if self._live is None or self._live[0] is not mask or self._live[1] != mask._version:
             self._live = (mask, mask._version, mask.to(x.dtype))
         live = self._live[2]
-        n = self._n_dev
+        n, h0 = self._n_dev, self.hist0_rows
         while True:
             fn = self._rows_compiled()
             first = fn is self._pending  # this call compiles
             try:
                 with _compiling() if first else contextlib.nullcontext():
-                    if self._rows_loop:
-                        out = fn(n, n + k, x, *bufs, live, energy, max_u, self._carry0(x))
+                    if self._rows_loop and self.shards > 1:
+                        out = self._run_shards(fn, n, k, x, bufs, live, energy, max_u, first)
+                    elif self._rows_loop:
+                        out = fn(n, n + k, x, *bufs, live, energy, max_u, h0, self._carry0(x))
                     else:
-                        out = fn(n, x, *bufs, live, energy, max_u)
+                        out = fn(n, x, *bufs, live, energy, max_u, h0)
             except Exception as e:  # a compiler error is raised before the graph runs
                 if not first:
                     raise
@@ -665,7 +735,9 @@ class FusedLoop:
                         f"{str(e)[:200]}); compiling one step per call",
                         stacklevel=3,
                     )
-                    self._rows_loop, self._rows_fn = False, None
+                    self._rows_loop, self._rows_fn, self.shards = False, None, 1
+                    if x.shape[1] >= self.ROWS_THREADED_BATCH:
+                        self.options.pop("cpp.threads", None)
                     continue
                 self._fallback(e)
                 return None
@@ -675,13 +747,77 @@ class FusedLoop:
             n, x, u, z, r, z_B, z_u, value = out
         else:
             for _ in range(k - 1):
-                out = fn(out[-1], out[0], *bufs, live, energy, max_u)
+                out = fn(out[-1], out[0], *bufs, live, energy, max_u, h0)
             x, u, z, r, z_B, z_u, value, n = out
         self._n_dev = n
         if not self.ctrl.learn_critic:
             z_B = None
         t = lambda a: None if a is None else a.T  # noqa: E731
         return x.T, u.T, z.T, r, z_B, t(z_u), value
+
+    def _run_shards(self, fn, n, k, x, bufs, live, energy, max_u, first: bool) -> tuple:
+        """The loop graph on each shard's robots (:meth:`_views_of_shards`), shard 0 in
+        this thread and the others in the pool's threads at the same time, the outputs
+        joined along the robots; the same tuple as one call on the whole batch.
+
+        Each shard's kernels run on one thread, so no thread waits for another between
+        the ~20 loops of a step (a thread team on one batch meets at a barrier after each,
+        which costs more than a few hundred robots' work); the compiled call releases the
+        GIL for its whole loop.  The robots are independent (no sum across robots in a
+        step), so a shard computes what the whole batch computes for its robots.  The
+        first call, which compiles, runs the shards one after another (the others then
+        find the graph); every shard has the same shape and strides: one graph."""
+        S = self.shards
+        views = self._views_of_shards(bufs, live, energy, max_u)
+        b = x.shape[1] // S
+        xs = [x[:, i * b : (i + 1) * b].contiguous() for i in range(S)]  # the loop's carry
+        stop, c0 = n + k, self._carry0(xs[0])
+
+        def call(i: int) -> tuple:
+            return fn(n, stop, xs[i], *views[i], c0)
+
+        if first:
+            outs = [call(i) for i in range(S)]
+        else:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(S - 1, thread_name_prefix="ftadp-shard")
+                weakref.finalize(self, self._pool.shutdown, wait=False)
+            futures = [self._pool.submit(_no_grad_call, call, i) for i in range(1, S)]
+            try:
+                out0 = call(0)
+            finally:  # never return while a shard still runs on the run's tensors
+                wait(futures)
+            outs = [out0, *(f.result() for f in futures)]
+
+        def cat(j: int, dim: int) -> Tensor:
+            return torch.cat([o[j] for o in outs], dim=dim)
+
+        z_B = cat(5, 0) if self.ctrl.learn_critic else outs[0][5]
+        return outs[0][0], cat(1, 1), cat(2, 1), cat(3, 1), cat(4, 0), z_B, cat(6, 1), cat(7, 0)
+
+    def _views_of_shards(self, bufs, live, energy, max_u) -> list[tuple]:
+        """Per shard, the inputs of the loop graph after ``x``: the columns of the run's
+        stores (views, updated in place), of the mask, the accumulators and the constant
+        history.  Reused while the same tensors come (the tensors are held, so an id is
+        never another tensor's)."""
+        key = (self._rows_key, id(live), id(energy), id(max_u))
+        if self._shard_key != key:
+            B = live.shape[0]
+            b, h0 = B // self.shards, self.hist0_rows
+            cols = [slice(i * b, (i + 1) * b) for i in range(self.shards)]
+            part = lambda t, s: None if t is None else t[..., s]  # noqa: E731
+            self._shard_views = [
+                (
+                    *(t[..., s] for t in bufs),
+                    live[s],
+                    part(energy, s),
+                    part(max_u, s),
+                    h0[:, s] if h0.shape[1] == B else h0,
+                )
+                for s in cols
+            ]
+            self._shard_key, self._shard_held = key, (live, energy, max_u)
+        return self._shard_views
 
     @torch.no_grad()
     def advance(self, k: int, energy: Tensor | None = None, max_u: Tensor | None = None):

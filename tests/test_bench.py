@@ -33,6 +33,9 @@ def test_bench_writes_its_table(tmp_path, capsys):
         assert len(r["walls_s"]) == 2 and r["wall_s"] == min(r["walls_s"])
     rows = [(r["backend"], r["batch"]) for r in res["torch"]]
     assert rows == [("eager", 1), ("eager", 4), ("fused", 1), ("fused", 4)]
+    assert [(r["shards"], r["steps_per_call"]) for r in res["torch"]] == [(1, 1)] * 2 + [
+        (1, 10)
+    ] * 2
     assert res["numpy_B1"]["steps_per_s"] > 0 and all(r["finite"] for r in res["torch"])
     assert "robot-steps/s" in capsys.readouterr().out
 
@@ -44,7 +47,8 @@ def test_compiled_call_floor_is_a_positive_time():
     assert 0 < us < 1e6
 
 
-def test_bench_refuses_no_repeats():
+@pytest.mark.parametrize("bad", [["--repeats", "0"], ["--call-steps", "0"], ["--shards", "0"]])
+def test_bench_refuses_bad_counts(bad, capsys):
     with pytest.raises(SystemExit) as e:
-        main(["--repeats", "0"])
-    assert e.value.code == 2
+        main(bad)
+    assert e.value.code == 2 and bad[0] in capsys.readouterr().err

@@ -254,6 +254,80 @@ def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
     assert "z_B" not in b.controller.last
 
 
+def test_sharded_rows_loop_equals_the_generic_loop():
+    """The rows loop split into 2 shards of 3 robots (each shard's loop on one thread, the
+    calls at the same time) does each robot's operations of the unsplit step, so it
+    equals the generic loop to the rows test's tolerance: states, buffers, weights, the
+    accumulators and ``ctrl.last``; a frozen robot of the second shard keeps its weights
+    bit for bit; the constant history is each shard's own (a delay of 50 steps).  The
+    second call runs the shards in the pool (the first, which compiles, in turn)."""
+    kw, _ = ROWS_CASES["branches"]
+    a, b = _pair(batch=6, b=1.0, **kw)
+    for s in (a, b):
+        s.controller.diverged_mask = torch.tensor([True, True, True, True, False, True])
+    w0 = [b.controller.critic.weight[4].clone(), b.controller.actor.weight[4].clone()]
+    fused = FusedLoop(b, compile=True, layout="rows", shards=2)
+    energy, max_u = torch.zeros(6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
+    e_ref, m_ref = torch.zeros(6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
+    with torch.no_grad():
+        for _ in range(200):
+            u = a.step()
+            e_ref += (u * u).sum(-1) * 1e-3
+            m_ref = torch.maximum(m_ref, u.abs().amax(-1))
+    fused.advance(77, energy, max_u)
+    assert fused._pool is None  # the compiling call: the shards in turn
+    fused.advance(123, energy, max_u)
+    assert fused.shards == 2 and fused._rows_loop and fused._pool is not None
+    _assert_same(a, b, 1e-10)
+    torch.testing.assert_close(energy, e_ref, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(max_u, m_ref, rtol=1e-9, atol=1e-12)
+    assert torch.equal(b.controller.critic.weight[4], w0[0])
+    assert torch.equal(b.controller.actor.weight[4], w0[1])
+
+
+def test_a_failing_shard_is_waited_for_and_raised():
+    """When one shard's call raises, ``advance`` returns only after every shard's call
+    has ended (none goes on writing the run's tensors), then raises the error."""
+    import threading
+    import time
+
+    fused = FusedLoop(torch_loop(16, "cpu", torch.float64), compile=True, shards=2)
+    ended = []
+
+    def fake(n, stop, x, *rest):  # shard 0 returns at once, shard 1 fails late
+        if threading.current_thread().name.startswith("ftadp-shard"):
+            time.sleep(0.2)
+            ended.append("shard 1")
+            raise RuntimeError("shard 1 failed")
+        ended.append("shard 0")
+        return (stop, x, *rest[-1])
+
+    fused._rows_fn, fused._pending = fake, None  # as if compiled
+    with pytest.raises(RuntimeError, match="shard 1 failed"):
+        fused.advance(10)
+    assert ended == ["shard 0", "shard 1"]
+
+
+def test_shard_choice_and_errors():
+    m = FusedLoop.SHARD_MIN_ROBOTS
+    sim = torch_loop(2 * m, "cpu", torch.float64)
+    f = FusedLoop(sim, compile=True)
+    assert f.shards == f._shards_of(None, 2 * m, torch.get_num_threads())
+    # the most shards up to the threads that split the batch evenly, >= m robots each
+    cases = [((2 * m, 2), 2), ((2 * m, 4), 2), ((16 * m, 16), 16), ((12 * m, 16), 12)]
+    cases += [((2 * m + 1, 2), 1), ((m, 2), 1), ((2 * m, 1), 1)]
+    assert [f._shards_of(None, B, T) for (B, T), _ in cases] == [s for _, s in cases]
+    assert FusedLoop(sim, compile=True, shards=1).shards == 1
+    assert FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True).shards == 1  # batch
+    with pytest.raises(ValueError, match="must divide the batch"):
+        FusedLoop(sim, compile=True, shards=3 if (2 * m) % 3 else 5)
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="int >= 1"):
+            FusedLoop(sim, compile=True, shards=bad)
+    with pytest.raises(ValueError, match="compiled loop of the rows layout"):
+        FusedLoop(sim, shards=2)  # eager: the batch layout
+
+
 def test_layout_choice_and_errors():
     sim = torch_loop(16, "cpu", torch.float64)
     assert FusedLoop(sim, compile=True).layout == "rows"  # auto: rows from 16 robots
@@ -286,6 +360,7 @@ def test_trainer_backends_agree_and_report(tmp_path):
         ftadp_train(tmp_path / backend, f"trainer.backend={backend}", *common)
         out[backend] = read_metrics(tmp_path / backend)
     assert out["eager"]["backend"] == "eager" and out["auto"]["backend"] == "fused"
+    assert out["eager"]["shards"] == out["auto"]["shards"] == 1
     for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u"):
         assert out["auto"][key] == pytest.approx(out["eager"][key], rel=1e-12)
     torch.testing.assert_close(
@@ -352,21 +427,24 @@ def test_each_loop_compiles_its_own_code(monkeypatch):
     assert own_code(lambda a, b=2: a * b)(3) == 6
 
 
-def test_own_code_lifts_the_recompile_limit(monkeypatch):
+def test_own_code_lifts_the_recompile_limit():
     """With a recompile limit of 1, a second shape fails on a shared code object and
-    compiles on a copy (tiny graphs: the mechanism, not the step)."""
+    compiles on a copy (tiny graphs: the mechanism, not the step).  The limit is set with
+    the config's own ``patch`` (monkeypatch's undo deletes a config module's entry, and
+    every later compile then fails)."""
     import torch._dynamo
-
-    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
 
     def step(x):
         return x * 2 + 1
 
-    shared = [torch.compile(step, fullgraph=True, dynamic=False) for _ in range(2)]
-    shared[0](torch.ones(3))
-    with pytest.raises(Exception) as e:  # FailOnRecompileLimitHit
-        shared[1](torch.ones(4))
-    assert "RecompileLimit" in type(e.value).__name__
-    own = [torch.compile(own_code(step), fullgraph=True, dynamic=False) for _ in range(2)]
-    for n, fn in zip((3, 4), own):
-        assert torch.equal(fn(torch.ones(n)), torch.full((n,), 3.0))
+    before = torch._dynamo.config.recompile_limit
+    with torch._dynamo.config.patch(recompile_limit=1):
+        shared = [torch.compile(step, fullgraph=True, dynamic=False) for _ in range(2)]
+        shared[0](torch.ones(3))
+        with pytest.raises(Exception) as e:  # FailOnRecompileLimitHit
+            shared[1](torch.ones(4))
+        assert "RecompileLimit" in type(e.value).__name__
+        own = [torch.compile(own_code(step), fullgraph=True, dynamic=False) for _ in range(2)]
+        for n, fn in zip((3, 4), own):
+            assert torch.equal(fn(torch.ones(n)), torch.full((n,), 3.0))
+    assert torch._dynamo.config.recompile_limit == before  # restored
