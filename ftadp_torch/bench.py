@@ -383,7 +383,7 @@ def main(argv=None) -> None:
         f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
         f"{a.device}, {a.dtype}"
     )
-    head = f"{'loop':<32}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
+    head = f"{'loop':<42}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
     print(head + f"{'us/robot-step':>15}{'MiB':>8}{'warm-up s':>11}")
     rows = [("numpy per-step", results["numpy_B1"])]
     rows += [(f"torch {r['backend']}", r) for r in runs]
@@ -396,7 +396,7 @@ def main(argv=None) -> None:
             else:
                 name += f" (chunk {a.compile_chunk if r['batch'] == 1 else 1})"
         print(
-            f"{name:<32}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
+            f"{name:<42}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
             f"{rs / base:>9.2f}{1e6 / rs:>15.2f}{r.get('state_MiB', float('nan')):>8.1f}"
             f"{r.get('warmup_s', float('nan')):>11.2f}"
         )

@@ -123,6 +123,7 @@ class TrainerConfig:
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
     compile_chunk: int = 5  # steps per compiled graph (backend=compiled)
+    shards: int | None = None  # blocks of robots in parallel threads (compiled, CPU); None = auto
     progress: bool = True
     figures: bool = True
     divergence_threshold: float = 1e6
@@ -255,6 +256,18 @@ def validate(
             t.compile_chunk,
             f"must divide record_every, log_every and checkpoint_every (their gcd is {events})",
         )
+    shards = t.get("shards")
+    if shards is not None:
+        if shards < 1:
+            raise ConfigError("trainer.shards", shards, "must be an integer >= 1 or null (auto)")
+        if shards > 1 and (t.backend != "compiled" or not str(t.device).startswith("cpu")):
+            raise ConfigError(
+                "trainer.shards", shards, "> 1 needs trainer.backend=compiled on the cpu device"
+            )
+        if t.batch_size % shards:
+            raise ConfigError(
+                "trainer.shards", shards, f"must divide trainer.batch_size={t.batch_size}"
+            )
     _num("trainer.x0_spread", t.x0_spread, 0)
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)

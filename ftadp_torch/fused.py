@@ -177,8 +177,8 @@ class FusedLoop:
     #: below this batch the robots-innermost step runs on one CPU thread (unsharded)
     ROWS_THREADED_BATCH = 1024
     #: the fewest robots per shard that ``shards=None`` splits a batch into (2 cores, 10
-    #: steps per call, us per step, 2 shards vs 1: B = 128: 159 vs 141; 256: 199 vs 206;
-    #: 512: 286 vs 366; 4096: 1644 vs 1800)
+    #: steps per call, us per step, 2 shards vs 1: B = 128: 159 vs 141; 256: 182 vs 191;
+    #: 512: 286 vs 366; 4096: 1449 vs 1751)
     SHARD_MIN_ROBOTS = 128
 
     def __init__(
@@ -312,8 +312,9 @@ class FusedLoop:
             raise ValueError(f"shards must be an int >= 1 or None, got {shards!r}")
         if shards > 1 and not can:
             raise ValueError(
-                "shards > 1 splits the compiled loop of the rows layout on a CPU "
-                f"(compile=True, layout='rows', a CPU tensor); this loop is {self.layout!r}"
+                "shards > 1 needs the compiled loop of the rows layout on a CPU "
+                f"(compile=True, {self.ROWS_MIN_BATCH} robots or more, a CPU tensor); "
+                f"this loop has the {self.layout!r} layout"
                 + ("" if self.layout != "rows" else " with one graph per step")
             )
         if batch % shards:
@@ -766,7 +767,9 @@ class FusedLoop:
         GIL for its whole loop.  The robots are independent (no sum across robots in a
         step), so a shard computes what the whole batch computes for its robots.  The
         first call, which compiles, runs the shards one after another (the others then
-        find the graph); every shard has the same shape and strides: one graph."""
+        find the graph); every shard has the same shape and strides: one graph.  The only
+        state the compiled kernels share across threads is torch's integer-division error
+        flag, which a step of constant divisors never sets."""
         S = self.shards
         views = self._views_of_shards(bufs, live, energy, max_u)
         b = x.shape[1] // S

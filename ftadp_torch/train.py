@@ -375,6 +375,7 @@ def train(cfg: DictConfig) -> dict:
             ctrl.diverged_mask = ~torch.isfinite(diverged_at).to(device)
     else:
         rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *_weights(ctrl, sim.x), n)
+    fused, backend = _backend(cfg, sim)  # (a config error here: before the run starts)
     logger = _make_logger(cfg, run_dir, start)
     if logger is not None and start == 0:
         logger.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg) + "```", 0)
@@ -397,7 +398,6 @@ def train(cfg: DictConfig) -> dict:
     ck_every = t_cfg.checkpoint_every
     loop_t0, loop_steps = None, 0
     thr = float(t_cfg.divergence_threshold)
-    fused, backend = _backend(cfg, sim)
     # the fused loop runs whole intervals between the loop's events (records, logs, ...)
     chunk = math.gcd(rec_every, log_every, ck_every or rec_every)  # compile_chunk divides it
     compile_s = 0.0
@@ -524,7 +524,13 @@ def _backend(cfg: DictConfig, sim: Simulator):
             return None, "eager"
         raise ConfigError("trainer.backend", want, f"not for this run: {why}; use eager or auto")
     compiled = want == "compiled"
-    fused = FusedLoop(sim, compile=compiled, chunk=int(cfg.trainer.compile_chunk))
+    shards = cfg.trainer.get("shards")
+    try:
+        fused = FusedLoop(
+            sim, compile=compiled, chunk=int(cfg.trainer.compile_chunk), shards=shards
+        )
+    except ValueError as e:  # shards the loop cannot take (a small batch, no loop of steps)
+        raise ConfigError("trainer.shards", shards, str(e)) from None
     return fused, "compiled" if compiled else "fused"
 
 

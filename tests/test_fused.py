@@ -376,6 +376,10 @@ def test_trainer_backends_agree_and_report(tmp_path):
         (["trainer.backend=fused", "controller.probing.amplitude=0.5"], "trainer.backend"),
         (["trainer.backend=compiled", "trainer.compile_chunk=3"], "trainer.compile_chunk"),
         (["trainer.backend=jit"], "trainer.backend"),
+        (["trainer.shards=0"], "trainer.shards"),
+        (["trainer.shards=2"], "trainer.shards"),  # not the compiled loop
+        (["trainer.backend=compiled", "trainer.shards=3"], "trainer.shards"),  # 3 of 2 robots
+        (["trainer.backend=compiled", "trainer.shards=2"], "trainer.shards"),  # batch layout
     ):
         proc = ftadp_train(tmp_path / "bad", *bad, *common, check=False)
         lines = proc.stderr.strip().splitlines()
