@@ -44,6 +44,18 @@ def _assert_same(a: Simulator, b: Simulator, tol: float) -> None:
         torch.testing.assert_close(ca.last[key], cb.last[key], rtol=tol, atol=tol)
 
 
+def _generic_steps(sim: Simulator, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``steps`` generic steps; the control energy ``int |u|^2 dt`` and ``max |u|`` [B]."""
+    energy = torch.zeros(sim.x.shape[0], dtype=torch.float64)
+    max_u = torch.zeros_like(energy)
+    with torch.no_grad():
+        for _ in range(steps):
+            u = sim.step()
+            energy += (u * u).sum(-1) * sim.dt
+            max_u = torch.maximum(max_u, u.abs().amax(-1))
+    return energy, max_u
+
+
 CASES = {
     "default": {},
     "estimate_differs": {"delay_estimate": 0.3},
@@ -157,12 +169,7 @@ def test_rows_layout_equals_the_generic_loop(case):
     assert b.buffer.values.permute(0, 2, 1).is_contiguous()
     energy = torch.zeros(3, dtype=torch.float64) if accumulate else None
     max_u = torch.zeros(3, dtype=torch.float64) if accumulate else None
-    e_ref, m_ref = torch.zeros(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
-    with torch.no_grad():
-        for _ in range(200):
-            u = a.step()
-            e_ref += (u * u).sum(-1) * 1e-3
-            m_ref = torch.maximum(m_ref, u.abs().amax(-1))
+    e_ref, m_ref = _generic_steps(a, 200)
     fused.advance(77, energy, max_u)
     fused.advance(123, energy, max_u)
     _assert_same(a, b, 1e-10)
@@ -268,12 +275,7 @@ def test_sharded_rows_loop_equals_the_generic_loop():
     w0 = [b.controller.critic.weight[4].clone(), b.controller.actor.weight[4].clone()]
     fused = FusedLoop(b, compile=True, layout="rows", shards=2)
     energy, max_u = torch.zeros(6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
-    e_ref, m_ref = torch.zeros(6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
-    with torch.no_grad():
-        for _ in range(200):
-            u = a.step()
-            e_ref += (u * u).sum(-1) * 1e-3
-            m_ref = torch.maximum(m_ref, u.abs().amax(-1))
+    e_ref, m_ref = _generic_steps(a, 200)
     fused.advance(77, energy, max_u)
     assert fused._pool is None  # the compiling call: the shards in turn
     fused.advance(123, energy, max_u)
