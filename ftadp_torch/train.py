@@ -530,6 +530,8 @@ def _backend(cfg: DictConfig, sim: Simulator):
             sim, compile=compiled, chunk=int(cfg.trainer.compile_chunk), shards=shards
         )
     except ValueError as e:  # shards the loop cannot take (a small batch, no loop of steps)
+        if shards is None:
+            raise
         raise ConfigError("trainer.shards", shards, str(e)) from None
     return fused, "compiled" if compiled else "fused"
 
