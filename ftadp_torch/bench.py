@@ -336,6 +336,12 @@ def main(argv=None) -> None:
     )
     p.add_argument("--json", default="bench.json")
     a = p.parse_args(argv)
+    from .config import ConfigError, check_device
+
+    try:
+        check_device("--device", a.device)
+    except ConfigError as e:
+        p.error(f"--device {a.device!r}: {e.allowed}")
     if a.threads:
         torch.set_num_threads(a.threads)
     dtype = getattr(torch, a.dtype)
@@ -346,14 +352,22 @@ def main(argv=None) -> None:
         "dtype": a.dtype,
         "torch": torch.__version__,
     }
-    if a.device.startswith("cuda"):
-        results["gpu"] = torch.cuda.get_device_name()
     if a.repeats < 1:
         p.error(f"--repeats must be >= 1, got {a.repeats}")
     if a.call_steps < 1:
         p.error(f"--call-steps must be >= 1, got {a.call_steps}")
     if a.shards is not None and a.shards < 1:
         p.error(f"--shards must be >= 1, got {a.shards}")
+    if a.shards is not None and "compiled" in a.backends:
+        from .fused import FusedLoop
+
+        rows = [b for b in a.sizes if b >= FusedLoop.ROWS_MIN_BATCH]
+        if any(b % a.shards for b in rows):
+            p.error(f"--shards {a.shards} must divide every size of the compiled rows {rows}")
+        if a.shards > 1 and not a.device.startswith("cpu"):
+            p.error(f"--shards {a.shards} > 1 is the CPU loop's, not {a.device}'s")
+    if a.device.startswith("cuda"):
+        results["gpu"] = torch.cuda.get_device_name()
     results["numpy_B1"] = time_numpy(a.steps, a.repeats)
     runs = []
     for backend in a.backends:

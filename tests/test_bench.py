@@ -47,7 +47,15 @@ def test_compiled_call_floor_is_a_positive_time():
     assert 0 < us < 1e6
 
 
-@pytest.mark.parametrize("bad", [["--repeats", "0"], ["--call-steps", "0"], ["--shards", "0"]])
+BAD = [["--repeats", "0"], ["--call-steps", "0"], ["--shards", "0"]]
+BAD += [["--shards", "3", "--sizes", "16", "256"], ["--device", "tpu"]]
+if torch.cuda.is_available():  # (else "--device cuda" is refused as a device)
+    BAD += [["--shards", "2", "--device", "cuda"]]
+else:
+    BAD += [["--device", "cuda"]]
+
+
+@pytest.mark.parametrize("bad", BAD)
 def test_bench_refuses_bad_counts(bad, capsys):
     with pytest.raises(SystemExit) as e:
         main(bad)
