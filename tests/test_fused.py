@@ -314,7 +314,7 @@ def test_shard_choice_and_errors():
     m = FusedLoop.SHARD_MIN_ROBOTS
     sim = torch_loop(2 * m, "cpu", torch.float64)
     f = FusedLoop(sim, compile=True)
-    assert f.shards == f._shards_of(None, 2 * m, torch.get_num_threads())
+    assert f.shards == (2 if torch.get_num_threads() >= 2 else 1)  # 2m robots: 2 at most
     # the most shards up to the threads that split the batch evenly, >= m robots each
     cases = [((2 * m, 2), 2), ((2 * m, 4), 2), ((16 * m, 16), 16), ((12 * m, 16), 12)]
     cases += [((2 * m + 1, 2), 1), ((m, 2), 1), ((2 * m, 1), 1)]
