@@ -75,16 +75,19 @@ def time_torch(
     backend: str = "eager",
     chunk: int = 5,
     repeats: int = 1,
-    call_steps: int = 10,
+    call_steps: int = 100,
     shards: int | None = None,
+    record_every: int = 10,
 ) -> dict:
     """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
     (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``: for
     ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost loop, ``call_steps`` steps per
-    call (the trainer's: its ``record_every``) in ``shards`` shards (``None``: the loop's
+    call (the trainer's: its ``log_every``) in ``shards`` shards (``None``: the loop's
     choice), else chunks of ``chunk`` steps; the first call, which compiles, is timed
-    apart)."""
+    apart).  The fused loops record as the trainer's do: every ``record_every`` steps
+    (0: not at all) into a :class:`~ftadp_torch.samples.Recorder` (4 robots in detail)."""
     from .fused import FusedLoop
+    from .samples import Recorder
 
     sim = torch_loop(batch, device, dtype)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
@@ -99,8 +102,17 @@ def time_torch(
             sim, compile=backend == "compiled", chunk=chunk, shards=shards if rows else None
         )
         layout = loop.layout
-        advance = loop.advance
         unit = chunk if backend == "compiled" and layout == "batch" else call_steps
+        advance = loop.advance
+        if record_every:  # slots for every step this function runs
+            total = unit * (1 + max(1, 50 // unit)) + max(1, repeats) * max(unit, steps)
+            ctrl = sim.controller
+            ls = (ctrl.critic.weight.shape[1], ctrl.actor.weight.shape[1])
+            shape = (batch, min(batch, 4), sim.x.shape[1], ctrl.n, ctrl.m, *ls)
+            rec = Recorder(record_every, total // record_every + 1, *shape, dtype, sim.x.device)
+            w = (ctrl.critic.weight, ctrl.actor.weight)
+            rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *w, ctrl.n)
+            advance = lambda k: loop.advance(k, rec=rec)  # noqa: E731
     t0 = time.perf_counter()
     advance(unit)  # warm-up (the compilation)
     sync()
@@ -125,6 +137,7 @@ def time_torch(
         "layout": layout,
         "shards": 1 if loop is None else loop.shards,
         "steps_per_call": unit,
+        "record_every": 0 if loop is None else record_every,
         "batch": batch,
         "steps": steps,
         "wall_s": wall,
@@ -323,9 +336,16 @@ def main(argv=None) -> None:
     p.add_argument(
         "--call-steps",
         type=int,
-        default=10,
+        default=100,
         help="steps per call of the compiled robots-innermost loop (the trainer makes one "
-        "call per trainer.record_every steps, default 10)",
+        "call per trainer.log_every steps, default 100)",
+    )
+    p.add_argument(
+        "--record-every",
+        type=int,
+        default=10,
+        help="steps between the samples the fused loops record, as the trainer's do "
+        "(trainer.record_every, default 10; 0 = none)",
     )
     p.add_argument(
         "--shards",
@@ -356,6 +376,8 @@ def main(argv=None) -> None:
         p.error(f"--repeats must be >= 1, got {a.repeats}")
     if a.call_steps < 1:
         p.error(f"--call-steps must be >= 1, got {a.call_steps}")
+    if a.record_every < 0:
+        p.error(f"--record-every must be >= 0 (0 = no samples), got {a.record_every}")
     if a.shards is not None and a.shards < 1:
         p.error(f"--shards must be >= 1, got {a.shards}")
     if a.shards is not None and "compiled" in a.backends:
@@ -386,6 +408,7 @@ def main(argv=None) -> None:
                     a.repeats,
                     a.call_steps,
                     a.shards,
+                    a.record_every,
                 )
             )
     results["torch"] = runs
@@ -414,6 +437,8 @@ def main(argv=None) -> None:
             f"{rs / base:>9.2f}{1e6 / rs:>15.2f}{r.get('state_MiB', float('nan')):>8.1f}"
             f"{r.get('warmup_s', float('nan')):>11.2f}"
         )
+    if a.record_every:
+        print(f"the fused loops record a sample every {a.record_every} steps, as the trainer's do")
     if "compiled_call_floor_us" in results:
         print(
             f"one compiled call with no work: {results['compiled_call_floor_us']:.0f} us "

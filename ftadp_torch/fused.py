@@ -69,6 +69,7 @@ from .compile_fixes import loop_buffers_dropped
 from .controller import FTADPController, sig
 from .cost import saturation_cost
 from .optim import critic_irl_rate
+from .samples import SERIES, Recorder
 from .sim import Simulator
 from .sim.integrators import RK4
 from .systems import SinusoidReference, WheeledMobileRobot
@@ -252,7 +253,8 @@ class FusedLoop:
         self.hist0_rows = (
             self.hist0.T.contiguous() if self.hist0.ndim == 2 else self.hist0.reshape(-1, 1)
         )
-        self._rows_fn: Callable | None = None
+        self._rows_fns: dict[str, Callable] = {}
+        self._every = 0  # the recorder's sample interval, read by the sampled loop graph
         #: the rows layout runs ``k`` steps as one compiled loop, else one graph per step:
         #: on a CPU the loop runs in the C++ wrapper; on a GPU its condition would be read
         #: on the host at every step (a sync), so there the step graph runs (no sync)
@@ -641,13 +643,15 @@ class FusedLoop:
         return x_new, u, z, r, z_B, z_u, value, n + 1
 
     def _loop_rows(
-        self, n, stop, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, c0
+        self, n, stop, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, c0, smp
     ):
         """:meth:`_step_rows` from step ``n`` to ``stop`` (0-d int64 tensors) as one
         ``torch.while_loop``, the buffers and weights updated in place: one compiled call
         runs any number of steps (a call costs 250-420 us on a slow CPU before any work;
         a graph of several unrolled steps compiles for minutes).  ``c0`` seeds the carried
-        outputs (their shapes); returns ``(stop, x, u, z, r, z_B, z_u, value)``."""
+        outputs (their shapes); ``smp`` is ``None`` or the recorder's series that the
+        loop writes as it goes (:meth:`_sample_rows`); returns
+        ``(stop, x, u, z, r, z_B, z_u, value)``."""
 
         def cond(i, *_):
             return i < stop
@@ -656,9 +660,40 @@ class FusedLoop:
             x1, u, z, r, z_B, z_u, value, i1 = self._step_rows(
                 i, xi, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0
             )
+            if smp is not None:
+                self._sample_rows(i1, x1, u, w_c, w_a, *smp)
             return i1, x1, u, z, r, torch.zeros_like(r) if z_B is None else z_B, z_u, value
 
         return while_loop(cond, body, (n, x, *c0))
+
+    def _sample_rows(self, c, x, u, w_c, w_a, err_s, x_s, xd_s, u_s, wc_s, wa_s) -> None:
+        """:meth:`Recorder.write` inside the loop, after the step that ends at step count
+        ``c`` (0-d): if ``c`` is a multiple of the recorder's ``every``, slot
+        ``c // every`` gets the error norm ``|y - y_d(t_c)|`` of the robots (``err_s
+        [K, B]``), the reference at ``t_c`` (``xd_s [K, n]``) and the state, the step's
+        input and the updated weights of the first ``R`` robots (``x_s [K, R, N]``,
+        ``u_s [K, R, m]``, ``wc_s``/``wa_s [K, R, l]``), the same numbers the trainer's
+        :meth:`Recorder.record` writes after the step; else that slot (the last sample)
+        is written again with itself: no branch, and no slot past the last sample is
+        touched.  The robots are rows: ``x [N, B]``, ``u [m, B]``, ``w [l, B]``.  The
+        times (host) and the recorder's count are the caller's."""
+        nz, every = self.ctrl.n, self._every
+        off, amp, ph, fr = self._c["ref"]
+        t = c.to(x.dtype) * self.dt + self.t_start
+        xd = [off[i] + amp[i] * torch.sin(ph[i] + fr * t) for i in range(nz)]  # 0-d each
+        err = torch.sqrt(_rowsum([(x[i] - xd[i]) * (x[i] - xd[i]) for i in range(nz)]))
+        take = c % every == 0
+        s = c // every
+        R = x_s.shape[1]
+        for buf, v in (
+            (err_s, err),
+            (xd_s, torch.stack(xd)),
+            (x_s, x[:, :R].T),
+            (u_s, u[:, :R].T),
+            (wc_s, w_c[:, :R].T),
+            (wa_s, w_a[:, :R].T),
+        ):
+            buf.index_copy_(0, s.reshape(1), torch.where(take, v, _row(buf, s)).unsqueeze(0))
 
     def _chunk(self, k: int) -> Callable:
         def run(n, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
@@ -689,13 +724,16 @@ class FusedLoop:
             self._c0 = tuple(x.new_zeros(s) for s in shapes)
         return self._c0
 
-    def _rows_compiled(self) -> Callable:
-        if self._rows_fn is None:
+    def _rows_compiled(self, sampled: bool) -> Callable:
+        """The compiled rows graph: the loop of steps (with or without the recorder's
+        samples: two graphs) or, where the loop does not compile, one step."""
+        key = ("loop+samples" if sampled else "loop") if self._rows_loop else "step"
+        if key not in self._rows_fns:
             fn = self._loop_rows if self._rows_loop else self._step_rows
-            self._rows_fn = self._pending = torch.compile(
+            self._rows_fns[key] = self._pending = torch.compile(
                 own_code(fn), fullgraph=True, dynamic=False, options=self.options
             )
-        return self._rows_fn
+        return self._rows_fns[key]
 
     def _fallback(self, e: Exception) -> None:
         warnings.warn(
@@ -705,10 +743,14 @@ class FusedLoop:
         )
         self.compile, self.layout, self._pending = False, "batch", None
 
-    def _advance_rows(self, k: int, mask: Tensor, energy, max_u) -> tuple | None:
+    def _advance_rows(
+        self, k: int, mask: Tensor, energy, max_u, rec: Recorder | None
+    ) -> tuple | None:
         """``k`` compiled robots-innermost steps: one call of the loop graph (per shard,
         :meth:`_run_shards`; or, where the loop does not compile, ``k`` calls of the
-        one-step graph); ``None`` if the compiler failed (then nothing has run)."""
+        one-step graph); ``None`` if the compiler failed (then nothing has run).  With
+        ``rec`` the loop writes its samples (:meth:`_sample_rows`; the step graph: after
+        each step that ends on one)."""
         sim = self.sim
         bufs = self._rows_args()
         x = sim.x.T.contiguous()  # [N, B]: a view of the last step's output, no copy
@@ -716,15 +758,19 @@ class FusedLoop:
             self._live = (mask, mask._version, mask.to(x.dtype))
         live = self._live[2]
         n, h0 = self._n_dev, self.hist0_rows
+        smp = None if rec is None else tuple(rec.data[key] for key in SERIES[1:])
+        if rec is not None:
+            self._every = rec.every
         while True:
-            fn = self._rows_compiled()
+            fn = self._rows_compiled(rec is not None)
             first = fn is self._pending  # this call compiles
             try:
                 with _compiling() if first else contextlib.nullcontext():
                     if self._rows_loop and self.shards > 1:
-                        out = self._run_shards(fn, n, k, x, bufs, live, energy, max_u, first)
+                        out = self._run_shards(fn, n, k, x, bufs, live, energy, max_u, smp, first)
                     elif self._rows_loop:
-                        out = fn(n, n + k, x, *bufs, live, energy, max_u, h0, self._carry0(x))
+                        c0 = self._carry0(x)
+                        out = fn(n, n + k, x, *bufs, live, energy, max_u, h0, c0, smp)
                     else:
                         out = fn(n, x, *bufs, live, energy, max_u, h0)
             except Exception as e:  # a compiler error is raised before the graph runs
@@ -736,7 +782,7 @@ class FusedLoop:
                         f"{str(e)[:200]}); compiling one step per call",
                         stacklevel=3,
                     )
-                    self._rows_loop, self._rows_fn, self.shards = False, None, 1
+                    self._rows_loop, self.shards, self._rows_fns = False, 1, {}
                     if x.shape[1] >= self.ROWS_THREADED_BATCH:
                         self.options.pop("cpp.threads", None)
                     continue
@@ -747,8 +793,12 @@ class FusedLoop:
         if self._rows_loop:
             n, x, u, z, r, z_B, z_u, value = out
         else:
-            for _ in range(k - 1):
-                out = fn(out[-1], out[0], *bufs, live, energy, max_u, h0)
+            c = sim.n + 1  # the step count after the step just run
+            for j in range(k):
+                if j:
+                    out = fn(out[-1], out[0], *bufs, live, energy, max_u, h0)
+                if rec is not None and (c + j) % rec.every == 0:
+                    self._write_sample(rec, c + j, out[0].T, out[1].T)
             x, u, z, r, z_B, z_u, value, n = out
         self._n_dev = n
         if not self.ctrl.learn_critic:
@@ -756,7 +806,7 @@ class FusedLoop:
         t = lambda a: None if a is None else a.T  # noqa: E731
         return x.T, u.T, z.T, r, z_B, t(z_u), value
 
-    def _run_shards(self, fn, n, k, x, bufs, live, energy, max_u, first: bool) -> tuple:
+    def _run_shards(self, fn, n, k, x, bufs, live, energy, max_u, smp, first: bool) -> tuple:
         """The loop graph on each shard's robots (:meth:`_views_of_shards`), shard 0 in
         this thread and the others in the pool's threads at the same time, the outputs
         joined along the robots; the same tuple as one call on the whole batch.
@@ -771,13 +821,13 @@ class FusedLoop:
         state the compiled kernels share across threads is torch's integer-division error
         flag, which a step of constant divisors never sets."""
         S = self.shards
-        views = self._views_of_shards(bufs, live, energy, max_u)
+        views = self._views_of_shards(bufs, live, energy, max_u, smp)
         b = x.shape[1] // S
         xs = [x[:, i * b : (i + 1) * b].contiguous() for i in range(S)]  # the loop's carry
         stop, c0 = n + k, self._carry0(xs[0])
 
         def call(i: int) -> tuple:
-            return fn(n, stop, xs[i], *views[i], c0)
+            return fn(n, stop, xs[i], *views[i][:-1], c0, views[i][-1])
 
         if first:
             outs = [call(i) for i in range(S)]
@@ -798,12 +848,15 @@ class FusedLoop:
         z_B = cat(5, 0) if self.ctrl.learn_critic else outs[0][5]
         return outs[0][0], cat(1, 1), cat(2, 1), cat(3, 1), cat(4, 0), z_B, cat(6, 1), cat(7, 0)
 
-    def _views_of_shards(self, bufs, live, energy, max_u) -> list[tuple]:
+    def _views_of_shards(self, bufs, live, energy, max_u, smp) -> list[tuple]:
         """Per shard, the inputs of the loop graph after ``x``: the columns of the run's
         stores (views, updated in place), of the mask, the accumulators and the constant
-        history.  Reused while the same tensors come (the tensors are held, so an id is
-        never another tensor's)."""
-        key = (self._rows_key, id(live), id(energy), id(max_u))
+        history, and last the recorder's series (or ``None``): the error's columns, and
+        the series of the first ``R`` robots for shard 0 (which holds them, ``R <= B /
+        shards``), a scratch copy of them for the others (same graph, never read).
+        Reused while the same tensors come (the tensors are held, so an id is never
+        another tensor's)."""
+        key = (self._rows_key, id(live), id(energy), id(max_u), None if smp is None else id(smp[0]))
         if self._shard_key != key:
             B = live.shape[0]
             b, h0 = B // self.shards, self.hist0_rows
@@ -816,27 +869,53 @@ class FusedLoop:
                     part(energy, s),
                     part(max_u, s),
                     h0[:, s] if h0.shape[1] == B else h0,
+                    None
+                    if smp is None
+                    else (smp[0][:, s], *(t if i == 0 else torch.empty_like(t) for t in smp[1:])),
                 )
-                for s in cols
+                for i, s in enumerate(cols)
             ]
-            self._shard_key, self._shard_held = key, (live, energy, max_u)
+            self._shard_key, self._shard_held = key, (live, energy, max_u, smp)
         return self._shard_views
 
     @torch.no_grad()
-    def advance(self, k: int, energy: Tensor | None = None, max_u: Tensor | None = None):
+    def advance(
+        self,
+        k: int,
+        energy: Tensor | None = None,
+        max_u: Tensor | None = None,
+        rec: Recorder | None = None,
+    ):
         """Run ``k >= 1`` steps; returns the input of the last one ``[B, m]``.  With
         ``compile=True`` the robots-innermost layout runs the ``k`` steps in one compiled
         call (any ``k``, one graph); the batch layout runs a multiple of ``chunk`` steps
-        as compiled chunks and any other ``k`` eagerly."""
+        as compiled chunks and any other ``k`` eagerly.
+
+        ``rec``: a :class:`~ftadp_torch.samples.Recorder` of this run whose slots up to
+        the current step are written (``rec.k == n // rec.every + 1`` after ``n`` steps);
+        every step of the ``k`` that ends on a multiple of ``rec.every`` is recorded as
+        :meth:`Recorder.record` would after it, so a caller runs a whole logging interval
+        in one call.  The CPU loop of the rows layout writes the samples inside its
+        compiled loop (if ``rec.R`` robots fit in one shard); elsewhere the steps run
+        in pieces that end on the samples."""
         sim, ctrl = self.sim, self.ctrl
         k = int(k)
         if k < 1:
             raise ValueError(f"k must be >= 1 steps, got {k}")
+        n0 = sim.n
+        if rec is not None:
+            self._check_rec(rec, k)
+            if not self._samples_in_loop(rec):
+                return self._advance_in_pieces(k, energy, max_u, rec)
         mask = self.mask_ones if ctrl.diverged_mask is None else ctrl.diverged_mask
         if self._n_host != sim.n:  # the step counter lives on the device (no copy per chunk)
             self._n_dev = torch.tensor(sim.n, device=sim.x.device)
-        res = self._advance_rows(k, mask, energy, max_u) if self.layout == "rows" else None
+        res = None
+        if self.layout == "rows":
+            res = self._advance_rows(k, mask, energy, max_u, rec)
         if res is None:
+            if rec is not None:  # the compiler failed before a step ran: in pieces
+                return self._advance_in_pieces(k, energy, max_u, rec)
             res = self._advance_batch(k, mask, energy, max_u)
         x, u, z, r, z_B, z_u, value = res
         self._n_host = sim.n + k
@@ -852,6 +931,58 @@ class FusedLoop:
         if ctrl.learn_actor:
             last["z_u"] = z_u
         ctrl.last.update(last)
+        if rec is not None:  # the samples' times (host) and the recorder's count
+            times = [sim.t_start + (j * rec.every) * sim.dt for j in rec.slots(n0, sim.n)]
+            if times:
+                s0 = n0 // rec.every + 1
+                rec.data["t"][s0 : s0 + len(times)] = torch.tensor(times, dtype=torch.float64)
+            rec.k = sim.n // rec.every + 1
+        return u
+
+    # ----------------------------------------------------------------- samples
+    def _check_rec(self, rec: Recorder, k: int) -> None:
+        n, B = self.sim.n, self.sim.x.shape[0]
+        if rec.B != B or rec.device != self.sim.x.device or rec.dtype != self.sim.x.dtype:
+            raise ValueError(
+                f"the recorder holds {rec.B} robots of {rec.dtype} on {rec.device}; "
+                f"this run has {B} of {self.sim.x.dtype} on {self.sim.x.device}"
+            )
+        if rec.k != n // rec.every + 1:
+            raise ValueError(
+                f"the recorder has {rec.k} samples; after {n} steps, every {rec.every}, "
+                f"it should have {n // rec.every + 1}"
+            )
+        if (n + k) // rec.every >= rec.K:
+            raise ValueError(
+                f"{k} more steps reach step {n + k}, past the recorder's last slot "
+                f"({rec.K - 1} x {rec.every} steps)"
+            )
+
+    def _samples_in_loop(self, rec: Recorder) -> bool:
+        """Whether the compiled CPU loop writes ``rec``'s samples (shard 0 holds the
+        first ``R`` robots)."""
+        B = self.sim.x.shape[0]
+        return self.layout == "rows" and self._rows_loop and rec.R <= B // self.shards
+
+    def _write_sample(self, rec: Recorder, c: int, x: Tensor, u: Tensor) -> None:
+        """:meth:`Recorder.write` of slot ``c // every`` after step count ``c``, from the
+        state ``x [B, N]`` and the last input ``u [B, m]``."""
+        sim, ctrl = self.sim, self.ctrl
+        t = sim.t_start + c * sim.dt
+        w = (ctrl.critic.weight, ctrl.actor.weight)
+        rec.write(c // rec.every, t, x, ctrl.reference(t), u, *w, ctrl.n)
+
+    def _advance_in_pieces(self, k: int, energy, max_u, rec: Recorder):
+        """``k`` steps in pieces that end on the recorder's samples, each recorded after
+        its piece (:meth:`Recorder.record`)."""
+        sim, e = self.sim, rec.every
+        end, u = sim.n + k, None
+        while sim.n < end:
+            c = min(end, (sim.n // e + 1) * e)
+            u = self.advance(c - sim.n, energy, max_u)
+            if c % e == 0:
+                self._write_sample(rec, c, sim.x, u)
+                rec.k = c // e + 1
         return u
 
     def _advance_batch(self, k: int, mask: Tensor, energy, max_u) -> tuple:

@@ -9,7 +9,7 @@ import math
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +24,7 @@ from .config import DTYPES, ConfigError, check_device, is_adp, validate
 from .controller import FTADPController, ProbingNoise
 from .io import save_json, save_npz, save_torch
 from .networks import Actor, Critic
+from .samples import Recorder
 from .sim import Simulator, n_steps
 
 CHECKPOINT = "checkpoint.pt"
@@ -238,70 +239,6 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
     return ctrl
 
 
-# --------------------------------------------------------------------------- recording
-@dataclass
-class Recorder:
-    """Decimated samples (every ``every`` steps) kept on the run's device: the tracking
-    error norm of every robot and the full detail of the first ``R`` robots."""
-
-    every: int
-    K: int
-    B: int
-    R: int
-    N: int
-    n: int
-    m: int
-    lc: int
-    la: int
-    dtype: torch.dtype
-    device: torch.device
-    k: int = 0
-    data: dict = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        z = lambda *s: torch.full(s, float("nan"), dtype=self.dtype, device=self.device)  # noqa: E731
-        self.data = {
-            "t": torch.full((self.K,), float("nan"), dtype=torch.float64),
-            "err": z(self.K, self.B),
-            "x": z(self.K, self.R, self.N),
-            "xd": z(self.K, self.n),
-            "u": z(self.K, self.R, self.m),
-            "w_c": z(self.K, self.R, self.lc),
-            "w_a": z(self.K, self.R, self.la),
-        }
-
-    def record(
-        self,
-        t: float,
-        x: torch.Tensor,
-        xd: torch.Tensor,
-        u: torch.Tensor,
-        w_c: torch.Tensor,
-        w_a: torch.Tensor,
-        n: int,
-    ) -> None:
-        d, k, R = self.data, self.k, self.R
-        d["t"][k] = t
-        d["err"][k] = (x[:, :n] - xd).norm(dim=-1)
-        d["x"][k] = x[:R]
-        d["xd"][k] = xd[0]
-        d["u"][k] = u[:R]
-        d["w_c"][k] = w_c[:R]
-        d["w_a"][k] = w_a[:R]
-        self.k += 1
-
-    def numpy(self) -> dict[str, np.ndarray]:
-        return {key: v[: self.k].cpu().numpy() for key, v in self.data.items()}
-
-    def state(self) -> dict:
-        return {"k": self.k, "data": {key: v.cpu() for key, v in self.data.items()}}
-
-    def load(self, state: dict) -> None:
-        self.k = int(state["k"])
-        for key, v in state["data"].items():
-            self.data[key].copy_(v)
-
-
 # --------------------------------------------------------------------------- the loop
 class _Stop:
     def __init__(self) -> None:
@@ -398,8 +335,9 @@ def train(cfg: DictConfig) -> dict:
     ck_every = t_cfg.checkpoint_every
     loop_t0, loop_steps = None, 0
     thr = float(t_cfg.divergence_threshold)
-    # the fused loop runs whole intervals between the loop's events (records, logs, ...)
-    chunk = math.gcd(rec_every, log_every, ck_every or rec_every)  # compile_chunk divides it
+    # the fused loop runs whole intervals between the loop's events (logs, checkpoints),
+    # writing the records as it goes (compile_chunk divides gcd(rec, log, checkpoint))
+    chunk = math.gcd(log_every, ck_every or log_every)
     compile_s = 0.0
     try:
         step = start
@@ -412,7 +350,7 @@ def train(cfg: DictConfig) -> dict:
             else:
                 c = min(chunk - step % chunk, run.steps - step)
                 t_c = time.perf_counter()
-                u = fused.advance(c, energy, max_u)
+                u = fused.advance(c, energy, max_u, rec)
                 if loop_t0 is None:
                     compile_s = time.perf_counter() - t_c
                 k = step + c
@@ -421,7 +359,7 @@ def train(cfg: DictConfig) -> dict:
             else:
                 loop_steps += k - step
             step = k
-            if k % rec_every == 0:
+            if fused is None and k % rec_every == 0:
                 rec.record(sim.t, sim.x, ctrl.reference(sim.t), u, *_weights(ctrl, sim.x), n)
             if k % log_every == 0 or k == run.steps:
                 newly = _guard(sim, ctrl, diverged_at, thr, sim.t)

@@ -33,9 +33,8 @@ def test_bench_writes_its_table(tmp_path, capsys):
         assert len(r["walls_s"]) == 2 and r["wall_s"] == min(r["walls_s"])
     rows = [(r["backend"], r["batch"]) for r in res["torch"]]
     assert rows == [("eager", 1), ("eager", 4), ("fused", 1), ("fused", 4)]
-    assert [(r["shards"], r["steps_per_call"]) for r in res["torch"]] == [(1, 1)] * 2 + [
-        (1, 10)
-    ] * 2
+    calls = [(r["shards"], r["steps_per_call"], r["record_every"]) for r in res["torch"]]
+    assert calls == [(1, 1, 0)] * 2 + [(1, 100, 10)] * 2  # the fused loops record as the trainer
     assert res["numpy_B1"]["steps_per_s"] > 0 and all(r["finite"] for r in res["torch"])
     assert "robot-steps/s" in capsys.readouterr().out
 
@@ -47,7 +46,7 @@ def test_compiled_call_floor_is_a_positive_time():
     assert 0 < us < 1e6
 
 
-BAD = [["--repeats", "0"], ["--call-steps", "0"], ["--shards", "0"]]
+BAD = [["--repeats", "0"], ["--call-steps", "0"], ["--shards", "0"], ["--record-every", "-1"]]
 BAD += [["--shards", "3", "--sizes", "16", "256"], ["--device", "tpu"]]
 if torch.cuda.is_available():  # (else "--device cuda" is refused as a device)
     BAD += [["--shards", "2", "--device", "cuda"]]

@@ -6,6 +6,7 @@ from helpers import noise, wmr_controller
 
 from ftadp_torch.bench import torch_loop
 from ftadp_torch.fused import FusedLoop, own_code, robots_innermost
+from ftadp_torch.samples import Recorder
 from ftadp_torch.sim import Simulator
 
 
@@ -44,16 +45,41 @@ def _assert_same(a: Simulator, b: Simulator, tol: float) -> None:
         torch.testing.assert_close(ca.last[key], cb.last[key], rtol=tol, atol=tol)
 
 
-def _generic_steps(sim: Simulator, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``steps`` generic steps; the control energy ``int |u|^2 dt`` and ``max |u|`` [B]."""
+def _generic_steps(
+    sim: Simulator, steps: int, rec: Recorder | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``steps`` generic steps; the control energy ``int |u|^2 dt`` and ``max |u|`` [B].
+    ``rec`` records them as the trainer's eager loop does."""
     energy = torch.zeros(sim.x.shape[0], dtype=torch.float64)
     max_u = torch.zeros_like(energy)
+    c = sim.controller
     with torch.no_grad():
         for _ in range(steps):
             u = sim.step()
             energy += (u * u).sum(-1) * sim.dt
             max_u = torch.maximum(max_u, u.abs().amax(-1))
+            if rec is not None and sim.n % rec.every == 0:
+                w = (c.critic.weight, c.actor.weight)
+                rec.record(sim.t, sim.x, c.reference(sim.t), u, *w, c.n)
     return energy, max_u
+
+
+def _recorder(sim: Simulator, every: int, K: int, R: int) -> Recorder:
+    """A recorder of ``sim`` (``K`` slots every ``every`` steps, ``R`` robots in detail)
+    with its initial slot written, as the trainer makes it."""
+    c = sim.controller
+    rec = Recorder(every, K, sim.x.shape[0], R, sim.x.shape[1], c.n, c.m, c.critic.weight.shape[1],
+                   c.actor.weight.shape[1], sim.x.dtype, sim.x.device)  # fmt: skip
+    rec.record(sim.t, sim.x, c.reference(sim.t), sim.u, c.critic.weight, c.actor.weight, c.n)
+    return rec
+
+
+def _assert_same_records(a: Recorder, b: Recorder, tol: float) -> None:
+    """The same slots and, in every series, the same numbers (the times exactly)."""
+    assert a.k == b.k
+    assert torch.equal(a.data["t"][: a.k], b.data["t"][: b.k])
+    for key in a.data:
+        torch.testing.assert_close(a.data[key], b.data[key], rtol=tol, atol=tol, equal_nan=True)
 
 
 CASES = {
@@ -80,6 +106,31 @@ def test_fused_equals_the_generic_loop(case):
     for k in (1, 7, 100, 512):
         fused.advance(k)
     _assert_same(a, b, 1e-12)
+
+
+def test_samples_in_pieces_and_recorder_errors():
+    """Where the loop does not write the samples itself (here the eager batch layout), a
+    call runs its steps in pieces that end on them: in any split of the steps, the same
+    records as the generic loop's trainer writes, to the fused step's tolerance (above;
+    the times exactly).  A recorder that does not fit the run is refused before a step."""
+    a, b = _pair(b=1.0)
+    rec_a, rec_b = _recorder(a, 10, 11, 2), _recorder(b, 10, 11, 2)
+    fused = FusedLoop(b)
+    _generic_steps(a, 100, rec_a)
+    for k in (7, 25, 3, 65):
+        fused.advance(k, rec=rec_b)
+    assert rec_b.k == 11
+    _assert_same(a, b, 1e-12)
+    _assert_same_records(rec_a, rec_b, 1e-12)
+    with pytest.raises(ValueError, match="past the recorder's last slot"):
+        fused.advance(10, rec=rec_b)
+    with pytest.raises(ValueError, match="should have 11"):
+        fused.advance(1, rec=_recorder(a, 10, 20, 2))  # a fresh recorder: 1 sample
+    other = _recorder(_pair(batch=2)[0], 10, 20, 2)
+    other.k = 11
+    with pytest.raises(ValueError, match="holds 2 robots"):
+        fused.advance(1, rec=other)
+    assert b.n == 100 and rec_b.k == 11
 
 
 def test_fused_equals_the_generic_loop_with_the_finite_time_term():
@@ -241,7 +292,9 @@ def test_rows_loop_follows_replaced_tensors_and_masks():
 
 def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
     """Where torch.while_loop does not compile (an older torch), the rows layout warns
-    and compiles one step per call instead, with the same results."""
+    and compiles one step per call instead, with the same results; the recorder's
+    samples are written after the steps that end on them (in the call that found the
+    loop failing, and in pieces after)."""
     import ftadp_torch.fused as fused_mod
 
     def no_loop(*args, **kw):
@@ -249,15 +302,16 @@ def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
 
     monkeypatch.setattr(fused_mod, "while_loop", no_loop)
     a, b = _pair(batch=3, b=1.0, learn_critic=False)  # (and a critic that does not learn)
+    rec_a, rec_b = _recorder(a, 7, 8, 3), _recorder(b, 7, 8, 3)
     fused = FusedLoop(b, compile=True, layout="rows")
     with pytest.warns(UserWarning, match="loop of steps failed"):
-        fused.advance(30)
+        fused.advance(30, rec=rec_b)
     assert not fused._rows_loop and fused.compile and fused.layout == "rows"
-    fused.advance(20)
-    with torch.no_grad():
-        for _ in range(50):
-            a.step()
+    assert not fused._samples_in_loop(rec_b) and rec_b.k == 5
+    fused.advance(20, rec=rec_b)
+    _generic_steps(a, 50, rec_a)
     _assert_same(a, b, 1e-10)
+    _assert_same_records(rec_a, rec_b, 1e-10)
     assert "z_B" not in b.controller.last
 
 
@@ -267,20 +321,26 @@ def test_sharded_rows_loop_equals_the_generic_loop():
     equals the generic loop to the rows test's tolerance: states, buffers, weights, the
     accumulators and ``ctrl.last``; a frozen robot of the second shard keeps its weights
     bit for bit; the constant history is each shard's own (a delay of 50 steps).  The
-    second call runs the shards in the pool (the first, which compiles, in turn)."""
+    second call runs the shards in the pool (the first, which compiles, in turn).  The
+    loop writes the recorder's samples (every 10 steps, 2 robots in detail: in shard 0)
+    as the generic loop's trainer records them, to the same tolerance."""
     kw, _ = ROWS_CASES["branches"]
     a, b = _pair(batch=6, b=1.0, **kw)
     for s in (a, b):
         s.controller.diverged_mask = torch.tensor([True, True, True, True, False, True])
     w0 = [b.controller.critic.weight[4].clone(), b.controller.actor.weight[4].clone()]
+    rec_a, rec_b = _recorder(a, 10, 21, 2), _recorder(b, 10, 21, 2)
     fused = FusedLoop(b, compile=True, layout="rows", shards=2)
     energy, max_u = torch.zeros(6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
-    e_ref, m_ref = _generic_steps(a, 200)
-    fused.advance(77, energy, max_u)
+    e_ref, m_ref = _generic_steps(a, 200, rec_a)
+    fused.advance(77, energy, max_u, rec_b)
     assert fused._pool is None  # the compiling call: the shards in turn
-    fused.advance(123, energy, max_u)
+    assert fused._samples_in_loop(rec_b) and rec_b.k == 8
+    assert torch.isnan(rec_b.data["err"][8:]).all()  # no slot past the last sample
+    fused.advance(123, energy, max_u, rec_b)
     assert fused.shards == 2 and fused._rows_loop and fused._pool is not None
     _assert_same(a, b, 1e-10)
+    _assert_same_records(rec_a, rec_b, 1e-10)
     torch.testing.assert_close(energy, e_ref, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(max_u, m_ref, rtol=1e-9, atol=1e-12)
     assert torch.equal(b.controller.critic.weight[4], w0[0])
@@ -302,9 +362,9 @@ def test_a_failing_shard_is_waited_for_and_raised():
             ended.append("shard 1")
             raise RuntimeError("shard 1 failed")
         ended.append("shard 0")
-        return (stop, x, *rest[-1])
+        return (stop, x, *rest[-2])  # (rest: the inputs, the carry's seeds, no samples)
 
-    fused._rows_fn, fused._pending = fake, None  # as if compiled
+    fused._rows_fns["loop"], fused._pending = fake, None  # as if compiled
     with pytest.raises(RuntimeError, match="shard 1 failed"):
         fused.advance(10)
     assert ended == ["shard 0", "shard 1"]

@@ -1,0 +1,109 @@
+"""The decimated trajectory of a run: what it keeps every ``every`` steps.
+
+:class:`Recorder` holds, on the run's device, slot ``k`` for the step count ``k * every``
+(slot 0 is the initial state): the tracking error norm ``|y - y_d|`` of every robot and
+the full detail (state, input, weights) of the first ``R`` robots.  The memory is
+``K (B + R (N + m + l_c + l_a) + n)`` numbers for ``K = steps // every + 1`` slots:
+linear in the run length only through the decimated samples.  The trainer writes a
+slot with :meth:`Recorder.record` after the step that ends on it, or lets
+:class:`~ftadp_torch.fused.FusedLoop` write the slots inside its compiled loop
+(:meth:`~ftadp_torch.fused.FusedLoop.advance` with ``rec=``), so that one call runs a
+whole logging interval.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+#: the recorded series, ``[K, ...]`` each: ``t`` (s, on the host), ``err`` ``[K, B]``
+#: (units of y), ``x [K, R, N]``, ``xd [K, n]``, ``u [K, R, m]``, ``w_c [K, R, l_c]``,
+#: ``w_a [K, R, l_a]``
+SERIES = ("t", "err", "x", "xd", "u", "w_c", "w_a")
+
+
+@dataclass
+class Recorder:
+    """Decimated samples (every ``every`` steps) kept on the run's device: the tracking
+    error norm of every robot and the full detail of the first ``R`` robots.  ``k`` is
+    the number of slots written (the next slot); slot ``k`` holds step ``k * every``."""
+
+    every: int
+    K: int
+    B: int
+    R: int
+    N: int
+    n: int
+    m: int
+    lc: int
+    la: int
+    dtype: torch.dtype
+    device: torch.device
+    k: int = 0
+    data: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        z = lambda *s: torch.full(s, float("nan"), dtype=self.dtype, device=self.device)  # noqa: E731
+        self.data = {
+            "t": torch.full((self.K,), float("nan"), dtype=torch.float64),
+            "err": z(self.K, self.B),
+            "x": z(self.K, self.R, self.N),
+            "xd": z(self.K, self.n),
+            "u": z(self.K, self.R, self.m),
+            "w_c": z(self.K, self.R, self.lc),
+            "w_a": z(self.K, self.R, self.la),
+        }
+
+    def record(
+        self,
+        t: float,
+        x: torch.Tensor,
+        xd: torch.Tensor,
+        u: torch.Tensor,
+        w_c: torch.Tensor,
+        w_a: torch.Tensor,
+        n: int,
+    ) -> None:
+        """Write slot ``k`` (:meth:`write`) and move on to the next."""
+        self.write(self.k, t, x, xd, u, w_c, w_a, n)
+        self.k += 1
+
+    def write(
+        self,
+        k: int,
+        t: float,
+        x: torch.Tensor,
+        xd: torch.Tensor,
+        u: torch.Tensor,
+        w_c: torch.Tensor,
+        w_a: torch.Tensor,
+        n: int,
+    ) -> None:
+        """Write slot ``k``: time ``t`` (s), the state ``x [B, N]``, the reference
+        ``xd [B or 1, n]``, the last step's input ``u [B, m]``, the weights ``[B, l]``;
+        ``n`` is the number of controlled states (the error is ``|x[:, :n] - xd|``)."""
+        d, R = self.data, self.R
+        d["t"][k] = t
+        d["err"][k] = (x[:, :n] - xd).norm(dim=-1)
+        d["x"][k] = x[:R]
+        d["xd"][k] = xd[0]
+        d["u"][k] = u[:R]
+        d["w_c"][k] = w_c[:R]
+        d["w_a"][k] = w_a[:R]
+
+    def slots(self, steps_before: int, steps_after: int) -> range:
+        """The slots whose step counts lie in ``(steps_before, steps_after]``."""
+        e = self.every
+        return range(steps_before // e + 1, steps_after // e + 1)
+
+    def numpy(self) -> dict:
+        return {key: v[: self.k].cpu().numpy() for key, v in self.data.items()}
+
+    def state(self) -> dict:
+        return {"k": self.k, "data": {key: v.cpu() for key, v in self.data.items()}}
+
+    def load(self, state: dict) -> None:
+        self.k = int(state["k"])
+        for key, v in state["data"].items():
+            self.data[key].copy_(v)
