@@ -77,15 +77,16 @@ def time_torch(
     repeats: int = 1,
     call_steps: int = 100,
     shards: int | None = None,
-    record_every: int = 10,
+    record_every: int = 0,
 ) -> dict:
     """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
     (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``: for
     ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost loop, ``call_steps`` steps per
     call (the trainer's: its ``log_every``) in ``shards`` shards (``None``: the loop's
     choice), else chunks of ``chunk`` steps; the first call, which compiles, is timed
-    apart).  The fused loops record as the trainer's do: every ``record_every`` steps
-    (0: not at all) into a :class:`~ftadp_torch.samples.Recorder` (4 robots in detail)."""
+    apart).  ``record_every > 0``: the fused loops record as the trainer's do, every
+    ``record_every`` steps into a :class:`~ftadp_torch.samples.Recorder` (4 robots in
+    detail); 0 (the default): the loop alone, as the NumPy baseline."""
     from .fused import FusedLoop
     from .samples import Recorder
 
@@ -343,9 +344,10 @@ def main(argv=None) -> None:
     p.add_argument(
         "--record-every",
         type=int,
-        default=10,
-        help="steps between the samples the fused loops record, as the trainer's do "
-        "(trainer.record_every, default 10; 0 = none)",
+        default=0,
+        help="steps between the samples the fused loops record as the trainer's do "
+        "(trainer.record_every: 10); default 0: no samples, the loop alone as the NumPy "
+        "baseline",
     )
     p.add_argument(
         "--shards",

@@ -42,6 +42,12 @@ across runs; the first call pays the compilation, which ``ftadp-bench`` and
   loops, which costs more than the work of a few hundred robots; shards never meet
   inside a call, only at its end.
 
+``advance(k, rec=recorder)`` also writes the run's decimated samples
+(:class:`~ftadp_torch.samples.Recorder`) of the ``k`` steps: the CPU loop inside its
+compiled graph (:meth:`FusedLoop._sample_rows`), every other form in pieces that end on
+the samples.  So the trainer calls the loop once per logging interval (100 steps by
+default), not once per sample.
+
 :meth:`FusedLoop.supports` says whether a (simulator, controller) pair has the structure;
 anything else runs on the generic eager loop.
 
@@ -673,17 +679,17 @@ class FusedLoop:
         [K, B]``), the reference at ``t_c`` (``xd_s [K, n]``) and the state, the step's
         input and the updated weights of the first ``R`` robots (``x_s [K, R, N]``,
         ``u_s [K, R, m]``, ``wc_s``/``wa_s [K, R, l]``), the same numbers the trainer's
-        :meth:`Recorder.record` writes after the step; else that slot (the last sample)
-        is written again with itself: no branch, and no slot past the last sample is
-        touched.  The robots are rows: ``x [N, B]``, ``u [m, B]``, ``w [l, B]``.  The
-        times (host) and the recorder's count are the caller's."""
+        :meth:`Recorder.record` writes after the step; else the recorder's scratch row
+        (row ``K``, never read) gets them: a store with no branch and no read, and no
+        slot but the sample's is touched.  The robots are rows: ``x [N, B]``,
+        ``u [m, B]``, ``w [l, B]``.  The times (host) and the recorder's count are the
+        caller's."""
         nz, every = self.ctrl.n, self._every
         off, amp, ph, fr = self._c["ref"]
         t = c.to(x.dtype) * self.dt + self.t_start
         xd = [off[i] + amp[i] * torch.sin(ph[i] + fr * t) for i in range(nz)]  # 0-d each
         err = torch.sqrt(_rowsum([(x[i] - xd[i]) * (x[i] - xd[i]) for i in range(nz)]))
-        take = c % every == 0
-        s = c // every
+        s = torch.where(c % every == 0, c // every, err_s.shape[0] - 1).reshape(1)
         R = x_s.shape[1]
         for buf, v in (
             (err_s, err),
@@ -693,7 +699,7 @@ class FusedLoop:
             (wc_s, w_c[:, :R].T),
             (wa_s, w_a[:, :R].T),
         ):
-            buf.index_copy_(0, s.reshape(1), torch.where(take, v, _row(buf, s)).unsqueeze(0))
+            buf.index_copy_(0, s, v.unsqueeze(0))
 
     def _chunk(self, k: int) -> Callable:
         def run(n, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):

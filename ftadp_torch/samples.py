@@ -27,7 +27,8 @@ SERIES = ("t", "err", "x", "xd", "u", "w_c", "w_a")
 class Recorder:
     """Decimated samples (every ``every`` steps) kept on the run's device: the tracking
     error norm of every robot and the full detail of the first ``R`` robots.  ``k`` is
-    the number of slots written (the next slot); slot ``k`` holds step ``k * every``."""
+    the number of slots written (the next slot); slot ``k`` holds step ``k * every``;
+    ``data`` holds the series, ``K + 1`` rows each (the last: scratch)."""
 
     every: int
     K: int
@@ -44,15 +45,18 @@ class Recorder:
     data: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        # one row more than the slots: row K is scratch, which the compiled loop writes
+        # at the steps between samples (a store with no branch); never read
         z = lambda *s: torch.full(s, float("nan"), dtype=self.dtype, device=self.device)  # noqa: E731
+        K = self.K + 1
         self.data = {
-            "t": torch.full((self.K,), float("nan"), dtype=torch.float64),
-            "err": z(self.K, self.B),
-            "x": z(self.K, self.R, self.N),
-            "xd": z(self.K, self.n),
-            "u": z(self.K, self.R, self.m),
-            "w_c": z(self.K, self.R, self.lc),
-            "w_a": z(self.K, self.R, self.la),
+            "t": torch.full((K,), float("nan"), dtype=torch.float64),
+            "err": z(K, self.B),
+            "x": z(K, self.R, self.N),
+            "xd": z(K, self.n),
+            "u": z(K, self.R, self.m),
+            "w_c": z(K, self.R, self.lc),
+            "w_a": z(K, self.R, self.la),
         }
 
     def record(

@@ -26,7 +26,7 @@ def test_bench_writes_its_table(tmp_path, capsys):
     out = tmp_path / "b.json"
     main(
         ["--sizes", "4", "--steps", "20", "--batch-steps", "10", "--json", str(out)]
-        + ["--backends", "eager", "fused", "--repeats", "2"]
+        + ["--backends", "eager", "fused", "--repeats", "2", "--record-every", "5"]
     )
     res = json.loads(out.read_text())
     for r in [res["numpy_B1"], *res["torch"]]:  # the best of two timed runs
@@ -34,7 +34,7 @@ def test_bench_writes_its_table(tmp_path, capsys):
     rows = [(r["backend"], r["batch"]) for r in res["torch"]]
     assert rows == [("eager", 1), ("eager", 4), ("fused", 1), ("fused", 4)]
     calls = [(r["shards"], r["steps_per_call"], r["record_every"]) for r in res["torch"]]
-    assert calls == [(1, 1, 0)] * 2 + [(1, 100, 10)] * 2  # the fused loops record as the trainer
+    assert calls == [(1, 1, 0)] * 2 + [(1, 100, 5)] * 2  # the fused loops record
     assert res["numpy_B1"]["steps_per_s"] > 0 and all(r["finite"] for r in res["torch"])
     assert "robot-steps/s" in capsys.readouterr().out
 

@@ -75,11 +75,13 @@ def _recorder(sim: Simulator, every: int, K: int, R: int) -> Recorder:
 
 
 def _assert_same_records(a: Recorder, b: Recorder, tol: float) -> None:
-    """The same slots and, in every series, the same numbers (the times exactly)."""
-    assert a.k == b.k
+    """The same slots and, in every series, the same numbers (the times exactly); the
+    scratch rows aside."""
+    assert a.k == b.k and a.K == b.K
     assert torch.equal(a.data["t"][: a.k], b.data["t"][: b.k])
     for key in a.data:
-        torch.testing.assert_close(a.data[key], b.data[key], rtol=tol, atol=tol, equal_nan=True)
+        x, y = a.data[key][: a.K], b.data[key][: b.K]
+        torch.testing.assert_close(x, y, rtol=tol, atol=tol, equal_nan=True)
 
 
 CASES = {
@@ -336,7 +338,7 @@ def test_sharded_rows_loop_equals_the_generic_loop():
     fused.advance(77, energy, max_u, rec_b)
     assert fused._pool is None  # the compiling call: the shards in turn
     assert fused._samples_in_loop(rec_b) and rec_b.k == 8
-    assert torch.isnan(rec_b.data["err"][8:]).all()  # no slot past the last sample
+    assert torch.isnan(rec_b.data["err"][8:-1]).all()  # no slot past the last sample
     fused.advance(123, energy, max_u, rec_b)
     assert fused.shards == 2 and fused._rows_loop and fused._pool is not None
     _assert_same(a, b, 1e-10)
