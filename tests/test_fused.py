@@ -450,6 +450,32 @@ def test_trainer_backends_agree_and_report(tmp_path):
         assert proc.returncode == 2 and len(lines) == 1 and key in lines[0], proc.stderr
 
 
+def test_trainer_compiled_rows_record_inside_the_loop(tmp_path):
+    """``trainer.backend=compiled`` on 16 robots (the rows layout, its loop called once
+    per log interval of 50 steps, the samples every 10 written inside it) keeps the
+    trajectory the eager trainer keeps, sample for sample, to the rows test's tolerance
+    (b = 1; the times exactly), and the same metrics."""
+    import numpy as np
+    from test_train import ftadp_train, read_metrics
+
+    common = ["trainer.t_final=0.1", "trainer.batch_size=16", "logger=none", "trainer.log_every=50"]
+    common += ["trainer.figures=false", "trainer.x0_spread=0.1", "controller.b=1.0"]
+    common += ["trainer.num_threads=1"]
+    traj, met = {}, {}
+    for backend in ("eager", "compiled"):
+        ftadp_train(tmp_path / backend, f"trainer.backend={backend}", *common)
+        traj[backend] = np.load(tmp_path / backend / "trajectory.npz")
+        met[backend] = read_metrics(tmp_path / backend)
+    assert met["compiled"]["layout"] == "rows" and met["compiled"]["shards"] == 1
+    a, b = traj["eager"], traj["compiled"]
+    assert a["t"].shape == b["t"].shape == (11,) and np.array_equal(a["t"], b["t"])
+    for key in ("err", "x", "xd", "u", "w_c", "w_a"):
+        assert a[key].shape == b[key].shape and np.isfinite(b[key]).all(), key
+        np.testing.assert_allclose(b[key], a[key], rtol=1e-10, atol=1e-10, err_msg=key)
+    for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u"):
+        assert met["compiled"][key] == pytest.approx(met["eager"][key], rel=1e-9)
+
+
 def test_a_failing_compiler_falls_back_to_the_eager_step(monkeypatch):
     """If torch.compile cannot build the graph (no C++ compiler, say), the first call
     warns and runs the same step eagerly: the run goes on with the same results."""
