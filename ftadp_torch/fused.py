@@ -183,9 +183,9 @@ class FusedLoop:
     ROWS_MIN_BATCH = 16
     #: below this batch the robots-innermost step runs on one CPU thread (unsharded)
     ROWS_THREADED_BATCH = 1024
-    #: the fewest robots per shard that ``shards=None`` splits a batch into (2 cores, 10
-    #: steps per call, us per step, 2 shards vs 1: B = 128: 159 vs 141; 256: 182 vs 191;
-    #: 512: 286 vs 366; 4096: 1449 vs 1751)
+    #: the fewest robots per shard that ``shards=None`` splits a batch into (2 cores, us
+    #: per step, 2 shards vs 1; 100 steps per call: B = 64: 62.1 vs 62.3, 128: 93 vs 98;
+    #: 10 steps per call: B = 128: 159 vs 141; 256: 182 vs 191; 512: 286 vs 366)
     SHARD_MIN_ROBOTS = 128
 
     def __init__(
