@@ -59,18 +59,10 @@ class Recorder:
             "w_a": z(K, self.R, self.la),
         }
 
-    def record(
-        self,
-        t: float,
-        x: torch.Tensor,
-        xd: torch.Tensor,
-        u: torch.Tensor,
-        w_c: torch.Tensor,
-        w_a: torch.Tensor,
-        n: int,
-    ) -> None:
-        """Write slot ``k`` (:meth:`write`) and move on to the next."""
-        self.write(self.k, t, x, xd, u, w_c, w_a, n)
+    def record(self, *sample) -> None:
+        """Write slot ``k`` (:meth:`write` of ``t, x, xd, u, w_c, w_a, n``) and move on
+        to the next."""
+        self.write(self.k, *sample)
         self.k += 1
 
     def write(
