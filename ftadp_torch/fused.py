@@ -676,9 +676,9 @@ class FusedLoop:
         """:meth:`Recorder.write` inside the loop, after the step that ends at step count
         ``c`` (0-d): if ``c`` is a multiple of the recorder's ``every``, slot
         ``c // every`` gets the error norm ``|y - y_d(t_c)|`` of the robots (``err_s
-        [K, B]``), the reference at ``t_c`` (``xd_s [K, n]``) and the state, the step's
-        input and the updated weights of the first ``R`` robots (``x_s [K, R, N]``,
-        ``u_s [K, R, m]``, ``wc_s``/``wa_s [K, R, l]``), the same numbers the trainer's
+        [K+1, B]``), the reference at ``t_c`` (``xd_s [K+1, n]``) and the state, the step's
+        input and the updated weights of the first ``R`` robots (``x_s [K+1, R, N]``,
+        ``u_s [K+1, R, m]``, ``wc_s``/``wa_s [K+1, R, l]``), the same numbers the trainer's
         :meth:`Recorder.record` writes after the step; else the recorder's scratch row
         (row ``K``, never read) gets them: a store with no branch and no read, and no
         slot but the sample's is touched.  The robots are rows: ``x [N, B]``,

@@ -3,12 +3,12 @@
 :class:`Recorder` holds, on the run's device, slot ``k`` for the step count ``k * every``
 (slot 0 is the initial state): the tracking error norm ``|y - y_d|`` of every robot and
 the full detail (state, input, weights) of the first ``R`` robots.  The memory is
-``K (B + R (N + m + l_c + l_a) + n)`` numbers for ``K = steps // every + 1`` slots:
-linear in the run length only through the decimated samples.  The trainer writes a
-slot with :meth:`Recorder.record` after the step that ends on it, or lets
-:class:`~ftadp_torch.fused.FusedLoop` write the slots inside its compiled loop
-(:meth:`~ftadp_torch.fused.FusedLoop.advance` with ``rec=``), so that one call runs a
-whole logging interval.
+``(K + 1) (B + R (N + m + l_c + l_a) + n + 1)`` numbers for ``K = steps // every + 1``
+slots and one scratch row: linear in the run length only through the decimated
+samples.  The trainer writes a slot with :meth:`Recorder.record` after the step that
+ends on it, or lets :class:`~ftadp_torch.fused.FusedLoop` write the slots inside its
+compiled loop (:meth:`~ftadp_torch.fused.FusedLoop.advance` with ``rec=``), so that one
+call runs a whole logging interval.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-#: the recorded series, ``[K, ...]`` each: ``t`` (s, on the host), ``err`` ``[K, B]``
-#: (units of y), ``x [K, R, N]``, ``xd [K, n]``, ``u [K, R, m]``, ``w_c [K, R, l_c]``,
-#: ``w_a [K, R, l_a]``
+#: the recorded series, ``K + 1`` rows each (the last: scratch): ``t [K+1]`` (s, on the
+#: host), ``err [K+1, B]`` (units of y), ``x [K+1, R, N]``, ``xd [K+1, n]``,
+#: ``u [K+1, R, m]``, ``w_c [K+1, R, l_c]``, ``w_a [K+1, R, l_a]``
 SERIES = ("t", "err", "x", "xd", "u", "w_c", "w_a")
 
 
@@ -100,6 +100,8 @@ class Recorder:
         return {"k": self.k, "data": {key: v.cpu() for key, v in self.data.items()}}
 
     def load(self, state: dict) -> None:
+        """Take a :meth:`state` back (one saved without the scratch row too: its ``K``
+        rows are the slots)."""
         self.k = int(state["k"])
         for key, v in state["data"].items():
-            self.data[key].copy_(v)
+            self.data[key][: v.shape[0]].copy_(v)
