@@ -1,10 +1,12 @@
-"""A trained controller as a standalone, TorchScript-able ``nn.Module``.
+"""A trained controller as a standalone program: :func:`export` writes a ``torch.export``
+archive (``.pt2``) that ``torch.export.load(path).module()`` runs with torch alone.
 
 ``ExportedController(x, x_d, psi_delayed) -> u`` evaluates the control (62) of one robot
 with its actor weights frozen: ``u = -eps tanh(Xi (dphi_a/dz^T w_a + l1 sig(z)^{2b-1}))``,
 ``Gamma = [x - x_d, x_d, psi_delayed]``.  Shapes: ``x, x_d`` ``[B, n]``, ``psi_delayed``
 ``[B, 2n]`` (= ``[z, x_d]`` at ``t - t1hat``), ``u`` ``[B, m]``.  The input matrix must be
 constant (it is folded into ``Xi``).  Polynomial, RBF and tanh-MLP bases are supported.
+The batch size is free in the exported program (``B >= 1``); the dtype is the weights'.
 """
 
 from pathlib import Path
@@ -30,6 +32,7 @@ class ExportedController(nn.Module):
         self.register_buffer("l1", controller.l1.detach().clone())
         self.register_buffer("cols", actor.cols.clone())
         self.register_buffer("zpos", actor.zpos.clone())
+        self.zpos_l: list[int] = [int(i) for i in actor.zpos]  # static columns of z in Gamma
         self.p = float(2 * controller.b - 1)
         self.eps = float(controller.eps)
         self.a_max = float(max_preactivation(dtype))
@@ -63,8 +66,7 @@ class ExportedController(nn.Module):
         if self.kind == 0:
             Gp = G.unsqueeze(1) ** self.E  # [B, l, d]
             cols = []
-            for k in range(self.zpos.shape[0]):
-                i = int(self.zpos[k])
+            for i in self.zpos_l:
                 e = self.E[:, i]
                 base = G[:, i].unsqueeze(1)
                 safe = torch.where(
@@ -105,10 +107,22 @@ class ExportedController(nn.Module):
         return -self.eps * torch.tanh(A.clamp(-self.a_max, self.a_max))
 
 
-def export(controller: FTADPController, path: str | Path | None = None, robot: int = 0):
-    """Script robot ``robot``'s controller; save it to ``path`` if given (``torch.jit.load``
-    reads it back with no dependency on this package)."""
-    module = torch.jit.script(ExportedController(controller, robot))
+def export(
+    controller: FTADPController, path: str | Path | None = None, robot: int = 0
+) -> torch.export.ExportedProgram:
+    """Export robot ``robot``'s control law (62) as a ``torch.export`` program with a free
+    batch dimension; save it to ``path`` if given (``torch.export.save``: a ``.pt2``
+    archive that ``torch.export.load(path).module()`` reads back with no dependency on
+    this package).  Returns the program; ``.module()`` is the callable
+    ``(x [B, n], x_d [B, n], psi_delayed [B, 2n]) -> u [B, m]``."""
+    module = ExportedController(controller, robot).eval()
+    n = module.n
+    like = module.w
+    example = (like.new_zeros(2, n), like.new_zeros(2, n), like.new_zeros(2, 2 * n))
+    batch = torch.export.Dim("batch", min=1)
+    program = torch.export.export(
+        module, example, dynamic_shapes=({0: batch}, {0: batch}, {0: batch})
+    )
     if path is not None:
-        module.save(str(path))
-    return module
+        torch.export.save(program, str(path))
+    return program
