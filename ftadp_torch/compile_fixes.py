@@ -17,17 +17,46 @@ never stands for a buffer of another graph.  On a torch without these internals,
 that plans subgraphs correctly, it changes nothing.  The on-disk cache keys a graph by its
 code and the compiler's settings, not by this fix: a graph cached before it loads without it
 (clear the cache, ``/tmp/torchinductor_$USER``, to recompile).
+
+:func:`loop_buffers_on_stack` goes further for a loop graph: the wrapper that inductor
+keeps for ahead-of-time models (``CppWrapperCpuArrayRef``, chosen once per process at the
+first compile) can hold a graph's temporary buffers in stack arrays instead of allocating
+tensors; in a loop body that removes, at every iteration, the allocation and freeing of
+each temporary and of its tensor handle.  Used as torch ships it on a loop it fails to
+build (a buffer on the stack moved into the loop's carried values, which are tensors), so
+the fix's wrapper keeps the body's and condition's outputs off the stack, and the graph
+compiles with :data:`STACK_OPTIONS` (no buffer handed on to another, so none of the
+stack's becomes a carried value).  The temporaries of a graph go on the stack only while
+they total at most :data:`STACK_BYTES`; beyond that the same wrapper allocates them.  The
+kernels are the same: the same numbers, bit for bit; a rows step of 16 / 64 / 128 / 256
+robots took 22 / 50 / 86 / 161 instead of 33 / 63 / 100 / 175 us (one thread, calls of 100
+steps, a 2-core AMD EPYC).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import threading
 from collections.abc import Iterator
 
 _lock = threading.Lock()
 _depth = 0
 _saved: dict = {}
+_stack_depth = 0
+_stack_saved: dict = {}
+
+#: inductor settings of a graph compiled under :func:`loop_buffers_on_stack`: stack
+#: arrays for the temporaries, and no buffer handed on to another (a stack array must
+#: not become a carried value of the loop)
+STACK_OPTIONS = {
+    "aot_inductor.allow_stack_allocation": True,
+    "allow_buffer_reuse": False,
+    "inplace_buffers": False,
+}
+#: the most bytes of temporaries a graph keeps on the stack (a rows loop needs about
+#: 650 bytes per robot: up to ~800 robots per shard; a thread's stack is 8 MiB)
+STACK_BYTES = 512 * 1024
 
 
 def _wrapper_codegen():
@@ -84,3 +113,86 @@ def loop_buffers_dropped() -> Iterator[None]:
             _depth -= 1
             if _depth == 0:
                 cls.memory_plan_reuse = _saved.pop("plan")
+
+
+def _array_ref_codegen():
+    """``(common, array_ref module, EnterSubgraphLine, V)`` or ``None`` where torch lacks
+    the internals :func:`loop_buffers_on_stack` works on."""
+    try:
+        from torch._inductor.codegen import common
+        from torch._inductor.codegen import cpp_wrapper_cpu_array_ref as aref
+        from torch._inductor.codegen.wrapper import EnterSubgraphLine
+        from torch._inductor.virtualized import V
+    except ImportError:
+        return None
+    cls = getattr(aref, "CppWrapperCpuArrayRef", None)
+    needed = (
+        hasattr(common, "device_codegens"),
+        hasattr(common, "init_backend_registration"),
+        hasattr(aref, "MAX_STACK_ALLOCATION_SIZE"),
+        cls is not None and hasattr(cls, "can_stack_allocate_buffer"),
+        cls is not None and hasattr(cls, "memory_plan_reuse"),
+    )
+    if not all(needed):
+        return None
+    return common, aref, EnterSubgraphLine, V
+
+
+def _loop_stack_wrapper(aref, EnterSubgraphLine, V):
+    """The array-ref wrapper with the loop's carried values off the stack and the unused
+    buffers of its subgraphs dropped (as :func:`loop_buffers_dropped` does)."""
+    base = aref.CppWrapperCpuArrayRef
+    plan = _planning_with_subgraph_removals(base.memory_plan_reuse, EnterSubgraphLine, V)
+
+    class LoopStackWrapper(base):
+        @staticmethod
+        def create(*args, **kwargs):  # (torch's makes its own class, not a subclass)
+            return LoopStackWrapper()
+
+        def memory_plan_reuse(self):
+            self._loop_outputs = {
+                name
+                for line in self.lines
+                if isinstance(line, EnterSubgraphLine)
+                for name in line.graph.get_output_names()
+            }
+            return plan(self)
+
+        def can_stack_allocate_buffer(self, buffer):
+            if buffer.get_name() in getattr(self, "_loop_outputs", ()):
+                return False
+            return super().can_stack_allocate_buffer(buffer)
+
+    return LoopStackWrapper
+
+
+@contextlib.contextmanager
+def loop_buffers_on_stack() -> Iterator[None]:
+    """While active, a CPU graph compiled with the C++ wrapper and :data:`STACK_OPTIONS`
+    keeps its temporaries (up to :data:`STACK_BYTES`) in stack arrays, a loop's carried
+    values excepted (see the module's docstring).  Re-entrant and thread-safe; restores
+    torch's own wrapper when the last user leaves.  On a torch without these internals it
+    changes nothing (the options alone then make an ordinary graph)."""
+    global _stack_depth
+    found = _array_ref_codegen()
+    if found is None:
+        yield
+        return
+    common, aref, enter_line, V = found
+    common.init_backend_registration()
+    with _lock:
+        if _stack_depth == 0:
+            cpu = common.device_codegens["cpu"]
+            _stack_saved["cpu"], _stack_saved["max"] = cpu, aref.MAX_STACK_ALLOCATION_SIZE
+            wrapper = _loop_stack_wrapper(aref, enter_line, V)
+            common.device_codegens["cpu"] = dataclasses.replace(cpu, cpp_wrapper_codegen=wrapper)
+            aref.MAX_STACK_ALLOCATION_SIZE = STACK_BYTES
+        _stack_depth += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _stack_depth -= 1
+            if _stack_depth == 0:
+                common.device_codegens["cpu"] = _stack_saved.pop("cpu")
+                aref.MAX_STACK_ALLOCATION_SIZE = _stack_saved.pop("max")

@@ -71,7 +71,7 @@ import torch
 from torch import Tensor
 
 from .bases import PolynomialBasis
-from .compile_fixes import loop_buffers_dropped
+from .compile_fixes import STACK_OPTIONS, loop_buffers_dropped, loop_buffers_on_stack
 from .controller import FTADPController, sig
 from .cost import saturation_cost
 from .optim import critic_irl_rate
@@ -93,12 +93,16 @@ def _row(buf: Tensor, i: Tensor) -> Tensor:
 
 
 @contextlib.contextmanager
-def _compiling():
+def _compiling(loop: bool = False):
     """Silence the deprecation notices that the compiler's own lowerings raise while it
     compiles (``torch._prims_common.check``: about torch internals, not this code), and
     keep the compiled loop of steps from allocating buffers that none of its kernels uses
-    (:func:`~ftadp_torch.compile_fixes.loop_buffers_dropped`)."""
-    with warnings.catch_warnings(), loop_buffers_dropped():
+    (:func:`~ftadp_torch.compile_fixes.loop_buffers_dropped`); for the CPU loop of steps
+    (``loop``, compiled with :data:`~ftadp_torch.compile_fixes.STACK_OPTIONS`) its
+    temporaries go in stack arrays
+    (:func:`~ftadp_torch.compile_fixes.loop_buffers_on_stack`)."""
+    stack = loop_buffers_on_stack() if loop else contextlib.nullcontext()
+    with warnings.catch_warnings(), loop_buffers_dropped(), stack:
         warnings.filterwarnings("ignore", message=".*_prims_common.check", category=FutureWarning)
         yield
 
@@ -736,8 +740,10 @@ class FusedLoop:
         key = ("loop+samples" if sampled else "loop") if self._rows_loop else "step"
         if key not in self._rows_fns:
             fn = self._loop_rows if self._rows_loop else self._step_rows
+            # (the loop runs on a CPU only: its temporaries on the stack, see _compiling)
+            opts = {**self.options, **STACK_OPTIONS} if self._rows_loop else self.options
             self._rows_fns[key] = self._pending = torch.compile(
-                own_code(fn), fullgraph=True, dynamic=False, options=self.options
+                own_code(fn), fullgraph=True, dynamic=False, options=opts
             )
         return self._rows_fns[key]
 
@@ -771,7 +777,7 @@ class FusedLoop:
             fn = self._rows_compiled(rec is not None)
             first = fn is self._pending  # this call compiles
             try:
-                with _compiling() if first else contextlib.nullcontext():
+                with _compiling(self._rows_loop) if first else contextlib.nullcontext():
                     if self._rows_loop and self.shards > 1:
                         out = self._run_shards(fn, n, k, x, bufs, live, energy, max_u, smp, first)
                     elif self._rows_loop:

@@ -1,6 +1,7 @@
-"""The compiler workaround of ``ftadp_torch.compile_fixes``: a compiled ``while_loop``
-allocates only the buffers its kernels use, computes the same numbers, and torch's own
-planning is back once the last user leaves."""
+"""The compiler workarounds of ``ftadp_torch.compile_fixes``: a compiled ``while_loop``
+allocates only the buffers its kernels use, or with its temporaries on the stack only its
+carried values; it computes the same numbers, and torch's own planning and wrapper are
+back once the last user leaves."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 from ftadp_torch import compile_fixes
-from ftadp_torch.compile_fixes import loop_buffers_dropped
+from ftadp_torch.compile_fixes import STACK_OPTIONS, loop_buffers_dropped, loop_buffers_on_stack
 from ftadp_torch.fused import while_loop
 
 pytestmark = pytest.mark.skipif(while_loop is None, reason="torch without while_loop")
@@ -34,9 +35,24 @@ def _loop(n, stop, x, w):
     return while_loop(lambda i, x: i < stop, body, (n, x))
 
 
-def _compiled_body(fix: bool):
-    """Compile ``_loop`` afresh (no cache) with the C++ wrapper; returns the output, the
-    buffers the loop body allocates and those of them that nothing reads or writes."""
+def _loop_with_temporary(n, stop, x, w):
+    """A body with a temporary that must be stored: a stacked ``[3, B]`` tensor (on a CPU
+    torch always writes a stack out) read across its rows, as the rows step's ``psi``."""
+
+    def body(i, x):
+        r = x.unbind(0)
+        t = torch.stack([torch.tanh(r[k] * w[k] + r[(k + 1) % 3]) for k in range(3)])
+        m = t.amax(0)
+        return i + 1, torch.stack([r[k] + 0.1 * m * t[(k + 2) % 3] for k in range(3)])
+
+    return while_loop(lambda i, x: i < stop, body, (n, x))
+
+
+def _compiled_body(fix: bool, stack: bool = False, loop=_loop):
+    """Compile ``_loop`` afresh (no cache) with the C++ wrapper (``stack``: under
+    :func:`loop_buffers_on_stack` with its options); returns the output, the buffers the
+    loop body allocates as tensors, those of them that nothing reads or writes, and the
+    body's code."""
     from torch._inductor.utils import run_and_get_code
 
     torch._dynamo.reset()
@@ -49,9 +65,11 @@ def _compiled_body(fix: bool):
         torch.no_grad(),
         warnings.catch_warnings(),
         loop_buffers_dropped() if fix else contextlib.nullcontext(),
+        loop_buffers_on_stack() if stack else contextlib.nullcontext(),
     ):
         warnings.simplefilter("ignore")
-        fn = torch.compile(_loop, fullgraph=True, options={"cpp_wrapper": True})
+        opts = {"cpp_wrapper": True, **(STACK_OPTIONS if stack else {})}
+        fn = torch.compile(loop, fullgraph=True, options=opts)
         out, codes = run_and_get_code(fn, n, n + 7, x, w)
     code = "\n".join(codes)
     body = code[code.index("subgraph: while_loop_body") :]
@@ -59,12 +77,12 @@ def _compiled_body(fix: bool):
     # the name alone (not ``<name>_handle``) is on its RAII declaration line; a buffer in
     # use is also on a kernel call, an alias or a move into the loop's carried values
     unused = [b for b in allocated if len(re.findall(rf"\b{b}\b", body)) == 1]
-    return out, allocated, unused
+    return out, allocated, unused, body
 
 
 def test_loop_body_allocates_only_the_buffers_its_kernels_use():
-    out0, alloc0, unused0 = _compiled_body(fix=False)
-    out1, alloc1, unused1 = _compiled_body(fix=True)
+    out0, alloc0, unused0, _ = _compiled_body(fix=False)
+    out1, alloc1, unused1, _ = _compiled_body(fix=True)
     assert unused1 == []
     # exactly the unused ones are gone (torch 2.13 allocates 3 of 5 for nothing here)
     assert sorted(alloc1) == sorted(set(alloc0) - set(unused0))
@@ -88,3 +106,26 @@ def test_torch_planning_is_restored_after_the_last_user():
     with pytest.raises(RuntimeError), loop_buffers_dropped():
         raise RuntimeError("a compile that fails")
     assert cls.memory_plan_reuse is own
+
+
+def test_loop_temporaries_on_the_stack():
+    """Under ``loop_buffers_on_stack`` the body allocates as tensors only the values it
+    carries to the next iteration (the counter and ``x``: 2; without it also its
+    temporaries), keeps the temporaries in stack arrays, and computes the same numbers
+    bit for bit; torch's own wrapper is back after the last user."""
+    from torch._inductor.codegen import common
+
+    out0, alloc0, _, _ = _compiled_body(fix=True, loop=_loop_with_temporary)
+    common.init_backend_registration()
+    own = common.device_codegens["cpu"]
+    out1, alloc1, unused1, body = _compiled_body(fix=True, stack=True, loop=_loop_with_temporary)
+    assert common.device_codegens["cpu"] is own
+    assert len(alloc1) == 2 < len(alloc0) and unused1 == []
+    assert "ArrayRefTensor<double>" in body  # the temporaries: stack arrays
+    assert out1[0].item() == out0[0].item() == 7
+    assert torch.equal(out1[1], out0[1])
+    with loop_buffers_on_stack():
+        with loop_buffers_on_stack():  # re-entrant
+            inner = common.device_codegens["cpu"]
+        assert common.device_codegens["cpu"] is inner is not own
+    assert common.device_codegens["cpu"] is own
