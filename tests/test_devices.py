@@ -20,7 +20,7 @@ import contextlib
 
 import pytest
 import torch
-from helpers import wmr_controller
+from helpers import assert_same_run, wmr_controller
 
 from ftadp_torch.fused import FusedLoop
 from ftadp_torch.sim import Simulator
@@ -83,13 +83,5 @@ def test_steps_make_no_host_sync_and_equal_the_cpu(device, loop):
     ref = _run("cpu", "eager")
     sim = _run(device, loop)
     assert sim.n == ref.n == STEPS
-    a, b = sim.controller, ref.controller
-    for got, want in (
-        (sim.x, ref.x),
-        (a.critic.weight, b.critic.weight),
-        (a.actor.weight, b.actor.weight),
-        (sim.buffer.values, ref.buffer.values),
-        (a.gamma_buf.values, b.gamma_buf.values),
-    ):
-        assert got.device.type == torch.device(device).type
-        torch.testing.assert_close(got.cpu(), want, rtol=TOL, atol=TOL)
+    assert sim.x.device.type == sim.controller.actor.weight.device.type == torch.device(device).type
+    assert_same_run(sim, ref, TOL)

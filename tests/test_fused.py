@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from helpers import noise, wmr_controller
+from helpers import assert_same_run, noise, wmr_controller
 
 from ftadp_torch.bench import torch_loop
 from ftadp_torch.fused import FusedLoop, own_code, robots_innermost
@@ -18,31 +18,6 @@ def _pair(batch=3, delay=0.5, **kw):
         plant, ctrl = wmr_controller(batch=batch, delay=delay, **kw)
         sims.append(Simulator(plant, 1e-3, history=x0.clone(), controller=ctrl))
     return sims
-
-
-def _assert_same(a: Simulator, b: Simulator, tol: float) -> None:
-    ca, cb = a.controller, b.controller
-    assert (a.n, a.buffer.count, ca.count, ca.r_buf.count) == (
-        b.n,
-        b.buffer.count,
-        cb.count,
-        cb.r_buf.count,
-    )
-    for x, y in (
-        (a.x, b.x),
-        (ca.critic.weight, cb.critic.weight),
-        (ca.actor.weight, cb.actor.weight),
-        (a.buffer.values, b.buffer.values),
-        (a.buffer.rates, b.buffer.rates),
-        (ca.psi_buf.values, cb.psi_buf.values),
-        (ca.gamma_buf.values, cb.gamma_buf.values),
-        (ca.r_buf.values, cb.r_buf.values),
-        (a.u, b.u),
-    ):
-        torch.testing.assert_close(x, y, rtol=tol, atol=tol)
-    assert set(ca.last) == set(cb.last)
-    for key in ca.last:
-        torch.testing.assert_close(ca.last[key], cb.last[key], rtol=tol, atol=tol)
 
 
 def _generic_steps(
@@ -107,7 +82,7 @@ def test_fused_equals_the_generic_loop(case):
             a.step()
     for k in (1, 7, 100, 512):
         fused.advance(k)
-    _assert_same(a, b, 1e-12)
+    assert_same_run(a, b, 1e-12)
 
 
 def test_samples_in_pieces_and_recorder_errors():
@@ -122,7 +97,7 @@ def test_samples_in_pieces_and_recorder_errors():
     for k in (7, 25, 3, 65):
         fused.advance(k, rec=rec_b)
     assert rec_b.k == 11
-    _assert_same(a, b, 1e-12)
+    assert_same_run(a, b, 1e-12)
     _assert_same_records(rec_a, rec_b, 1e-12)
     with pytest.raises(ValueError, match="past the recorder's last slot"):
         fused.advance(10, rec=rec_b)
@@ -147,7 +122,7 @@ def test_fused_equals_the_generic_loop_with_the_finite_time_term():
             a.step()
     fused.advance(100)
     assert float(a.controller.last["z"].abs().min()) > 1e-2  # not yet in the band
-    _assert_same(a, b, 1e-12)
+    assert_same_run(a, b, 1e-12)
 
 
 def test_fused_on_the_whole_gamma_and_a_frozen_robot():
@@ -161,7 +136,7 @@ def test_fused_on_the_whole_gamma_and_a_frozen_robot():
         for _ in range(560):
             a.step()
     fused.advance(560)
-    _assert_same(a, b, 1e-12)
+    assert_same_run(a, b, 1e-12)
     w0 = torch_loop(4, "cpu", torch.float64).controller.actor.weight[1]
     assert torch.equal(b.controller.actor.weight[1], w0)  # the frozen robot did not learn
 
@@ -178,7 +153,7 @@ def test_compiled_chunks_equal_the_generic_loop():
         for _ in range(200):
             a.step()
     fused.advance(200)
-    _assert_same(a, b, 1e-10)
+    assert_same_run(a, b, 1e-10)
 
 
 def test_robots_innermost_keeps_shape_and_values():
@@ -225,7 +200,7 @@ def test_rows_layout_equals_the_generic_loop(case):
     e_ref, m_ref = _generic_steps(a, 200)
     fused.advance(77, energy, max_u)
     fused.advance(123, energy, max_u)
-    _assert_same(a, b, 1e-10)
+    assert_same_run(a, b, 1e-10)
     if accumulate:
         torch.testing.assert_close(energy, e_ref, rtol=1e-9, atol=1e-12)
         torch.testing.assert_close(max_u, m_ref, rtol=1e-9, atol=1e-12)
@@ -233,7 +208,7 @@ def test_rows_layout_equals_the_generic_loop(case):
         for _ in range(5):
             a.step()
             b.step()
-    _assert_same(a, b, 1e-10)
+    assert_same_run(a, b, 1e-10)
 
 
 def test_rows_layout_freezes_a_diverged_robot_exactly():
@@ -289,7 +264,7 @@ def test_rows_loop_follows_replaced_tensors_and_masks():
         s.controller.diverged_mask[1] = True  # changed in place: robot 1 learns again
     run(40)
     assert not torch.equal(b.controller.actor.weight[1], frozen[1])
-    _assert_same(a, b, 1e-10)
+    assert_same_run(a, b, 1e-10)
 
 
 def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
@@ -312,7 +287,7 @@ def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
     assert not fused._samples_in_loop(rec_b) and rec_b.k == 5
     fused.advance(20, rec=rec_b)
     _generic_steps(a, 50, rec_a)
-    _assert_same(a, b, 1e-10)
+    assert_same_run(a, b, 1e-10)
     _assert_same_records(rec_a, rec_b, 1e-10)
     assert "z_B" not in b.controller.last
 
@@ -341,7 +316,7 @@ def test_sharded_rows_loop_equals_the_generic_loop():
     assert torch.isnan(rec_b.data["err"][8:-1]).all()  # no slot past the last sample
     fused.advance(123, energy, max_u, rec_b)
     assert fused.shards == 2 and fused._rows_loop and fused._pool is not None
-    _assert_same(a, b, 1e-10)
+    assert_same_run(a, b, 1e-10)
     _assert_same_records(rec_a, rec_b, 1e-10)
     torch.testing.assert_close(energy, e_ref, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(max_u, m_ref, rtol=1e-9, atol=1e-12)
@@ -497,7 +472,7 @@ def test_a_failing_compiler_falls_back_to_the_eager_step(monkeypatch):
         with torch.no_grad():
             for _ in range(13):
                 a.step()
-        _assert_same(a, b, 1e-12)
+        assert_same_run(a, b, 1e-12)
 
 
 def test_each_loop_compiles_its_own_code(monkeypatch):
