@@ -119,6 +119,7 @@ def _array_ref_codegen():
     """``(common, array_ref module, EnterSubgraphLine, V)`` or ``None`` where torch lacks
     the internals :func:`loop_buffers_on_stack` works on."""
     try:
+        from torch._inductor import config
         from torch._inductor.codegen import common
         from torch._inductor.codegen import cpp_wrapper_cpu_array_ref as aref
         from torch._inductor.codegen.wrapper import EnterSubgraphLine
@@ -127,6 +128,8 @@ def _array_ref_codegen():
         return None
     cls = getattr(aref, "CppWrapperCpuArrayRef", None)
     needed = (
+        hasattr(config, "aot_inductor") and hasattr(config.aot_inductor, "allow_stack_allocation"),
+        hasattr(config, "allow_buffer_reuse") and hasattr(config, "inplace_buffers"),
         hasattr(common, "device_codegens"),
         hasattr(common, "init_backend_registration"),
         hasattr(aref, "MAX_STACK_ALLOCATION_SIZE"),
@@ -166,13 +169,20 @@ def _loop_stack_wrapper(aref, EnterSubgraphLine, V):
     return LoopStackWrapper
 
 
+def stack_supported() -> bool:
+    """Whether this torch has what :func:`loop_buffers_on_stack` works on (else a graph
+    must not be compiled with :data:`STACK_OPTIONS`: torch's own array-ref wrapper does
+    not build a loop)."""
+    return _array_ref_codegen() is not None
+
+
 @contextlib.contextmanager
 def loop_buffers_on_stack() -> Iterator[None]:
     """While active, a CPU graph compiled with the C++ wrapper and :data:`STACK_OPTIONS`
     keeps its temporaries (up to :data:`STACK_BYTES`) in stack arrays, a loop's carried
     values excepted (see the module's docstring).  Re-entrant and thread-safe; restores
-    torch's own wrapper when the last user leaves.  On a torch without these internals it
-    changes nothing (the options alone then make an ordinary graph)."""
+    torch's own wrapper when the last user leaves.  On a torch without these internals
+    (:func:`stack_supported` false) it changes nothing."""
     global _stack_depth
     found = _array_ref_codegen()
     if found is None:

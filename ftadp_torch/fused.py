@@ -71,7 +71,12 @@ import torch
 from torch import Tensor
 
 from .bases import PolynomialBasis
-from .compile_fixes import STACK_OPTIONS, loop_buffers_dropped, loop_buffers_on_stack
+from .compile_fixes import (
+    STACK_OPTIONS,
+    loop_buffers_dropped,
+    loop_buffers_on_stack,
+    stack_supported,
+)
 from .controller import FTADPController, sig
 from .cost import saturation_cost
 from .optim import critic_irl_rate
@@ -741,7 +746,8 @@ class FusedLoop:
         if key not in self._rows_fns:
             fn = self._loop_rows if self._rows_loop else self._step_rows
             # (the loop runs on a CPU only: its temporaries on the stack, see _compiling)
-            opts = {**self.options, **STACK_OPTIONS} if self._rows_loop else self.options
+            stack = self._rows_loop and stack_supported()
+            opts = {**self.options, **STACK_OPTIONS} if stack else self.options
             self._rows_fns[key] = self._pending = torch.compile(
                 own_code(fn), fullgraph=True, dynamic=False, options=opts
             )

@@ -115,6 +115,7 @@ def test_loop_temporaries_on_the_stack():
     bit for bit; torch's own wrapper is back after the last user."""
     from torch._inductor.codegen import common
 
+    assert compile_fixes.stack_supported()  # torch 2.13 has what the fix works on
     out0, alloc0, _, _ = _compiled_body(fix=True, loop=_loop_with_temporary)
     common.init_backend_registration()
     own = common.device_codegens["cpu"]
