@@ -55,7 +55,8 @@ STACK_OPTIONS = {
     "inplace_buffers": False,
 }
 #: the most bytes of temporaries a graph keeps on the stack (a rows loop needs about
-#: 650 bytes per robot: up to ~800 robots per shard; a thread's stack is 8 MiB)
+#: 650 bytes per robot: up to ~800 robots per shard; on Linux a thread's stack is the
+#: process's stack limit, ``ulimit -s``, 8 MiB by default)
 STACK_BYTES = 512 * 1024
 
 
