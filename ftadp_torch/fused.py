@@ -119,6 +119,13 @@ def _no_grad_call(fn: Callable, *args):
         return fn(*args)
 
 
+def _own_copy(cols: Tensor, own: list[tuple[Tensor, Tensor]]) -> Tensor:
+    """A contiguous tensor shaped as ``cols`` (a shard's columns), paired with them in
+    ``own``: the shard steps on the copy (see :meth:`FusedLoop._views_of_shards`)."""
+    own.append((torch.empty_like(cols, memory_format=torch.contiguous_format), cols))
+    return own[-1][0]
+
+
 def _rowsum(terms: list[Tensor]) -> Tensor | float:
     """``terms[0] + terms[1] + ...`` (``0.0`` for none): a sum over rows the compiler fuses
     into one pointwise loop over the robots (a reduction over a ``[l, B]`` tensor makes it
@@ -845,7 +852,14 @@ class FusedLoop:
         stop, c0 = n + k, self._carry0(xs[0])
 
         def call(i: int) -> tuple:
-            return fn(n, stop, xs[i], *views[i][:-1], c0, views[i][-1])
+            args, own = views[i]
+            for mine, cols in own:
+                mine.copy_(cols)
+            try:
+                return fn(n, stop, xs[i], *args[:-1], c0, args[-1])
+            finally:  # the steps that ran, back in the run's tensors (also on an error)
+                for mine, cols in own:
+                    cols.copy_(mine)
 
         if first:
             outs = [call(i) for i in range(S)]
@@ -867,32 +881,46 @@ class FusedLoop:
         return outs[0][0], cat(1, 1), cat(2, 1), cat(3, 1), cat(4, 0), z_B, cat(6, 1), cat(7, 0)
 
     def _views_of_shards(self, bufs, live, energy, max_u, smp) -> list[tuple]:
-        """Per shard, the inputs of the loop graph after ``x``: the columns of the run's
-        stores (views, updated in place), of the mask, the accumulators and the constant
-        history, and last the recorder's series (or ``None``): the error's columns, and
-        the series of the first ``R`` robots for shard 0 (which holds them, ``R <= B /
-        shards``), a scratch copy of them for the others (same graph, never read).
-        Reused while the same tensors come (the tensors are held, so an id is never
-        another tensor's)."""
+        """Per shard, ``(args, own)``: ``args`` the inputs of the loop graph after ``x``:
+        the columns of the run's stores (views, updated in place), of the mask, the
+        accumulators and the constant history, and last the recorder's series (or
+        ``None``): the error's columns, and the series of the first ``R`` robots for
+        shard 0 (which holds them, ``R <= B / shards``), a scratch copy of them for the
+        others (same graph, never read).  Reused while the same tensors come (the
+        tensors are held, so an id is never another tensor's).
+
+        The arrays that every step rewrites or reads whole (the weights, the window of
+        rewards, the accumulators: ``(2 l + M + 3) B`` numbers) are the shard's own
+        contiguous copies instead of columns, and ``own`` pairs each copy with its
+        columns: :meth:`_run_shards` copies them in before the call and back after it.
+        A row of columns ends where the next shard's begins, and two cores writing the
+        two ends of a row at every step contend for the cache lines about the border:
+        at 128 robots per shard (1 KiB a row) that made each shard's loop 30-40 %
+        slower than alone; with these arrays apart, the shards run as fast as one alone
+        (``FusedLoop`` rows, 2 shards of 128 robots on 2 cores, us per robot and step:
+        0.89 shared, 0.70 own copies, 0.67 all tensors apart, 0.63-0.66 one shard
+        alone).  The history rings stay columns: a step touches a few of their rows."""
         key = (self._rows_key, id(live), id(energy), id(max_u), None if smp is None else id(smp[0]))
         if self._shard_key != key:
             B = live.shape[0]
             b, h0 = B // self.shards, self.hist0_rows
-            cols = [slice(i * b, (i + 1) * b) for i in range(self.shards)]
-            part = lambda t, s: None if t is None else t[..., s]  # noqa: E731
-            self._shard_views = [
-                (
-                    *(t[..., s] for t in bufs),
+            hx, hf, psi_b, gam_b, r_b, w_c, w_a = bufs
+            self._shard_views = []
+            for i in range(self.shards):
+                s = slice(i * b, (i + 1) * b)
+                own: list[tuple[Tensor, Tensor]] = []
+                args = (
+                    *(t[..., s] for t in (hx, hf, psi_b, gam_b)),
+                    *(_own_copy(t[..., s], own) for t in (r_b, w_c, w_a)),
                     live[s],
-                    part(energy, s),
-                    part(max_u, s),
+                    None if energy is None else _own_copy(energy[s], own),
+                    None if max_u is None else _own_copy(max_u[s], own),
                     h0[:, s] if h0.shape[1] == B else h0,
                     None
                     if smp is None
                     else (smp[0][:, s], *(t if i == 0 else torch.empty_like(t) for t in smp[1:])),
                 )
-                for i, s in enumerate(cols)
-            ]
+                self._shard_views.append((args, own))
             self._shard_key, self._shard_held = key, (live, energy, max_u, smp)
         return self._shard_views
 

@@ -324,6 +324,30 @@ def test_sharded_rows_loop_equals_the_generic_loop():
     assert torch.equal(b.controller.actor.weight[4], w0[1])
 
 
+def test_sharded_loop_reads_weights_changed_between_calls():
+    """A shard steps on its own copies of the weights and the window of rewards
+    (``_views_of_shards``), copied in before each call and back after it: weights and
+    rewards written in place between two calls (a reset of one robot, a scaled critic)
+    are the ones the next call steps from, as in the generic loop."""
+    a, b = _pair(batch=6, delay=0.05)
+    fused = FusedLoop(b, compile=True, layout="rows", shards=2)
+    fused.advance(40)
+    fused.advance(40)  # (the pool's call)
+    _generic_steps(a, 80)
+    for s in (a, b):
+        c = s.controller
+        with torch.no_grad():
+            c.critic.weight.mul_(0.5)
+            c.actor.weight[4].zero_()  # a robot of the second shard
+            c.r_buf.values[:, 1].fill_(0.25)  # a robot of the first
+    fused.advance(60)
+    _generic_steps(a, 60)
+    assert_same_run(a, b, 1e-10)
+    assert not torch.equal(
+        a.controller.actor.weight[4], torch.zeros_like(a.controller.actor.weight[4])
+    )
+
+
 def test_a_failing_shard_is_waited_for_and_raised():
     """When one shard's call raises, ``advance`` returns only after every shard's call
     has ended (none goes on writing the run's tensors), then raises the error."""
