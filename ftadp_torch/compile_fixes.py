@@ -145,6 +145,8 @@ def _array_ref_codegen():
 def _loop_stack_wrapper(aref, EnterSubgraphLine, V):
     """The array-ref wrapper with the loop's carried values off the stack and the unused
     buffers of its subgraphs dropped (as :func:`loop_buffers_dropped` does)."""
+    from torch._inductor import ir
+
     base = aref.CppWrapperCpuArrayRef
     plan = _planning_with_subgraph_removals(base.memory_plan_reuse, EnterSubgraphLine, V)
 
@@ -167,7 +169,51 @@ def _loop_stack_wrapper(aref, EnterSubgraphLine, V):
                 return False
             return super().can_stack_allocate_buffer(buffer)
 
+        def codegen_while_loop(self, while_loop, stack_output=False):
+            self._borrowing = f"{_BORROW_NAME}_{while_loop.get_name()}"  # one per loop
+            self.writeline(_BORROW_TYPE.format(name=self._borrowing))
+            try:
+                return super().codegen_while_loop(while_loop, stack_output)
+            finally:
+                self._borrowing = None
+
+        def codegen_subgraph_prefix(self, subgraph, outer_inputs, outer_outputs):
+            if not getattr(self, "_borrowing", None):
+                return super().codegen_subgraph_prefix(subgraph, outer_inputs, outer_outputs)
+            assert len(subgraph.graph.graph_inputs) == len(outer_inputs)
+            for (inner, value), outer in zip(subgraph.graph.graph_inputs.items(), outer_inputs):
+                if isinstance(value, ir.TensorBox):
+                    self.writeline(f"RAIIAtenTensorHandle {inner}_owned;")
+                    self.writeline(
+                        _BORROW_INPUT.format(name=self._borrowing, inner=inner, outer=outer)
+                    )
+
     return LoopStackWrapper
+
+
+#: the C++ type of a loop subgraph's input under :func:`loop_buffers_on_stack`: the
+#: outer handle borrowed (a pointer), where torch copies it into a new tensor handle for
+#: each input of the condition and of the body at every iteration (46 allocations and
+#: freeings a rows step); the subgraph reads it as a handle and ``reset()`` at its last
+#: use forgets it.  The borrowed handle outlives the subgraph: the outer carried values
+#: are replaced only after the body, and torch's ``while_loop`` refuses a body that
+#: returns an input (so none is moved into a carried value).  Anything else a subgraph
+#: might do with it fails to build (then the loop compiles one step per call); it cannot
+#: go wrong at run time.  An input held in a stack array gets its own handle, as torch
+#: does.
+_BORROW_NAME = "FtadpBorrowedHandle"
+_BORROW_TYPE = (
+    "struct {name} {{ AtenTensorHandle h; operator AtenTensorHandle() const {{ return h; }} "
+    "AtenTensorHandle get() const {{ return h; }} void reset() {{ h = nullptr; }} }};"
+)
+_BORROW_INPUT = (
+    "{name} {inner}{{[&](auto&& _t) -> AtenTensorHandle {{ "
+    "if constexpr (::torch::aot_inductor::is_arrayref_tensor_type_v"
+    "<std::decay_t<decltype(_t)>>) {{ "
+    "AtenTensorHandle h; AOTI_TORCH_ERROR_CODE_CHECK(aoti_torch_assign_tensors_out("
+    "borrow_arrayref_tensor_as_tensor(_t), &h)); {inner}_owned = RAIIAtenTensorHandle(h); "
+    "return h; }} else {{ return _t.get(); }} }}({outer})}};"
+)
 
 
 def stack_supported() -> bool:

@@ -51,8 +51,8 @@ def _loop_with_temporary(n, stop, x, w):
 def _compiled_body(fix: bool, stack: bool = False, loop=_loop):
     """Compile ``_loop`` afresh (no cache) with the C++ wrapper (``stack``: under
     :func:`loop_buffers_on_stack` with its options); returns the output, the buffers the
-    loop body allocates as tensors, those of them that nothing reads or writes, and the
-    body's code."""
+    loop body allocates as tensors, those of them that nothing reads or writes, the
+    body's code and the whole wrapper's."""
     from torch._inductor.utils import run_and_get_code
 
     torch._dynamo.reset()
@@ -77,12 +77,12 @@ def _compiled_body(fix: bool, stack: bool = False, loop=_loop):
     # the name alone (not ``<name>_handle``) is on its RAII declaration line; a buffer in
     # use is also on a kernel call, an alias or a move into the loop's carried values
     unused = [b for b in allocated if len(re.findall(rf"\b{b}\b", body)) == 1]
-    return out, allocated, unused, body
+    return out, allocated, unused, body, code
 
 
 def test_loop_body_allocates_only_the_buffers_its_kernels_use():
-    out0, alloc0, unused0, _ = _compiled_body(fix=False)
-    out1, alloc1, unused1, _ = _compiled_body(fix=True)
+    out0, alloc0, unused0, _, _ = _compiled_body(fix=False)
+    out1, alloc1, unused1, _, _ = _compiled_body(fix=True)
     assert unused1 == []
     # exactly the unused ones are gone (torch 2.13 allocates 3 of 5 for nothing here)
     assert sorted(alloc1) == sorted(set(alloc0) - set(unused0))
@@ -111,18 +111,25 @@ def test_torch_planning_is_restored_after_the_last_user():
 def test_loop_temporaries_on_the_stack():
     """Under ``loop_buffers_on_stack`` the body allocates as tensors only the values it
     carries to the next iteration (the counter and ``x``: 2; without it also its
-    temporaries), keeps the temporaries in stack arrays, and computes the same numbers
-    bit for bit; torch's own wrapper is back after the last user."""
+    temporaries), keeps the temporaries in stack arrays, the condition and the body read
+    their inputs through borrowed handles, and it computes the same numbers bit for bit;
+    torch's own wrapper is back after the last user."""
     from torch._inductor.codegen import common
 
     assert compile_fixes.stack_supported()  # torch 2.13 has what the fix works on
-    out0, alloc0, _, _ = _compiled_body(fix=True, loop=_loop_with_temporary)
+    out0, alloc0, _, _, _ = _compiled_body(fix=True, loop=_loop_with_temporary)
     common.init_backend_registration()
     own = common.device_codegens["cpu"]
-    out1, alloc1, unused1, body = _compiled_body(fix=True, stack=True, loop=_loop_with_temporary)
+    out1, alloc1, unused1, body, code1 = _compiled_body(
+        fix=True, stack=True, loop=_loop_with_temporary
+    )
     assert common.device_codegens["cpu"] is own
     assert len(alloc1) == 2 < len(alloc0) and unused1 == []
     assert "ArrayRefTensor<double>" in body  # the temporaries: stack arrays
+    # the condition's and the body's inputs borrow the outer handles (torch: a new
+    # handle for each, at every iteration); here the cond's 4 and the body's 4
+    inputs = re.findall(r"(\w+) (while_loop_(?:cond|body)_graph_\w+_arg\d+_1)\b[({]", code1)
+    assert len(inputs) == 8 and {t for t, _ in inputs} == {"FtadpBorrowedHandle_buf0"}
     assert out1[0].item() == out0[0].item() == 7
     assert torch.equal(out1[1], out0[1])
     with loop_buffers_on_stack():
