@@ -30,7 +30,10 @@ stack's becomes a carried value).  The temporaries of a graph go on the stack on
 they total at most :data:`STACK_BYTES`; beyond that the same wrapper allocates them.  The
 kernels are the same: the same numbers, bit for bit; a rows step of 16 / 64 / 128 / 256
 robots took 22 / 50 / 86 / 161 instead of 33 / 63 / 100 / 175 us (one thread, calls of 100
-steps, a 2-core AMD EPYC).
+steps, a 2-core AMD EPYC).  The same wrapper also has the loop's condition and body read
+their inputs through borrowed handles (:data:`_BORROW_TYPE`) where torch copies each of
+them (23 here) into a new tensor handle twice per iteration: 20.1 / 84.9 / 156.2 instead
+of 22.3 / 86.3 / 159.2 us at 16 / 128 / 256 robots (same machine and calls).
 """
 
 from __future__ import annotations

@@ -898,7 +898,7 @@ class FusedLoop:
         at 128 robots per shard (1 KiB a row) that made each shard's loop 30-40 %
         slower than alone; with these arrays apart, the shards run as fast as one alone
         (``FusedLoop`` rows, 2 shards of 128 robots on 2 cores, us per robot and step:
-        0.89 shared, 0.70 own copies, 0.67 all tensors apart, 0.63-0.66 one shard
+        0.89 shared, 0.70-0.75 own copies, 0.67 all tensors apart, 0.63-0.66 one shard
         alone).  The history rings stay columns: a step touches a few of their rows."""
         key = (self._rows_key, id(live), id(energy), id(max_u), None if smp is None else id(smp[0]))
         if self._shard_key != key:
