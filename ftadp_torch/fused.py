@@ -852,14 +852,12 @@ class FusedLoop:
         stop, c0 = n + k, self._carry0(xs[0])
 
         def call(i: int) -> tuple:
-            args, own = views[i]
-            for mine, cols in own:
-                mine.copy_(cols)
+            args, (mine, cols) = views[i]
+            torch._foreach_copy_(mine, cols)  # (one call: the GIL let go once, not per copy)
             try:
                 return fn(n, stop, xs[i], *args[:-1], c0, args[-1])
             finally:  # the steps that ran, back in the run's tensors (also on an error)
-                for mine, cols in own:
-                    cols.copy_(mine)
+                torch._foreach_copy_(cols, mine)
 
         if first:
             outs = [call(i) for i in range(S)]
@@ -881,22 +879,22 @@ class FusedLoop:
         return outs[0][0], cat(1, 1), cat(2, 1), cat(3, 1), cat(4, 0), z_B, cat(6, 1), cat(7, 0)
 
     def _views_of_shards(self, bufs, live, energy, max_u, smp) -> list[tuple]:
-        """Per shard, ``(args, own)``: ``args`` the inputs of the loop graph after ``x``:
-        the columns of the run's stores (views, updated in place), of the mask, the
-        accumulators and the constant history, and last the recorder's series (or
-        ``None``): the error's columns, and the series of the first ``R`` robots for
+        """Per shard, ``(args, (mine, cols))``: ``args`` the inputs of the loop graph
+        after ``x``: the columns of the run's stores (views, updated in place), of the
+        mask, the accumulators and the constant history, and last the recorder's series
+        (or ``None``): the error's columns, and the series of the first ``R`` robots for
         shard 0 (which holds them, ``R <= B / shards``), a scratch copy of them for the
         others (same graph, never read).  Reused while the same tensors come (the
         tensors are held, so an id is never another tensor's).
 
         The arrays that every step rewrites or reads whole (the weights, the window of
         rewards, the accumulators: ``(2 l + M + 3) B`` numbers) are the shard's own
-        contiguous copies instead of columns, and ``own`` pairs each copy with its
-        columns: :meth:`_run_shards` copies them in before the call and back after it.
+        contiguous copies (``mine``) instead of columns (``cols``, in the same order):
+        :meth:`_run_shards` copies them in before the call and back after it.
         A row of columns ends where the next shard's begins, and two cores writing the
         two ends of a row at every step contend for the cache lines about the border:
         at 128 robots per shard (1 KiB a row) that made each shard's loop 30-40 %
-        slower than alone; with these arrays apart, the shards run as fast as one alone
+        slower than alone; with these arrays apart, nearly as fast as one alone
         (``FusedLoop`` rows, 2 shards of 128 robots on 2 cores, us per robot and step:
         0.89 shared, 0.70-0.75 own copies, 0.67 all tensors apart, 0.63-0.66 one shard
         alone).  The history rings stay columns: a step touches a few of their rows."""
@@ -920,7 +918,7 @@ class FusedLoop:
                     if smp is None
                     else (smp[0][:, s], *(t if i == 0 else torch.empty_like(t) for t in smp[1:])),
                 )
-                self._shard_views.append((args, own))
+                self._shard_views.append((args, ([m for m, _ in own], [c for _, c in own])))
             self._shard_key, self._shard_held = key, (live, energy, max_u, smp)
         return self._shard_views
 
