@@ -892,8 +892,9 @@ class FusedLoop:
         contiguous copies (``mine``) instead of columns (``cols``, in the same order):
         :meth:`_run_shards` copies them in before the call and back after it.
         A row of columns ends where the next shard's begins, and two cores writing the
-        two ends of a row at every step contend for the cache lines about the border:
-        at 128 robots per shard (1 KiB a row) that made each shard's loop 30-40 %
+        two ends of a row at every step contend (most likely for the cache lines about
+        the border, where one core's prefetching reaches into the other's half): at 128
+        robots per shard (1 KiB a row) that made each shard's loop 30-40 %
         slower than alone; with these arrays apart, nearly as fast as one alone
         (``FusedLoop`` rows, 2 shards of 128 robots on 2 cores, us per robot and step:
         0.89 shared, 0.70-0.75 own copies, 0.67 all tensors apart, 0.63-0.66 one shard
