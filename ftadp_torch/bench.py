@@ -354,7 +354,7 @@ def main(argv=None) -> None:
         type=int,
         default=None,
         help="shards of the compiled robots-innermost loop on a CPU (default: the loop's "
-        "choice, one per torch thread from 128 robots per shard; 1 = one loop)",
+        "choice, one per torch thread from 64 robots per shard; 1 = one loop)",
     )
     p.add_argument("--json", default="bench.json")
     a = p.parse_args(argv)

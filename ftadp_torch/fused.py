@@ -200,9 +200,11 @@ class FusedLoop:
     #: below this batch the robots-innermost step runs on one CPU thread (unsharded)
     ROWS_THREADED_BATCH = 1024
     #: the fewest robots per shard that ``shards=None`` splits a batch into (2 cores, us
-    #: per step, 2 shards vs 1; 100 steps per call: B = 64: 62.1 vs 62.3, 128: 93 vs 98;
-    #: 10 steps per call: B = 128: 159 vs 141; 256: 182 vs 191; 512: 286 vs 366)
-    SHARD_MIN_ROBOTS = 128
+    #: per robot-step, 2 shards vs 1, each shard with its own weights; 100 steps per
+    #: call: B = 32: 0.83 vs 0.94, 64: 0.57-0.63 vs 0.73-0.75, 128: 0.45 vs 0.64; 10
+    #: steps per call, where a call's cost counts more: B = 64: 1.52 vs 1.14, 128: 0.95
+    #: vs 0.85; the trainer calls the loop once per ``log_every``, 100 steps)
+    SHARD_MIN_ROBOTS = 64
 
     def __init__(
         self,
