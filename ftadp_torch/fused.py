@@ -38,11 +38,10 @@ across runs; the first call pays the compilation, which ``ftadp-bench`` and
   :attr:`FusedLoop.SHARD_MIN_ROBOTS` robots per shard): a shard is a block of columns of
   the same stores (its weights, reward window and accumulators copied into its own
   tensors for the call, :meth:`FusedLoop._views_of_shards`), its ``k`` steps one call of
-  the same graph compiled for one thread,
-  the shards' calls at the same time in a pool's threads (the compiled call releases the
-  GIL).  One batch on a team of threads meets at a barrier after each of a step's ~20
-  loops, which costs more than the work of a few hundred robots; shards never meet
-  inside a call, only at its end.
+  the same graph compiled for one thread, the shards' calls at the same time in a pool's
+  threads (the compiled call releases the GIL).  One batch on a team of threads meets at
+  a barrier after each of a step's ~20 loops, which costs more than the work of a few
+  hundred robots; shards never meet inside a call, only at its end.
 
 ``advance(k, rec=recorder)`` also writes the run's decimated samples
 (:class:`~ftadp_torch.samples.Recorder`) of the ``k`` steps: the CPU loop inside its
