@@ -80,11 +80,12 @@ def time_torch(
     record_every: int = 0,
 ) -> dict:
     """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
-    (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``: for
-    ``B >= FusedLoop.ROWS_MIN_BATCH`` the robots-innermost loop, ``call_steps`` steps per
-    call (the trainer's: its ``log_every``) in ``shards`` shards (``None``: the loop's
-    choice), else chunks of ``chunk`` steps; the first call, which compiles, is timed
-    apart).  ``record_every > 0``: the fused loops record as the trainer's do, every
+    (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``, the
+    loop's own layout: on a CPU, and from ``FusedLoop.ROWS_MIN_BATCH`` robots on a GPU,
+    the robots-innermost loop, ``call_steps`` steps per call (the trainer's: its
+    ``log_every``) in ``shards`` shards (``None``: the loop's choice); else chunks of
+    ``chunk`` steps; the first call, which compiles, is timed apart).
+    ``record_every > 0``: the fused loops record as the trainer's do, every
     ``record_every`` steps into a :class:`~ftadp_torch.samples.Recorder` (4 robots in
     detail); 0 (the default): the loop alone, as the NumPy baseline."""
     from .fused import FusedLoop
@@ -98,9 +99,8 @@ def time_torch(
         advance = lambda k: [sim.step() for _ in range(k)]  # noqa: E731
         unit, loop = 1, None
     else:
-        rows = backend == "compiled" and batch >= FusedLoop.ROWS_MIN_BATCH
         loop = FusedLoop(
-            sim, compile=backend == "compiled", chunk=chunk, shards=shards if rows else None
+            sim, compile=backend == "compiled", chunk=chunk, shards=shards if batch > 1 else None
         )
         layout = loop.layout
         unit = chunk if backend == "compiled" and layout == "batch" else call_steps
@@ -331,8 +331,9 @@ def main(argv=None) -> None:
         "--compile-chunk",
         type=int,
         default=5,
-        help="steps per compiled graph for one robot (0 = skip the compiled rows; batches "
-        "of 16 or more run the robots-innermost loop); compiled on first use, cached on disk",
+        help="steps per compiled graph of the batch layout (one robot on a GPU; a CPU runs "
+        "the robots-innermost loop at every size); 0 = skip the compiled rows; compiled on "
+        "first use, cached on disk",
     )
     p.add_argument(
         "--call-steps",
@@ -353,8 +354,8 @@ def main(argv=None) -> None:
         "--shards",
         type=int,
         default=None,
-        help="shards of the compiled robots-innermost loop on a CPU (default: the loop's "
-        "choice, one per torch thread from 64 robots per shard; 1 = one loop)",
+        help="shards of the compiled robots-innermost loop on a CPU for the --sizes (default: "
+        "the loop's choice, one per torch thread from 64 robots per shard; 1 = one loop)",
     )
     p.add_argument("--json", default="bench.json")
     a = p.parse_args(argv)
@@ -383,11 +384,8 @@ def main(argv=None) -> None:
     if a.shards is not None and a.shards < 1:
         p.error(f"--shards must be >= 1, got {a.shards}")
     if a.shards is not None and "compiled" in a.backends:
-        from .fused import FusedLoop
-
-        rows = [b for b in a.sizes if b >= FusedLoop.ROWS_MIN_BATCH]
-        if any(b % a.shards for b in rows):
-            p.error(f"--shards {a.shards} must divide every size of the compiled rows {rows}")
+        if any(b % a.shards for b in a.sizes):
+            p.error(f"--shards {a.shards} must divide every size of --sizes {a.sizes}")
         if a.shards > 1 and not a.device.startswith("cpu"):
             p.error(f"--shards {a.shards} > 1 is the CPU loop's, not {a.device}'s")
     if a.device.startswith("cuda"):

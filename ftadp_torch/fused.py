@@ -20,9 +20,11 @@ weights in place), ``compile=True`` hands it to :func:`torch.compile` (cached on
 across runs; the first call pays the compilation, which ``ftadp-bench`` and
 ``metrics.json`` report apart), in one of two layouts:
 
-* ``layout="batch"`` (one robot, small batches): the tensors as the simulator holds them,
-  ``[B, ...]``; a chunk of ``chunk`` steps is one graph, other lengths run eagerly;
-* ``layout="rows"`` (``B >= ROWS_MIN_BATCH``, the default there): the run's per-robot
+* ``layout="batch"`` (the default for fewer than ``ROWS_MIN_BATCH`` robots on a GPU):
+  the tensors as the simulator holds them, ``[B, ...]``; a chunk of ``chunk`` steps is
+  one graph, other lengths run eagerly;
+* ``layout="rows"`` (the default on a CPU, from one robot, and from ``ROWS_MIN_BATCH``
+  robots on a GPU): the run's per-robot
   tensors are re-laid robots-innermost (:func:`robots_innermost`: the same ``[B, ...]``
   tensors to every reader, strided views of ``[..., B]`` stores) and
   :meth:`FusedLoop._step_rows` runs on the stores, every per-monomial quantity a static
@@ -31,13 +33,16 @@ across runs; the first call pays the compilation, which ``ftadp-bench`` and
   CPU a call of :meth:`FusedLoop.advance` runs its ``k`` steps as one
   ``torch.while_loop`` in one compiled graph (:meth:`FusedLoop._loop_rows`, looped in
   the C++ wrapper): the cost of a call (~300 us on a slow CPU) is paid once per ``k``
-  steps, and the graph compiles as fast as one step (an unrolled graph of ``k`` steps
-  compiles for minutes).  On a GPU the loop's condition would be read on the host at
-  every step, so there each step is one graph (no host-device sync).  With several CPU
-  threads a large batch runs in shards (``shards``: by default one per thread, from
-  :attr:`FusedLoop.SHARD_MIN_ROBOTS` robots per shard): a shard is a block of columns of
-  the same stores (its weights, reward window and accumulators copied into its own
-  tensors for the call, :meth:`FusedLoop._views_of_shards`), its ``k`` steps one call of
+  steps, the graph compiles as fast as one step (an unrolled graph of ``k`` steps
+  compiles for minutes), and the loop carries the step index alone (the state and the
+  step's outputs are written in place: a carried value is a new tensor per step), so
+  one robot's step costs a few microseconds.  On a GPU the loop's condition would be
+  read on the host at every step, so there each step is one graph (no host-device
+  sync).  With several CPU threads a large batch runs in shards (``shards``: by default
+  one per thread, from :attr:`FusedLoop.SHARD_MIN_ROBOTS` robots per shard): a shard is
+  a block of columns of the same stores (its weights, reward window and accumulators
+  copied into its own tensors for the call, :meth:`FusedLoop._views_of_shards`, and its
+  state and outputs in its own tensor), its ``k`` steps one call of
   the same graph compiled for one thread, the shards' calls at the same time in a pool's
   threads (the compiled call releases the GIL).  One batch on a team of threads meets at
   a barrier after each of a step's ~20 loops, which costs more than the work of a few
@@ -196,7 +201,10 @@ class FusedLoop:
     more in the threads' hand-over than it saves), else 1.
     """
 
-    #: the smallest batch for which ``layout="auto"`` takes the robots-innermost step
+    #: on a GPU, the smallest batch for which ``layout="auto"`` takes the robots-innermost
+    #: step (one graph per step; below, chunks of the batch layout); on a CPU the compiled
+    #: loop of steps takes every batch (one robot, 1000 steps per call: ~3 us a step in
+    #: the loop, ~90 us in chunks of 5 steps of the batch layout)
     ROWS_MIN_BATCH = 16
     #: below this batch the robots-innermost step runs on one CPU thread (unsharded)
     ROWS_THREADED_BATCH = 1024
@@ -267,9 +275,13 @@ class FusedLoop:
             raise ValueError(f"layout must be auto, batch or rows, got {layout!r}")
         if layout == "rows" and not self.compile:
             raise ValueError("layout='rows' is the compiled step's: it needs compile=True")
+        #: the rows layout runs ``k`` steps as one compiled loop, else one graph per step:
+        #: on a CPU the loop runs in the C++ wrapper; on a GPU its condition would be read
+        #: on the host at every step (a sync), so there the step graph runs (no sync)
+        self._rows_loop = while_loop is not None and device.type == "cpu"
         if layout == "auto":
             big = x.shape[0] >= self.ROWS_MIN_BATCH
-            layout = "rows" if self.compile and big else "batch"
+            layout = "rows" if self.compile and (big or self._rows_loop) else "batch"
         self.layout = layout
         # the robots-innermost step's constants: Python indices (static rows of the graph)
         self.ca_l, self.cb_l = self.ca.tolist(), self.cb.tolist()
@@ -280,11 +292,6 @@ class FusedLoop:
         )
         self._rows_fns: dict[str, Callable] = {}
         self._every = 0  # the recorder's sample interval, read by the sampled loop graph
-        #: the rows layout runs ``k`` steps as one compiled loop, else one graph per step:
-        #: on a CPU the loop runs in the C++ wrapper; on a GPU its condition would be read
-        #: on the host at every step (a sync), so there the step graph runs (no sync)
-        self._rows_loop = while_loop is not None and device.type == "cpu"
-        self._c0: tuple[Tensor, ...] | None = None
         self._rows_key: tuple | None = None
         self._rows_bufs: tuple[Tensor, ...] = ()
         # (the learning mask, its version, the mask as numbers): the mask is held, so a
@@ -306,6 +313,9 @@ class FusedLoop:
             "R": torch.diagonal(ctrl.R).tolist(),
             "RT": self.RT.tolist(),
         }
+        # the rows of the state and the step's outputs in the loop's tensor (_outs_of)
+        N, m, nz = x.shape[1], len(self._c["Xi"]), ctrl.n
+        self._out_rows = (N, m, nz, 1, 1, m, 1)
         if layout == "rows":
             self._relayout()
         self.shards = self._shards_of(shards, x.shape[0], torch.get_num_threads())
@@ -340,7 +350,7 @@ class FusedLoop:
         if shards > 1 and not can:
             raise ValueError(
                 "shards > 1 needs the compiled loop of the rows layout on a CPU "
-                f"(compile=True, {self.ROWS_MIN_BATCH} robots or more, a CPU tensor); "
+                "(compile=True, a CPU tensor); "
                 f"this loop has the {self.layout!r} layout"
                 + ("" if self.layout != "rows" else " with one graph per step")
             )
@@ -668,28 +678,37 @@ class FusedLoop:
         return x_new, u, z, r, z_B, z_u, value, n + 1
 
     def _loop_rows(
-        self, n, stop, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, c0, smp
+        self, n, stop, flat, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, smp
     ):
         """:meth:`_step_rows` from step ``n`` to ``stop`` (0-d int64 tensors) as one
         ``torch.while_loop``, the buffers and weights updated in place: one compiled call
         runs any number of steps (a call costs 250-420 us on a slow CPU before any work;
-        a graph of several unrolled steps compiles for minutes).  ``c0`` seeds the carried
-        outputs (their shapes); ``smp`` is ``None`` or the recorder's series that the
-        loop writes as it goes (:meth:`_sample_rows`); returns
-        ``(stop, x, u, z, r, z_B, z_u, value)``."""
+        a graph of several unrolled steps compiles for minutes).  ``flat`` holds the
+        state and the last step's outputs as rows (:meth:`_outs_of`): the state ``x
+        [N, B]`` is read from it and each step writes its new state and outputs over it
+        (``z_B`` zero where the critic does not learn), so the loop carries the step
+        index alone: a carried value is a new tensor at every iteration (allocated and
+        freed, with its handle: a third of a 16-robot step), and one tensor, not seven
+        views of one (which the loop refuses as aliased inputs).  ``smp`` is ``None`` or
+        the recorder's series that the loop writes as it goes (:meth:`_sample_rows`);
+        returns ``stop``."""
+        N = self.sim.x.shape[1]
 
-        def cond(i, *_):
+        def cond(i):
             return i < stop
 
-        def body(i, xi, *_):
+        def body(i):
             x1, u, z, r, z_B, z_u, value, i1 = self._step_rows(
-                i, xi, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0
+                i, flat[:N], hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0
             )
             if smp is not None:
                 self._sample_rows(i1, x1, u, w_c, w_a, *smp)
-            return i1, x1, u, z, r, torch.zeros_like(r) if z_B is None else z_B, z_u, value
+            row = lambda v: v.unsqueeze(0)  # noqa: E731
+            z_B = torch.zeros_like(r) if z_B is None else z_B
+            flat.copy_(torch.cat((x1, u, z, row(r), row(z_B), z_u, row(value))))
+            return (i1,)
 
-        return while_loop(cond, body, (n, x, *c0))
+        return while_loop(cond, body, (n,))[0]
 
     def _sample_rows(self, c, x, u, w_c, w_a, err_s, x_s, xd_s, u_s, wc_s, wa_s) -> None:
         """:meth:`Recorder.write` inside the loop, after the step that ends at step count
@@ -740,14 +759,17 @@ class FusedLoop:
             )
         return self._compiled[self.chunk]
 
-    def _carry0(self, x: Tensor) -> tuple[Tensor, ...]:
-        """Seeds of the loop's carried outputs ``(u, z, r, z_B, z_u, value)``: only their
-        shapes matter (read, never written); made once."""
-        if self._c0 is None:
-            B, m, nz = x.shape[1], len(self._c["Xi"]), self.ctrl.n
-            shapes = ((m, B), (nz, B), (B,), (B,), (m, B), (B,))
-            self._c0 = tuple(x.new_zeros(s) for s in shapes)
-        return self._c0
+    def _outs_of(self, flat: Tensor) -> tuple[Tensor, ...]:
+        """The state and the last step's outputs of a call of the loop
+        (:meth:`_loop_rows`) as rows of one tensor ``flat [N + 2 m + n + 3, B]``:
+        ``(x [N, B], u [m, B], z [n, B], r [B], z_B [B], z_u [m, B], value [B])``, each
+        contiguous (one allocation, and one ``cat`` joins the shards' outputs)."""
+        x, u, z, r, z_B, z_u, value = flat.split_with_sizes(self._out_rows)
+        return x, u, z, r[0], z_B[0], z_u, value[0]
+
+    def _flat_of(self, B: int) -> Tensor:
+        """A new ``[N + 2 m + n + 3, B]`` tensor for :meth:`_outs_of`."""
+        return self.sim.x.new_empty(sum(self._out_rows), B)
 
     def _rows_compiled(self, sampled: bool) -> Callable:
         """The compiled rows graph: the loop of steps (with or without the recorder's
@@ -797,8 +819,11 @@ class FusedLoop:
                     if self._rows_loop and self.shards > 1:
                         out = self._run_shards(fn, n, k, x, bufs, live, energy, max_u, smp, first)
                     elif self._rows_loop:
-                        c0 = self._carry0(x)
-                        out = fn(n, n + k, x, *bufs, live, energy, max_u, h0, c0, smp)
+                        # a new tensor at every call: what a caller holds is kept
+                        flat = self._flat_of(x.shape[1])
+                        flat[: x.shape[0]].copy_(x)  # (stepped in place)
+                        stop = fn(n, n + k, flat, *bufs, live, energy, max_u, h0, smp)
+                        out = (stop, *self._outs_of(flat))
                     else:
                         out = fn(n, x, *bufs, live, energy, max_u, h0)
             except Exception as e:  # a compiler error is raised before the graph runs
@@ -851,44 +876,43 @@ class FusedLoop:
         S = self.shards
         views = self._views_of_shards(bufs, live, energy, max_u, smp)
         b = x.shape[1] // S
-        xs = [x[:, i * b : (i + 1) * b].contiguous() for i in range(S)]  # the loop's carry
-        stop, c0 = n + k, self._carry0(xs[0])
+        stop = n + k
 
         def call(i: int) -> tuple:
-            args, (mine, cols) = views[i]
-            torch._foreach_copy_(mine, cols)  # (one call: the GIL let go once, not per copy)
+            args, flat, x1, (mine, cols) = views[i]
+            # (one call: the GIL let go once, not per copy; the state's columns in too)
+            torch._foreach_copy_([*mine, x1], [*cols, x[:, i * b : (i + 1) * b]])
             try:
-                return fn(n, stop, xs[i], *args[:-1], c0, args[-1])
+                return fn(n, stop, flat, *args)
             finally:  # the steps that ran, back in the run's tensors (also on an error)
                 torch._foreach_copy_(cols, mine)
 
         if first:
-            outs = [call(i) for i in range(S)]
+            stops = [call(i) for i in range(S)]
         else:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(S - 1, thread_name_prefix="ftadp-shard")
                 weakref.finalize(self, self._pool.shutdown, wait=False)
             futures = [self._pool.submit(_no_grad_call, call, i) for i in range(1, S)]
             try:
-                out0 = call(0)
+                stops = [call(0)]
             finally:  # never return while a shard still runs on the run's tensors
                 wait(futures)
-            outs = [out0, *(f.result() for f in futures)]
-
-        def cat(j: int, dim: int) -> Tensor:
-            return torch.cat([o[j] for o in outs], dim=dim)
-
-        z_B = cat(5, 0) if self.ctrl.learn_critic else outs[0][5]
-        return outs[0][0], cat(1, 1), cat(2, 1), cat(3, 1), cat(4, 0), z_B, cat(6, 1), cat(7, 0)
+            stops += [f.result() for f in futures]
+        # the shards' states and outputs (their own tensors, reused by the next call)
+        # joined in one new tensor
+        return (stops[0], *self._outs_of(torch.cat([v[1] for v in views], dim=1)))
 
     def _views_of_shards(self, bufs, live, energy, max_u, smp) -> list[tuple]:
-        """Per shard, ``(args, (mine, cols))``: ``args`` the inputs of the loop graph
-        after ``x``: the columns of the run's stores (views, updated in place), of the
-        mask, the accumulators and the constant history, and last the recorder's series
-        (or ``None``): the error's columns, and the series of the first ``R`` robots for
-        shard 0 (which holds them, ``R <= B / shards``), a scratch copy of them for the
-        others (same graph, never read).  Reused while the same tensors come (the
-        tensors are held, so an id is never another tensor's).
+        """Per shard, ``(args, flat, x, (mine, cols))``: ``args`` the inputs of the loop
+        graph after ``flat``: the columns of the run's stores (views, updated in
+        place), of the mask, the accumulators and the constant history, and last the
+        recorder's series (or ``None``): the error's columns, and the series of the first
+        ``R`` robots for shard 0 (which holds them, ``R <= B / shards``), a scratch copy
+        of them for the others (same graph, never read); ``flat`` the shard's own state
+        and outputs (:meth:`_outs_of`; the caller gets them joined in a new tensor), ``x``
+        its state's rows.  Reused while the same tensors come (the tensors are held, so an
+        id is never another tensor's).
 
         The arrays that every step rewrites or reads whole (the weights, the window of
         rewards, the accumulators: ``(2 l + M + 3) B`` numbers) are the shard's own
@@ -922,7 +946,9 @@ class FusedLoop:
                     if smp is None
                     else (smp[0][:, s], *(t if i == 0 else torch.empty_like(t) for t in smp[1:])),
                 )
-                self._shard_views.append((args, ([m for m, _ in own], [c for _, c in own])))
+                flat = self._flat_of(b)
+                own_ = ([m for m, _ in own], [c for _, c in own])
+                self._shard_views.append((args, flat, self._outs_of(flat)[0], own_))
             self._shard_key, self._shard_held = key, (live, energy, max_u, smp)
         return self._shard_views
 

@@ -148,7 +148,7 @@ def test_compiled_chunks_equal_the_generic_loop():
     1.98 * 5 * 5 = 50 1/s (yaw): over 0.2 s e^10 ~ 2e4 times
     ulp-level errors (~1e-14 on accelerations up to 50), i.e. < 1e-10."""
     a, b = _pair(batch=2, b=1.0, delay=0.05)  # the delay of 50 steps is reached
-    fused = FusedLoop(b, compile=True, chunk=1)
+    fused = FusedLoop(b, compile=True, chunk=1, layout="batch")
     with torch.no_grad():
         for _ in range(200):
             a.step()
@@ -168,6 +168,7 @@ def test_robots_innermost_keeps_shape_and_values():
 
 ROWS_CASES = {
     "default": ({}, False),
+    "one robot": ({"batch": 1}, True),  # (the rows loop is a CPU's default from one robot)
     # a delay of 50 steps (the look-ups leave the constant history inside the run), no
     # delayed psi (Kc = 0), a delayed cost, leakage to the critic, the accumulators
     "branches": (
@@ -190,13 +191,15 @@ def test_rows_layout_equals_the_generic_loop(case):
     (b = 1, 0.2 s); the run's tensors keep their [B, ...] shapes and values, and the
     generic step goes on from them."""
     kw, accumulate = ROWS_CASES[case]
-    a, b = _pair(batch=3, b=1.0, **kw)
+    kw = dict(kw)
+    B = kw.pop("batch", 3)
+    a, b = _pair(batch=B, b=1.0, **kw)
     fused = FusedLoop(b, compile=True, layout="rows")
     assert fused.layout == "rows"
     assert b.controller.critic.weight.T.is_contiguous()
     assert b.buffer.values.permute(0, 2, 1).is_contiguous()
-    energy = torch.zeros(3, dtype=torch.float64) if accumulate else None
-    max_u = torch.zeros(3, dtype=torch.float64) if accumulate else None
+    energy = torch.zeros(B, dtype=torch.float64) if accumulate else None
+    max_u = torch.zeros(B, dtype=torch.float64) if accumulate else None
     e_ref, m_ref = _generic_steps(a, 200)
     fused.advance(77, energy, max_u)
     fused.advance(123, energy, max_u)
@@ -265,6 +268,25 @@ def test_rows_loop_follows_replaced_tensors_and_masks():
     run(40)
     assert not torch.equal(b.controller.actor.weight[1], frozen[1])
     assert_same_run(a, b, 1e-10)
+
+
+def test_rows_loop_leaves_what_a_caller_holds():
+    """The loop steps its state and writes its outputs in place, on tensors of its own
+    made at each call: the state a caller held before a call, and the state, input and
+    ``ctrl.last`` it held after one, are the same numbers after the next call."""
+    _, b = _pair(batch=3, b=1.0)
+    fused = FusedLoop(b, compile=True, layout="rows")
+    x0 = b.x
+    x0_then = x0.clone()
+    fused.advance(30)
+    held = {"x": b.x, "u": b.u, **b.controller.last}
+    then = {k: v.clone() for k, v in held.items()}
+    assert not torch.equal(b.x, x0_then)  # (the state moved)
+    fused.advance(30)
+    assert torch.equal(x0, x0_then)
+    for k, v in held.items():
+        assert torch.equal(v, then[k]), k
+    assert not torch.equal(b.x, then["x"]) and not torch.equal(b.u, then["u"])
 
 
 def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
@@ -381,7 +403,7 @@ def test_shard_choice_and_errors():
     cases += [((2 * m + 1, 2), 1), ((m, 2), 1), ((2 * m, 1), 1)]
     assert [f._shards_of(None, B, T) for (B, T), _ in cases] == [s for _, s in cases]
     assert FusedLoop(sim, compile=True, shards=1).shards == 1
-    assert FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True).shards == 1  # batch
+    assert FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True).shards == 1  # 4 < m
     with pytest.raises(ValueError, match="must divide the batch"):
         FusedLoop(sim, compile=True, shards=3 if (2 * m) % 3 else 5)
     for bad in (0, -2, 1.5, True):
@@ -391,10 +413,18 @@ def test_shard_choice_and_errors():
         FusedLoop(sim, shards=2)  # eager: the batch layout
 
 
-def test_layout_choice_and_errors():
+def test_layout_choice_and_errors(monkeypatch):
+    import ftadp_torch.fused as fused_mod
+
     sim = torch_loop(16, "cpu", torch.float64)
-    assert FusedLoop(sim, compile=True).layout == "rows"  # auto: rows from 16 robots
+    assert FusedLoop(sim, compile=True).layout == "rows"  # auto on a CPU: the rows loop
+    assert FusedLoop(torch_loop(1, "cpu", torch.float64), compile=True).layout == "rows"
+    small = FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True, layout="batch")
+    assert small.layout == "batch" and small.shards == 1
+    monkeypatch.setattr(fused_mod, "while_loop", None)  # no loop of steps (a GPU's case)
     assert FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True).layout == "batch"
+    assert FusedLoop(sim, compile=True).layout == "rows"  # one graph per step from 16
+    monkeypatch.undo()
     assert FusedLoop(sim).layout == "batch"  # eager: the batch layout's matrix forms
     with pytest.raises(ValueError, match="compile=True"):
         FusedLoop(sim, layout="rows")
@@ -442,7 +472,6 @@ def test_trainer_backends_agree_and_report(tmp_path):
         (["trainer.shards=0"], "trainer.shards"),
         (["trainer.shards=2"], "trainer.shards"),  # not the compiled loop
         (["trainer.backend=compiled", "trainer.shards=3"], "trainer.shards"),  # 3 of 2 robots
-        (["trainer.backend=compiled", "trainer.shards=2"], "trainer.shards"),  # batch layout
     ):
         proc = ftadp_train(tmp_path / "bad", *bad, *common, check=False)
         lines = proc.stderr.strip().splitlines()
