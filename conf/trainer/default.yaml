@@ -13,7 +13,7 @@ x0: null             # initial controlled state, null = zeros (units of the plan
 x0_spread: 0.0       # each robot adds U(-s, s) per state
 num_threads: null     # torch threads; null = 1 below 256 robots
 backend: auto         # auto (fused where supported) | eager | fused | compiled
-compile_chunk: 5      # steps per torch.compile graph (backend=compiled; compiled once, cached)
+compile_chunk: 5      # steps per torch.compile graph of the batch layout (backend=compiled on a GPU, under 16 robots; cached)
 shards: null          # robots split into blocks run in parallel threads (compiled, cpu); null = one per thread from 64 robots each
 progress: true
 figures: true
