@@ -137,6 +137,7 @@ def time_torch(
         "backend": backend,
         "layout": layout,
         "shards": 1 if loop is None else loop.shards,
+        "workers": 1 if loop is None else loop.workers,
         "steps_per_call": unit,
         "record_every": 0 if loop is None else record_every,
         "batch": batch,
@@ -354,8 +355,9 @@ def main(argv=None) -> None:
         "--shards",
         type=int,
         default=None,
-        help="shards of the compiled robots-innermost loop on a CPU for the --sizes (default: "
-        "the loop's choice, one per torch thread from 64 robots per shard; 1 = one loop)",
+        help="shards (blocks of robots) of the compiled robots-innermost loop on a CPU for "
+        "the --sizes, run by the torch threads (default: the loop's choice, a worker per "
+        "thread from 64 robots each, blocks of at most 256; 1 = one loop)",
     )
     p.add_argument("--json", default="bench.json")
     a = p.parse_args(argv)
@@ -420,7 +422,7 @@ def main(argv=None) -> None:
         f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
         f"{a.device}, {a.dtype}"
     )
-    head = f"{'loop':<42}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
+    head = f"{'loop':<48}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
     print(head + f"{'us/robot-step':>15}{'MiB':>8}{'warm-up s':>11}")
     rows = [("numpy per-step", results["numpy_B1"])]
     rows += [(f"torch {r['backend']}", r) for r in runs]
@@ -429,11 +431,13 @@ def main(argv=None) -> None:
         if r.get("backend") == "compiled":
             if r.get("layout") == "rows":
                 name += f" (rows, {r['steps_per_call']}/call"
-                name += f", {r['shards']} shards)" if r["shards"] > 1 else ")"
+                if r["shards"] > 1:
+                    name += f", {r['shards']} shards on {r['workers']}"
+                name += ")"
             else:
                 name += f" (chunk {a.compile_chunk if r['batch'] == 1 else 1})"
         print(
-            f"{name:<42}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
+            f"{name:<48}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
             f"{rs / base:>9.2f}{1e6 / rs:>15.2f}{r.get('state_MiB', float('nan')):>8.1f}"
             f"{r.get('warmup_s', float('nan')):>11.2f}"
         )

@@ -38,14 +38,16 @@ across runs; the first call pays the compilation, which ``ftadp-bench`` and
   step's outputs are written in place: a carried value is a new tensor per step), so
   one robot's step costs a few microseconds.  On a GPU the loop's condition would be
   read on the host at every step, so there each step is one graph (no host-device
-  sync).  With several CPU threads a large batch runs in shards (``shards``: by default
-  one per thread, from :attr:`FusedLoop.SHARD_MIN_ROBOTS` robots per shard): a shard is
-  a block of columns of the same stores (its weights, reward window and accumulators
-  copied into its own tensors for the call, :meth:`FusedLoop._views_of_shards`, and its
-  state and outputs in its own tensor), its ``k`` steps one call of
-  the same graph compiled for one thread, the shards' calls at the same time in a pool's
-  threads (the compiled call releases the GIL).  One batch on a team of threads meets at
-  a barrier after each of a step's ~20 loops, which costs more than the work of a few
+  sync).  A large batch runs in shards (``shards``: by default one worker per thread,
+  from :attr:`FusedLoop.SHARD_MIN_ROBOTS` robots per shard, and blocks of at most
+  :attr:`FusedLoop.SHARD_MAX_ROBOTS` robots, several per worker): a shard is a block of
+  columns of the same stores (its weights, reward window and accumulators copied into
+  its own tensors for the call, :meth:`FusedLoop._views_of_shards`, and its state and
+  outputs in its own tensor), its ``k`` steps one call of the same graph compiled for
+  one thread, the workers' calls at the same time in a pool's threads (the compiled
+  call releases the GIL), a worker's blocks one after another (a block's arrays stay in
+  the core's cache for its ``k`` steps).  One batch on a team of threads meets at a
+  barrier after each of a step's ~20 loops, which costs more than the work of a few
   hundred robots; shards never meet inside a call, only at its end.
 
 ``advance(k, rec=recorder)`` also writes the run's decimated samples
@@ -194,11 +196,16 @@ class FusedLoop:
     logging, checkpoints and metrics read them as usual.  ``energy [B]`` and ``max_u [B]``
     accumulate ``int |u|^2 dt`` and ``max |u|`` over the steps when given.
 
-    ``shards`` (compiled rows layout on a CPU only): how many blocks of robots run their
-    loops in parallel threads, each on one thread; it must divide the batch.  ``None``
-    takes the most, up to ``torch.get_num_threads()``, that split the batch evenly into
-    shards of at least :attr:`SHARD_MIN_ROBOTS` robots (below that a shard's call costs
-    more in the threads' hand-over than it saves), else 1.
+    ``shards`` (compiled rows layout on a CPU only): how many blocks of robots the loop
+    splits the batch into, each block's ``k`` steps one call of the loop graph on one
+    thread; it must divide the batch.  The blocks run on :attr:`workers` threads at a
+    time (``min(shards, torch.get_num_threads())``; block ``i`` on worker ``i %
+    workers``, worker 0 the caller's thread).  ``None``: first the most workers, up to
+    the threads, that split the batch evenly into blocks of at least
+    :attr:`SHARD_MIN_ROBOTS` robots (below that a block's call costs more in the
+    threads' hand-over than it saves), then as many blocks per worker as bring a block
+    to at most :attr:`SHARD_MAX_ROBOTS` robots (a block's arrays then stay in the core's
+    cache for its ``k`` steps), splitting evenly and keeping :attr:`SHARD_MIN_ROBOTS`.
     """
 
     #: on a GPU, the smallest batch for which ``layout="auto"`` takes the robots-innermost
@@ -214,6 +221,13 @@ class FusedLoop:
     #: steps per call, where a call's cost counts more: B = 64: 1.52 vs 1.14, 128: 0.95
     #: vs 0.85; the trainer calls the loop once per ``log_every``, 100 steps)
     SHARD_MIN_ROBOTS = 64
+    #: the most robots per block that ``shards=None`` leaves (more blocks per worker
+    #: above it): a step rewrites or reads whole its block's weights, reward window and
+    #: temporaries, which for many robots outgrow the core's cache (2 MiB of L2 a core:
+    #: one thread, median us per robot-step at 100 steps per call, B = 4096 in 1 / 8 /
+    #: 16 / 32 blocks: 0.307 / 0.254 / 0.239 / 0.237; 2 threads, 2 / 8 / 16 / 32
+    #: blocks: 0.172 / 0.151 / 0.149 / 0.154)
+    SHARD_MAX_ROBOTS = 256
 
     def __init__(
         self,
@@ -318,14 +332,17 @@ class FusedLoop:
         self._out_rows = (N, m, nz, 1, 1, m, 1)
         if layout == "rows":
             self._relayout()
-        self.shards = self._shards_of(shards, x.shape[0], torch.get_num_threads())
+        threads = max(1, torch.get_num_threads())
+        self.shards = self._shards_of(shards, x.shape[0], threads)
+        #: the threads that run the blocks at a time (the caller's and a pool's)
+        self.workers = min(self.shards, threads)
         self._pool: ThreadPoolExecutor | None = None
         self._shard_key: tuple | None = None
         self._shard_views: list[tuple] = []
         self._shard_held: tuple = ()
         # a C++ wrapper around the kernels: the Python one costs more than a small step
         self.options = {"cpp_wrapper": True} if x.device.type == "cpu" else {}
-        if self.shards > 1:  # one thread per shard, one shard per thread
+        if self.shards > 1:  # one thread per block
             self.options["cpp.threads"] = 1
         elif layout == "rows" and x.device.type == "cpu" and x.shape[0] < self.ROWS_THREADED_BATCH:
             # a step of a few hundred robots is shorter than the hand-offs of its ~20
@@ -334,17 +351,22 @@ class FusedLoop:
             self.options["cpp.threads"] = 1
 
     def _shards_of(self, shards: int | None, batch: int, threads: int) -> int:
-        """The number of shards the CPU rows loop splits the robots into (1: no split).
-        ``shards=None``: the most, up to ``threads``, that split the batch evenly into
-        shards of at least :attr:`SHARD_MIN_ROBOTS` robots; an int is taken as given."""
+        """The number of blocks the CPU rows loop splits the robots into (1: no split).
+        ``shards=None``: the most workers ``w``, up to ``threads``, that split the batch
+        evenly into blocks of at least :attr:`SHARD_MIN_ROBOTS` robots, then the fewest
+        blocks, a multiple of ``w`` that splits the batch evenly into blocks of that many
+        robots or more, whose blocks have at most :attr:`SHARD_MAX_ROBOTS` robots (else
+        the most such blocks); an int is taken as given."""
         can = self.layout == "rows" and self._rows_loop
         if shards is None:
             if not can:
                 return 1
-            s = max(1, int(threads))
-            while s > 1 and (batch % s or batch // s < self.SHARD_MIN_ROBOTS):
-                s -= 1
-            return s
+            lo = self.SHARD_MIN_ROBOTS
+            w = max(1, int(threads))
+            while w > 1 and (batch % w or batch // w < lo):
+                w -= 1
+            even = [s for s in range(w, batch // lo + 1, w) if batch % s == 0] or [1]
+            return next((s for s in even if batch // s <= self.SHARD_MAX_ROBOTS), even[-1])
         if isinstance(shards, bool) or not isinstance(shards, int) or shards < 1:
             raise ValueError(f"shards must be an int >= 1 or None, got {shards!r}")
         if shards > 1 and not can:
@@ -836,6 +858,7 @@ class FusedLoop:
                         stacklevel=3,
                     )
                     self._rows_loop, self.shards, self._rows_fns = False, 1, {}
+                    self.workers = 1
                     if x.shape[1] >= self.ROWS_THREADED_BATCH:
                         self.options.pop("cpp.threads", None)
                     continue
@@ -860,9 +883,10 @@ class FusedLoop:
         return x.T, u.T, z.T, r, z_B, t(z_u), value
 
     def _run_shards(self, fn, n, k, x, bufs, live, energy, max_u, smp, first: bool) -> tuple:
-        """The loop graph on each shard's robots (:meth:`_views_of_shards`), shard 0 in
-        this thread and the others in the pool's threads at the same time, the outputs
-        joined along the robots; the same tuple as one call on the whole batch.
+        """The loop graph on each shard's robots (:meth:`_views_of_shards`): worker ``j``
+        runs shards ``j, j + W, ...`` one after another (``W`` = :attr:`workers`), worker
+        0 in this thread and the others in the pool's threads at the same time, the
+        outputs joined along the robots; the same tuple as one call on the whole batch.
 
         Each shard's kernels run on one thread, so no thread waits for another between
         the ~20 loops of a step (a thread team on one batch meets at a barrier after each,
@@ -887,18 +911,24 @@ class FusedLoop:
             finally:  # the steps that ran, back in the run's tensors (also on an error)
                 torch._foreach_copy_(cols, mine)
 
-        if first:
-            stops = [call(i) for i in range(S)]
+        W = self.workers
+
+        def calls(j: int) -> list:  # worker j's blocks, one after another
+            return [call(i) for i in range(j, S, W)]
+
+        if first or W == 1:
+            stops = calls(0) if W == 1 else [call(i) for i in range(S)]
         else:
             if self._pool is None:
-                self._pool = ThreadPoolExecutor(S - 1, thread_name_prefix="ftadp-shard")
+                self._pool = ThreadPoolExecutor(W - 1, thread_name_prefix="ftadp-shard")
                 weakref.finalize(self, self._pool.shutdown, wait=False)
-            futures = [self._pool.submit(_no_grad_call, call, i) for i in range(1, S)]
+            futures = [self._pool.submit(_no_grad_call, calls, j) for j in range(1, W)]
             try:
-                stops = [call(0)]
+                stops = calls(0)
             finally:  # never return while a shard still runs on the run's tensors
                 wait(futures)
-            stops += [f.result() for f in futures]
+            for f in futures:
+                stops += f.result()
         # the shards' states and outputs (their own tensors, reused by the next call)
         # joined in one new tensor
         return (stops[0], *self._outs_of(torch.cat([v[1] for v in views], dim=1)))

@@ -418,6 +418,7 @@ def train(cfg: DictConfig) -> dict:
     metrics["backend"] = backend
     metrics["layout"] = fused.layout if fused is not None else "batch"
     metrics["shards"] = fused.shards if fused is not None else 1
+    metrics["workers"] = fused.workers if fused is not None else 1  # threads on the shards
     metrics["warmup_s"] = compile_s  # the first chunk (the compilation with backend=compiled)
     save_json(run_dir / "metrics.json", metrics)
     if t_cfg.figures and rec.k > 1:

@@ -314,11 +314,21 @@ def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
     assert "z_B" not in b.controller.last
 
 
-def test_sharded_rows_loop_equals_the_generic_loop():
-    """The rows loop split into 2 shards of 3 robots (each shard's loop on one thread, the
-    calls at the same time) does each robot's operations of the unsplit step, so it
-    equals the generic loop to the rows test's tolerance: states, buffers, weights, the
-    accumulators and ``ctrl.last``; a frozen robot of the second shard keeps its weights
+@pytest.fixture
+def two_threads():
+    """torch on 2 threads for the test (the shards' workers are read from it)."""
+    t = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(t)
+
+
+def test_sharded_rows_loop_equals_the_generic_loop(two_threads):
+    """The rows loop split into 3 shards of 2 robots on 2 workers (each shard's loop on
+    one thread, worker 0 running shards 0 and 2 one after the other, worker 1 shard 1 at
+    the same time) does each robot's operations of the unsplit step, so it equals the
+    generic loop to the rows test's tolerance: states, buffers, weights, the
+    accumulators and ``ctrl.last``; a frozen robot of the third shard keeps its weights
     bit for bit; the constant history is each shard's own (a delay of 50 steps).  The
     second call runs the shards in the pool (the first, which compiles, in turn).  The
     loop writes the recorder's samples (every 10 steps, 2 robots in detail: in shard 0)
@@ -329,7 +339,8 @@ def test_sharded_rows_loop_equals_the_generic_loop():
         s.controller.diverged_mask = torch.tensor([True, True, True, True, False, True])
     w0 = [b.controller.critic.weight[4].clone(), b.controller.actor.weight[4].clone()]
     rec_a, rec_b = _recorder(a, 10, 21, 2), _recorder(b, 10, 21, 2)
-    fused = FusedLoop(b, compile=True, layout="rows", shards=2)
+    fused = FusedLoop(b, compile=True, layout="rows", shards=3)
+    assert fused.workers == 2
     energy, max_u = torch.zeros(6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
     e_ref, m_ref = _generic_steps(a, 200, rec_a)
     fused.advance(77, energy, max_u, rec_b)
@@ -337,7 +348,7 @@ def test_sharded_rows_loop_equals_the_generic_loop():
     assert fused._samples_in_loop(rec_b) and rec_b.k == 8
     assert torch.isnan(rec_b.data["err"][8:-1]).all()  # no slot past the last sample
     fused.advance(123, energy, max_u, rec_b)
-    assert fused.shards == 2 and fused._rows_loop and fused._pool is not None
+    assert fused.shards == 3 and fused._rows_loop and fused._pool is not None
     assert_same_run(a, b, 1e-10)
     _assert_same_records(rec_a, rec_b, 1e-10)
     torch.testing.assert_close(energy, e_ref, rtol=1e-9, atol=1e-12)
@@ -350,11 +361,19 @@ def test_sharded_loop_reads_weights_changed_between_calls():
     """A shard steps on its own copies of the weights and the window of rewards
     (``_views_of_shards``), copied in before each call and back after it: weights and
     rewards written in place between two calls (a reset of one robot, a scaled critic)
-    are the ones the next call steps from, as in the generic loop."""
+    are the ones the next call steps from, as in the generic loop.  On one thread the
+    two shards run one after the other in the caller's thread (no pool)."""
     a, b = _pair(batch=6, delay=0.05)
-    fused = FusedLoop(b, compile=True, layout="rows", shards=2)
+    t = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        fused = FusedLoop(b, compile=True, layout="rows", shards=2)
+    finally:
+        torch.set_num_threads(t)
+    assert fused.workers == 1
     fused.advance(40)
-    fused.advance(40)  # (the pool's call)
+    fused.advance(40)  # (the calls after the compiling one)
+    assert fused._pool is None
     _generic_steps(a, 80)
     for s in (a, b):
         c = s.controller
@@ -370,7 +389,7 @@ def test_sharded_loop_reads_weights_changed_between_calls():
     )
 
 
-def test_a_failing_shard_is_waited_for_and_raised():
+def test_a_failing_shard_is_waited_for_and_raised(two_threads):
     """When one shard's call raises, ``advance`` returns only after every shard's call
     has ended (none goes on writing the run's tensors), then raises the error."""
     import threading
@@ -379,13 +398,13 @@ def test_a_failing_shard_is_waited_for_and_raised():
     fused = FusedLoop(torch_loop(16, "cpu", torch.float64), compile=True, shards=2)
     ended = []
 
-    def fake(n, stop, x, *rest):  # shard 0 returns at once, shard 1 fails late
+    def fake(n, stop, flat, *rest):  # shard 0 returns at once, shard 1 fails late
         if threading.current_thread().name.startswith("ftadp-shard"):
             time.sleep(0.2)
             ended.append("shard 1")
             raise RuntimeError("shard 1 failed")
         ended.append("shard 0")
-        return (stop, x, *rest[-2])  # (rest: the inputs, the carry's seeds, no samples)
+        return stop
 
     fused._rows_fns["loop"], fused._pending = fake, None  # as if compiled
     with pytest.raises(RuntimeError, match="shard 1 failed"):
@@ -398,9 +417,17 @@ def test_shard_choice_and_errors():
     sim = torch_loop(2 * m, "cpu", torch.float64)
     f = FusedLoop(sim, compile=True)
     assert f.shards == (2 if torch.get_num_threads() >= 2 else 1)  # 2m robots: 2 at most
-    # the most shards up to the threads that split the batch evenly, >= m robots each
-    cases = [((2 * m, 2), 2), ((2 * m, 4), 2), ((16 * m, 16), 16), ((12 * m, 16), 12)]
-    cases += [((2 * m + 1, 2), 1), ((m, 2), 1), ((2 * m, 1), 1)]
+    assert f.workers == f.shards
+    # the most workers up to the threads that split the batch evenly, >= m robots each
+    # (B <= 256: one block per worker) ...
+    assert (m, FusedLoop.SHARD_MAX_ROBOTS) == (64, 256)  # (the cases below are for these)
+    cases = [((128, 2), 2), ((128, 4), 2), ((1024, 16), 16), ((768, 16), 12)]
+    cases += [((129, 2), 1), ((64, 2), 1), ((128, 1), 1), ((256, 1), 1)]
+    # ... then the fewest even blocks (a multiple of the workers, >= m robots each) of at
+    # most 256 robots each: 4096 robots on 2 threads in 16 blocks of 256, on 1 in 16;
+    # 1536 = 6 x 256; 1030 = 10 x 103; 1202 = 2 x 601 (no even split below 601 but 1)
+    cases += [((4096, 2), 16), ((4096, 1), 16), ((1536, 2), 6), ((1536, 4), 8)]
+    cases += [((1030, 2), 10), ((1202, 2), 2), ((1202, 1), 2), ((257, 1), 1)]
     assert [f._shards_of(None, B, T) for (B, T), _ in cases] == [s for _, s in cases]
     assert FusedLoop(sim, compile=True, shards=1).shards == 1
     assert FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True).shards == 1  # 4 < m

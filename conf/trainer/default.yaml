@@ -14,7 +14,7 @@ x0_spread: 0.0       # each robot adds U(-s, s) per state
 num_threads: null     # torch threads; null = 1 below 256 robots
 backend: auto         # auto (fused where supported) | eager | fused | compiled
 compile_chunk: 5      # steps per torch.compile graph of the batch layout (backend=compiled on a GPU, under 16 robots; cached)
-shards: null          # robots split into blocks run in parallel threads (compiled, cpu); null = one per thread from 64 robots each
+shards: null          # blocks of robots (compiled, cpu), run by the torch threads at a time; null = a worker per thread from 64 robots each, blocks of <= 256
 progress: true
 figures: true
 divergence_threshold: 1.0e6
