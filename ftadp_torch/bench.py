@@ -100,7 +100,11 @@ def time_torch(
         unit, loop = 1, None
     else:
         loop = FusedLoop(
-            sim, compile=backend == "compiled", chunk=chunk, shards=shards if batch > 1 else None
+            sim,
+            compile=backend == "compiled",
+            chunk=chunk,
+            shards=shards if batch > 1 else None,
+            call_steps=call_steps,
         )
         layout = loop.layout
         unit = chunk if backend == "compiled" and layout == "batch" else call_steps

@@ -205,7 +205,10 @@ class FusedLoop:
     :attr:`SHARD_MIN_ROBOTS` robots (below that a block's call costs more in the
     threads' hand-over than it saves), then as many blocks per worker as bring a block
     to at most :attr:`SHARD_MAX_ROBOTS` robots (a block's arrays then stay in the core's
-    cache for its ``k`` steps), splitting evenly and keeping :attr:`SHARD_MIN_ROBOTS`.
+    cache for its ``k`` steps), splitting evenly and keeping :attr:`SHARD_MIN_ROBOTS`;
+    the blocks only where the calls are of :attr:`BLOCK_MIN_STEPS` steps or more
+    (``call_steps``: the ``k`` the caller mostly advances by, the trainer's
+    ``log_every``).
     """
 
     #: on a GPU, the smallest batch for which ``layout="auto"`` takes the robots-innermost
@@ -228,6 +231,12 @@ class FusedLoop:
     #: 16 / 32 blocks: 0.307 / 0.254 / 0.239 / 0.237; 2 threads, 2 / 8 / 16 / 32
     #: blocks: 0.172 / 0.151 / 0.149 / 0.154)
     SHARD_MAX_ROBOTS = 256
+    #: the fewest steps per call (``call_steps``) for which ``shards=None`` cuts the
+    #: workers' robots into blocks of :attr:`SHARD_MAX_ROBOTS`: each block's call has its
+    #: own fixed cost (~100 us), which the cache repays over enough steps (2 threads,
+    #: median us per robot-step, 2 blocks vs 16 at 4096 robots: 100 steps per call 0.172
+    #: vs 0.149; 10 steps 0.251 vs 0.301; 1024 robots in 2 vs 4, 10 steps: 0.29 vs 0.34)
+    BLOCK_MIN_STEPS = 50
 
     def __init__(
         self,
@@ -237,6 +246,7 @@ class FusedLoop:
         chunk: int = 10,
         layout: str = "auto",
         shards: int | None = None,
+        call_steps: int = 100,
     ) -> None:
         why = self.supports(sim)
         if why:
@@ -332,8 +342,10 @@ class FusedLoop:
         self._out_rows = (N, m, nz, 1, 1, m, 1)
         if layout == "rows":
             self._relayout()
+        if isinstance(call_steps, bool) or not isinstance(call_steps, int) or call_steps < 1:
+            raise ValueError(f"call_steps must be an int >= 1, got {call_steps!r}")
         threads = max(1, torch.get_num_threads())
-        self.shards = self._shards_of(shards, x.shape[0], threads)
+        self.shards = self._shards_of(shards, x.shape[0], threads, call_steps)
         #: the threads that run the blocks at a time (the caller's and a pool's)
         self.workers = min(self.shards, threads)
         self._pool: ThreadPoolExecutor | None = None
@@ -350,13 +362,16 @@ class FusedLoop:
             # cores: B = 256: 202 vs 269; 512: 350 vs 447; 1024: 640 vs 527, the other way)
             self.options["cpp.threads"] = 1
 
-    def _shards_of(self, shards: int | None, batch: int, threads: int) -> int:
+    def _shards_of(
+        self, shards: int | None, batch: int, threads: int, call_steps: int = 100
+    ) -> int:
         """The number of blocks the CPU rows loop splits the robots into (1: no split).
         ``shards=None``: the most workers ``w``, up to ``threads``, that split the batch
-        evenly into blocks of at least :attr:`SHARD_MIN_ROBOTS` robots, then the fewest
-        blocks, a multiple of ``w`` that splits the batch evenly into blocks of that many
-        robots or more, whose blocks have at most :attr:`SHARD_MAX_ROBOTS` robots (else
-        the most such blocks); an int is taken as given."""
+        evenly into blocks of at least :attr:`SHARD_MIN_ROBOTS` robots; then, for calls
+        of at least :attr:`BLOCK_MIN_STEPS` steps (``call_steps``), the fewest blocks, a
+        multiple of ``w`` that splits the batch evenly into blocks of that many robots or
+        more, whose blocks have at most :attr:`SHARD_MAX_ROBOTS` robots (else the most
+        such blocks); an int is taken as given."""
         can = self.layout == "rows" and self._rows_loop
         if shards is None:
             if not can:
@@ -365,6 +380,8 @@ class FusedLoop:
             w = max(1, int(threads))
             while w > 1 and (batch % w or batch // w < lo):
                 w -= 1
+            if call_steps < self.BLOCK_MIN_STEPS:
+                return w
             even = [s for s in range(w, batch // lo + 1, w) if batch % s == 0] or [1]
             return next((s for s in even if batch // s <= self.SHARD_MAX_ROBOTS), even[-1])
         if isinstance(shards, bool) or not isinstance(shards, int) or shards < 1:

@@ -464,9 +464,15 @@ def _backend(cfg: DictConfig, sim: Simulator):
         raise ConfigError("trainer.backend", want, f"not for this run: {why}; use eager or auto")
     compiled = want == "compiled"
     shards = cfg.trainer.get("shards")
+    t = cfg.trainer
     try:
         fused = FusedLoop(
-            sim, compile=compiled, chunk=int(cfg.trainer.compile_chunk), shards=shards
+            sim,
+            compile=compiled,
+            chunk=int(t.compile_chunk),
+            shards=shards,
+            # the training loop's calls: one per interval between logs and checkpoints
+            call_steps=math.gcd(int(t.log_every), int(t.checkpoint_every or t.log_every)),
         )
     except ValueError as e:  # shards the loop cannot take (a small batch, no loop of steps)
         if shards is None:

@@ -429,6 +429,14 @@ def test_shard_choice_and_errors():
     cases += [((4096, 2), 16), ((4096, 1), 16), ((1536, 2), 6), ((1536, 4), 8)]
     cases += [((1030, 2), 10), ((1202, 2), 2), ((1202, 1), 2), ((257, 1), 1)]
     assert [f._shards_of(None, B, T) for (B, T), _ in cases] == [s for _, s in cases]
+    # calls of fewer than BLOCK_MIN_STEPS steps: one block per worker (a block's call
+    # costs more than the cache saves over a few steps)
+    few = FusedLoop.BLOCK_MIN_STEPS
+    assert f._shards_of(None, 4096, 2, few) == 16 and f._shards_of(None, 4096, 2, few - 1) == 2
+    assert f._shards_of(None, 4096, 1, 10) == 1 and f._shards_of(8, 4096, 2, 10) == 8
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="call_steps must be an int >= 1"):
+            FusedLoop(sim, compile=True, call_steps=bad)
     assert FusedLoop(sim, compile=True, shards=1).shards == 1
     assert FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True).shards == 1  # 4 < m
     with pytest.raises(ValueError, match="must divide the batch"):
@@ -503,6 +511,22 @@ def test_trainer_backends_agree_and_report(tmp_path):
         proc = ftadp_train(tmp_path / "bad", *bad, *common, check=False)
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and key in lines[0], proc.stderr
+
+
+def test_trainer_blocks_follow_its_calls(two_threads):
+    """The trainer calls the loop once per interval between logs and checkpoints, and
+    tells the loop so: 1024 robots on 2 threads in 4 blocks at 100 steps per call, in 2
+    (one per worker) where checkpoints every 30 steps cut the calls to 10 steps."""
+    from omegaconf import OmegaConf
+
+    from ftadp_torch.train import _backend
+
+    sim = torch_loop(1024, "cpu", torch.float64)
+    for ck, shards in ((0, 4), (30, 2)):
+        t = {"backend": "compiled", "compile_chunk": 5, "shards": None, "log_every": 100}
+        cfg = OmegaConf.create({"trainer": {**t, "checkpoint_every": ck}})
+        fused, backend = _backend(cfg, sim)
+        assert backend == "compiled" and (fused.shards, fused.workers) == (shards, 2)
 
 
 def test_trainer_compiled_rows_record_inside_the_loop(tmp_path):
