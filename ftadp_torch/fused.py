@@ -731,7 +731,8 @@ class FusedLoop:
         views of one (which the loop refuses as aliased inputs).  ``smp`` is ``None`` or
         the recorder's series that the loop writes as it goes (:meth:`_sample_rows`);
         returns ``stop``."""
-        N = self.sim.x.shape[1]
+        # an int: the graph guards on nothing of sim.x (its strides change after a call)
+        N = self._out_rows[0]
 
         def cond(i):
             return i < stop

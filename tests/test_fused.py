@@ -189,7 +189,8 @@ def test_rows_layout_equals_the_generic_loop(case):
     """The compiled robots-innermost loop (77 and 123 steps, one call each) equals the
     generic loop to the tolerance derived in test_compiled_chunks_equal_the_generic_loop
     (b = 1, 0.2 s); the run's tensors keep their [B, ...] shapes and values, and the
-    generic step goes on from them."""
+    generic step goes on from them.  The second call reuses the first's graph (a
+    recompilation, from what the first call changed, would cost seconds per run)."""
     kw, accumulate = ROWS_CASES[case]
     kw = dict(kw)
     B = kw.pop("batch", 3)
@@ -202,7 +203,8 @@ def test_rows_layout_equals_the_generic_loop(case):
     max_u = torch.zeros(B, dtype=torch.float64) if accumulate else None
     e_ref, m_ref = _generic_steps(a, 200)
     fused.advance(77, energy, max_u)
-    fused.advance(123, energy, max_u)
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        fused.advance(123, energy, max_u)
     assert_same_run(a, b, 1e-10)
     if accumulate:
         torch.testing.assert_close(energy, e_ref, rtol=1e-9, atol=1e-12)
@@ -347,7 +349,8 @@ def test_sharded_rows_loop_equals_the_generic_loop(two_threads):
     assert fused._pool is None  # the compiling call: the shards in turn
     assert fused._samples_in_loop(rec_b) and rec_b.k == 8
     assert torch.isnan(rec_b.data["err"][8:-1]).all()  # no slot past the last sample
-    fused.advance(123, energy, max_u, rec_b)
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        fused.advance(123, energy, max_u, rec_b)
     assert fused.shards == 3 and fused._rows_loop and fused._pool is not None
     assert_same_run(a, b, 1e-10)
     _assert_same_records(rec_a, rec_b, 1e-10)
