@@ -123,9 +123,7 @@ class TrainerConfig:
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
     compile_chunk: int = 5  # steps per compiled graph (backend=compiled)
-    shards: int | None = (
-        None  # blocks of robots, run by the torch threads (compiled, CPU); None = auto
-    )
+    shards: int | None = None  # blocks of robots on the torch threads (compiled, CPU)
     progress: bool = True
     figures: bool = True
     divergence_threshold: float = 1e6

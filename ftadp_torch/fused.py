@@ -218,10 +218,11 @@ class FusedLoop:
     ROWS_MIN_BATCH = 16
     #: below this batch the robots-innermost step runs on one CPU thread (unsharded)
     ROWS_THREADED_BATCH = 1024
-    #: the fewest robots per shard that ``shards=None`` splits a batch into (2 cores, us
-    #: per robot-step, 2 shards vs 1, each shard with its own weights; 100 steps per
-    #: call: B = 32: 0.83 vs 0.94, 64: 0.57-0.63 vs 0.73-0.75, 128: 0.45 vs 0.64; 10
-    #: steps per call, where a call's cost counts more: B = 64: 1.52 vs 1.14, 128: 0.95
+    #: the fewest robots per shard that ``shards=None`` splits a batch into (us per
+    #: robot-step, 2 shards vs 1, each shard with its own weights, 100 steps per call;
+    #: a 2-core Intel Xeon: B = 64: 0.33 vs 0.30, 128: 0.18 vs 0.23; a 2-core AMD EPYC:
+    #: B = 32: 0.83 vs 0.94, 64: 0.57-0.63 vs 0.73-0.75, 128: 0.45 vs 0.64, and at 10
+    #: steps per call, where a call's cost counts more, B = 64: 1.52 vs 1.14, 128: 0.95
     #: vs 0.85; the trainer calls the loop once per ``log_every``, 100 steps)
     SHARD_MIN_ROBOTS = 64
     #: the most robots per block that ``shards=None`` leaves (more blocks per worker
@@ -233,7 +234,7 @@ class FusedLoop:
     SHARD_MAX_ROBOTS = 256
     #: the fewest steps per call (``call_steps``) for which ``shards=None`` cuts the
     #: workers' robots into blocks of :attr:`SHARD_MAX_ROBOTS`: each block's call has its
-    #: own fixed cost (~100 us), which the cache repays over enough steps (2 threads,
+    #: own fixed cost (~100-150 us), which the cache repays over enough steps (2 threads,
     #: median us per robot-step, 2 blocks vs 16 at 4096 robots: 100 steps per call 0.172
     #: vs 0.149; 10 steps 0.251 vs 0.301; 1024 robots in 2 vs 4, 10 steps: 0.29 vs 0.34)
     BLOCK_MIN_STEPS = 50
