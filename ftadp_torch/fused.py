@@ -359,8 +359,9 @@ class FusedLoop:
             self.options["cpp.threads"] = 1
         elif layout == "rows" and x.device.type == "cpu" and x.shape[0] < self.ROWS_THREADED_BATCH:
             # a step of a few hundred robots is shorter than the hand-offs of its ~20
-            # parallel loops between threads: one thread (us per step, 1 vs 2 threads, 2
-            # cores: B = 256: 202 vs 269; 512: 350 vs 447; 1024: 640 vs 527, the other way)
+            # parallel loops between threads: one thread (us per step, 1 vs 2 threads, a
+            # 2-core AMD EPYC: B = 256: 202 vs 269; 512: 350 vs 447; 1024: 640 vs 527,
+            # the other way)
             self.options["cpp.threads"] = 1
 
     def _shards_of(
@@ -972,7 +973,7 @@ class FusedLoop:
         the border, where one core's prefetching reaches into the other's half): at 128
         robots per shard (1 KiB a row) that made each shard's loop 30-40 %
         slower than alone; with these arrays apart, nearly as fast as one alone
-        (``FusedLoop`` rows, 2 shards of 128 robots on 2 cores, us per robot and step:
+        (``FusedLoop`` rows, 2 shards of 128 robots on a 2-core AMD EPYC, us per robot-step:
         0.89 shared, 0.70-0.75 own copies, 0.67 all tensors apart, 0.63-0.66 one shard
         alone).  The history rings stay columns: a step touches a few of their rows."""
         key = (self._rows_key, id(live), id(energy), id(max_u), None if smp is None else id(smp[0]))
