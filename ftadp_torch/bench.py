@@ -12,9 +12,11 @@ import argparse
 import itertools
 import json
 import math
+import os
 import platform
 import resource
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -315,26 +317,58 @@ def time_numpy(steps: int, repeats: int = 1) -> dict:
     }
 
 
+def _int_at_least(lo: int):
+    """An argparse type: an int ``>= lo``; anything else is refused in one line that
+    names the option and the range."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an int >= {lo}, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be an int >= {lo}, got {v}")
+        return v
+
+    return parse
+
+
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--sizes", type=int, nargs="+", default=[16, 256, 4096])
-    p.add_argument("--steps", type=int, default=1000, help="timed steps for one robot")
-    p.add_argument("--batch-steps", type=int, default=200, help="timed steps for the batches")
-    p.add_argument(
-        "--repeats", type=int, default=3, help="timed runs per row; the best is reported"
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--sizes",
+        type=_int_at_least(1),
+        nargs="+",
+        default=[16, 256, 4096],
+        help="the batches (robots) timed besides one robot",
+    )
+    p.add_argument("--steps", type=_int_at_least(1), default=1000, help="timed steps, one robot")
+    p.add_argument(
+        "--batch-steps", type=_int_at_least(1), default=200, help="timed steps, the batches"
+    )
+    p.add_argument(
+        "--repeats", type=_int_at_least(1), default=3, help="timed runs a row; the best counts"
+    )
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument(
+        "--threads",
+        type=_int_at_least(1),
+        default=None,
+        help="torch threads (%(default)s: torch's own count)",
+    )
     p.add_argument(
         "--backends",
         nargs="+",
         default=["eager", "fused", "compiled"],
         choices=["eager", "fused", "compiled"],
+        help="the torch loops to time",
     )
     p.add_argument(
         "--compile-chunk",
-        type=int,
+        type=_int_at_least(0),
         default=5,
         help="steps per compiled graph of the batch layout (one robot on a GPU; a CPU runs "
         "the robots-innermost loop at every size); 0 = skip the compiled rows; compiled on "
@@ -342,29 +376,35 @@ def main(argv=None) -> None:
     )
     p.add_argument(
         "--call-steps",
-        type=int,
+        type=_int_at_least(1),
         default=100,
         help="steps per call of the compiled robots-innermost loop (the trainer makes one "
-        "call per trainer.log_every steps, default 100)",
+        "call per trainer.log_every steps, 100 by default)",
     )
     p.add_argument(
         "--record-every",
-        type=int,
+        type=_int_at_least(0),
         default=0,
         help="steps between the samples the fused loops record as the trainer's do "
-        "(trainer.record_every: 10); default 0: no samples, the loop alone as the NumPy "
-        "baseline",
+        "(trainer.record_every: 10); 0: no samples, the loop alone as the NumPy baseline",
     )
     p.add_argument(
         "--shards",
-        type=int,
+        type=_int_at_least(1),
         default=None,
         help="shards (blocks of robots) of the compiled robots-innermost loop on a CPU for "
-        "the --sizes, run by the torch threads (default: the loop's choice, a worker per "
+        "the --sizes, run by the torch threads (%(default)s: the loop's choice, a worker per "
         "thread from 64 robots each, blocks of at most 256; 1 = one loop)",
     )
-    p.add_argument("--json", default="bench.json")
+    p.add_argument("--json", default="bench.json", help="where the figures go (JSON)")
     a = p.parse_args(argv)
+    out = Path(a.json)
+    try:  # before any timing: a path that cannot be written fails now, not at the end
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        p.error(f"--json {a.json}: cannot make its folder ({e.strerror})")
+    if out.is_dir() or not os.access(out.parent, os.W_OK):
+        p.error(f"--json {a.json}: not a file this user can write")
     from .config import ConfigError, check_device
 
     try:
@@ -381,14 +421,6 @@ def main(argv=None) -> None:
         "dtype": a.dtype,
         "torch": torch.__version__,
     }
-    if a.repeats < 1:
-        p.error(f"--repeats must be >= 1, got {a.repeats}")
-    if a.call_steps < 1:
-        p.error(f"--call-steps must be >= 1, got {a.call_steps}")
-    if a.record_every < 0:
-        p.error(f"--record-every must be >= 0 (0 = no samples), got {a.record_every}")
-    if a.shards is not None and a.shards < 1:
-        p.error(f"--shards must be >= 1, got {a.shards}")
     if a.shards is not None and "compiled" in a.backends:
         if any(b % a.shards for b in a.sizes):
             p.error(f"--shards {a.shards} must divide every size of --sizes {a.sizes}")
@@ -453,9 +485,8 @@ def main(argv=None) -> None:
             "(a floor under every compiled call)"
         )
     print(f"peak RSS {results['peak_rss_MiB']:.0f} MiB")
-    with open(a.json, "w") as f:
-        json.dump(results, f, indent=2)
-    print(f"wrote {a.json}")
+    out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -47,6 +47,8 @@ def test_compiled_call_floor_is_a_positive_time():
 
 
 BAD = [["--repeats", "0"], ["--call-steps", "0"], ["--shards", "0"], ["--record-every", "-1"]]
+BAD += [["--sizes", "16", "0"], ["--sizes", "x"], ["--steps", "0"], ["--batch-steps", "-2"]]
+BAD += [["--threads", "0"], ["--compile-chunk", "-1"], ["--json", "/proc/none/b.json"]]
 BAD += [["--shards", "3", "--sizes", "16", "256"], ["--device", "tpu"]]
 if torch.cuda.is_available():  # (else "--device cuda" is refused as a device)
     BAD += [["--shards", "2", "--device", "cuda"]]
@@ -59,3 +61,10 @@ def test_bench_refuses_bad_counts(bad, capsys):
     with pytest.raises(SystemExit) as e:
         main(bad)
     assert e.value.code == 2 and bad[0] in capsys.readouterr().err
+
+
+def test_bench_refuses_a_folder_for_its_json(tmp_path, capsys):
+    # refused before any timing (a path that cannot be written fails at once)
+    with pytest.raises(SystemExit) as e:
+        main(["--json", str(tmp_path), "--backends", "eager", "--sizes", "2"])
+    assert e.value.code == 2 and "--json" in capsys.readouterr().err
