@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from .bases import PolynomialBasis
+from .config import ConfigError, check_device, int_at_least
 from .controller import FTADPController
 from .networks import Actor, Critic
 from .sim import Simulator
@@ -317,45 +318,29 @@ def time_numpy(steps: int, repeats: int = 1) -> dict:
     }
 
 
-def _int_at_least(lo: int):
-    """An argparse type: an int ``>= lo``; anything else is refused in one line that
-    names the option and the range."""
-
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an int >= {lo}, got {text!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"must be an int >= {lo}, got {v}")
-        return v
-
-    return parse
-
-
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
     p.add_argument(
         "--sizes",
-        type=_int_at_least(1),
+        type=int_at_least(1),
         nargs="+",
         default=[16, 256, 4096],
         help="the batches (robots) timed besides one robot",
     )
-    p.add_argument("--steps", type=_int_at_least(1), default=1000, help="timed steps, one robot")
+    p.add_argument("--steps", type=int_at_least(1), default=1000, help="timed steps, one robot")
     p.add_argument(
-        "--batch-steps", type=_int_at_least(1), default=200, help="timed steps, the batches"
+        "--batch-steps", type=int_at_least(1), default=200, help="timed steps, the batches"
     )
     p.add_argument(
-        "--repeats", type=_int_at_least(1), default=3, help="timed runs a row; the best counts"
+        "--repeats", type=int_at_least(1), default=3, help="timed runs a row; the best counts"
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     p.add_argument(
         "--threads",
-        type=_int_at_least(1),
+        type=int_at_least(1),
         default=None,
         help="torch threads (%(default)s: torch's own count)",
     )
@@ -368,7 +353,7 @@ def main(argv=None) -> None:
     )
     p.add_argument(
         "--compile-chunk",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=5,
         help="steps per compiled graph of the batch layout (one robot on a GPU; a CPU runs "
         "the robots-innermost loop at every size); 0 = skip the compiled rows; compiled on "
@@ -376,21 +361,21 @@ def main(argv=None) -> None:
     )
     p.add_argument(
         "--call-steps",
-        type=_int_at_least(1),
+        type=int_at_least(1),
         default=100,
         help="steps per call of the compiled robots-innermost loop (the trainer makes one "
         "call per trainer.log_every steps, 100 by default)",
     )
     p.add_argument(
         "--record-every",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=0,
         help="steps between the samples the fused loops record as the trainer's do "
         "(trainer.record_every: 10); 0: no samples, the loop alone as the NumPy baseline",
     )
     p.add_argument(
         "--shards",
-        type=_int_at_least(1),
+        type=int_at_least(1),
         default=None,
         help="shards (blocks of robots) of the compiled robots-innermost loop on a CPU for "
         "the --sizes, run by the torch threads (%(default)s: the loop's choice, a worker per "
@@ -405,7 +390,6 @@ def main(argv=None) -> None:
         p.error(f"--json {a.json}: cannot make its folder ({e.strerror})")
     if out.is_dir() or not os.access(out.parent, os.W_OK):
         p.error(f"--json {a.json}: not a file this user can write")
-    from .config import ConfigError, check_device
 
     try:
         check_device("--device", a.device)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from .config import int_at_least
 from .sweep import tabulate, to_csv, to_markdown
 
 METRICS = (
@@ -68,7 +69,8 @@ def plot(sweep: Path, rows, path: Path) -> None:
 
 def write(sweep: Path, metrics=METRICS) -> str:
     """Table (md, csv) and plot of a comparison sweep; returns the markdown."""
-    rows = tabulate(sweep, metrics, ["controller"])
+    # (the plot's right panel is the tail RMS, whichever metrics the table shows)
+    rows = tabulate(sweep, tuple(dict.fromkeys((*metrics, "rms_error_tail"))), ["controller"])
     md = to_markdown(rows, metrics)
     (sweep / "comparison.md").write_text(md)
     to_csv(rows, sweep / "comparison.csv", metrics)
@@ -84,7 +86,9 @@ def main(argv=None) -> None:
     )
     p.add_argument("--controllers", default=None, help="e.g. ftadp,pi,lqr (default: all six)")
     p.add_argument("--seeds", default=None, help="e.g. 0,1,2 (default: the experiment's)")
-    p.add_argument("--jobs", type=int, default=1, help="parallel jobs (joblib launcher)")
+    p.add_argument(
+        "--jobs", type=int_at_least(1), default=1, help="parallel jobs (joblib launcher)"
+    )
     p.add_argument("--table-only", action="store_true", help="only tabulate an existing sweep")
     p.add_argument(
         "--metrics", nargs="+", default=list(METRICS), help="metrics.json keys (dotted for nested)"
@@ -99,7 +103,7 @@ def main(argv=None) -> None:
         run_sweep(out, a.controllers, a.seeds, a.jobs, a.overrides)
     try:
         md = write(out, tuple(a.metrics))
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:
         p.error(str(e))
     print(md, end="")
     print(f"wrote {out / 'comparison.md'}, comparison.csv and comparison.png")

@@ -6,6 +6,7 @@ Every check raises :class:`ConfigError` with the key, the value and what is allo
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -372,3 +373,19 @@ def check_device(key: str, name: str) -> torch.device:
     if dev.type not in ("cpu", "cuda"):
         raise ConfigError(key, name, "must be 'cpu' or 'cuda[:k]'")
     return dev
+
+
+def int_at_least(lo: int):
+    """An argparse ``type`` for the command lines' counts: an int ``>= lo``; anything else
+    is refused in one line that names the option and the range."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an int >= {lo}, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be an int >= {lo}, got {v}")
+        return v
+
+    return parse

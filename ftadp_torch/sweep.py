@@ -33,6 +33,22 @@ def _get(m: dict, key: str):
     return None
 
 
+def _number_keys(m: dict) -> list[str]:
+    """The keys of a ``metrics.json`` that hold a number (or ``null``: a settling time
+    never reached), nested ones dotted (``settling_time.0.05``)."""
+    keys = []
+    for k, v in m.items():
+        if isinstance(v, dict):
+            keys += [f"{k}.{s}" for s, w in v.items() if w is None or _is_number(w)]
+        elif v is None or _is_number(v):
+            keys.append(k)
+    return keys
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 def collect(sweep_dir: Path) -> list[tuple[dict, dict]]:
     """``(overrides, metrics)`` of every job below ``sweep_dir``."""
     jobs = []
@@ -52,18 +68,41 @@ def _mean_std(vals: list[float]) -> tuple[float, float]:
     return mu, sd
 
 
-def tabulate(sweep_dir: Path, metrics=DEFAULT_METRICS, group_by: list[str] | None = None):
-    """Rows ``(setting, n_jobs, {metric: (mean, std, n)})``, one per distinct setting."""
+def tabulate(sweep_dir: Path, metrics=None, group_by: list[str] | None = None):
+    """Rows ``(setting, n_jobs, {metric: (mean, std, n)})``, one per distinct setting:
+    the mean and sample standard deviation of the ``n`` jobs with a finite value.
+
+    ``metrics``: ``metrics.json`` keys (nested ones dotted); each must be a number in
+    some job (a typo is an error that lists the keys there are).  ``None``: those of
+    :data:`DEFAULT_METRICS` that the jobs have.  ``group_by``: override keys (``None``:
+    those that vary across the jobs, the seed left out); each must be overridden in some
+    job."""
     jobs = collect(sweep_dir)
     if not jobs:
         raise FileNotFoundError(f"no metrics.json below {sweep_dir}")
+    # a key that no job has is a typo, not a column of n/a (a job may lack one: n/a)
+    known = sorted({k for _, m in jobs for k in _number_keys(m)})
+    if metrics is None:
+        metrics = [k for k in DEFAULT_METRICS if k in known]
+    unknown = [k for k in metrics if k not in known]
+    if unknown:
+        raise ValueError(
+            f"no job's metrics.json has the number {', '.join(unknown)}; "
+            f"the keys it has: {', '.join(known)}"
+        )
+    values: dict[str, set] = defaultdict(set)
+    for ov, _ in jobs:
+        for k, v in ov.items():
+            values[k].add(v)
     if group_by is None:  # the override keys that vary across jobs, the seed left out
-        values: dict[str, set] = defaultdict(set)
-        for ov, _ in jobs:
-            for k, v in ov.items():
-                values[k].add(v)
         group_by = sorted(
             k for k, v in values.items() if len(v) > 1 and not any(k.startswith(p) for p in IGNORED)
+        )
+    elif any(k not in values for k in group_by):
+        bad = [k for k in group_by if k not in values]
+        raise ValueError(
+            f"no job overrides {', '.join(bad)}; the jobs override: "
+            f"{', '.join(sorted(values)) or 'nothing'}"
         )
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for ov, m in jobs:
@@ -82,7 +121,13 @@ def tabulate(sweep_dir: Path, metrics=DEFAULT_METRICS, group_by: list[str] | Non
     return rows
 
 
-def to_markdown(rows, metrics=DEFAULT_METRICS) -> str:
+def columns(rows) -> list[str]:
+    """The metrics of :func:`tabulate`'s rows, in order."""
+    return list(rows[0][2]) if rows else []
+
+
+def to_markdown(rows, metrics=None) -> str:
+    metrics = columns(rows) if metrics is None else metrics
     setting_keys = list(rows[0][0]) if rows else []
     head = setting_keys + ["jobs"] + list(metrics)
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -96,7 +141,8 @@ def to_markdown(rows, metrics=DEFAULT_METRICS) -> str:
     return "\n".join(lines) + "\n"
 
 
-def to_csv(rows, path: Path, metrics=DEFAULT_METRICS) -> None:
+def to_csv(rows, path: Path, metrics=None) -> None:
+    metrics = columns(rows) if metrics is None else metrics
     setting_keys = list(rows[0][0]) if rows else []
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -112,7 +158,14 @@ def to_csv(rows, path: Path, metrics=DEFAULT_METRICS) -> None:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("sweep_dir", type=Path)
-    p.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS))
+    p.add_argument(
+        "--metrics",
+        nargs="+",
+        default=None,
+        help="metrics.json keys, nested ones dotted (default: those of "
+        + ", ".join(DEFAULT_METRICS)
+        + " that the jobs have)",
+    )
     p.add_argument(
         "--group-by",
         nargs="+",
@@ -123,12 +176,12 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     try:
         rows = tabulate(a.sweep_dir, a.metrics, a.group_by)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:
         p.error(str(e))
-    md = to_markdown(rows, a.metrics)
+    md = to_markdown(rows)
     out = a.out or (a.sweep_dir / "summary")
     Path(f"{out}.md").write_text(md)
-    to_csv(rows, Path(f"{out}.csv"), a.metrics)
+    to_csv(rows, Path(f"{out}.csv"))
     print(md, end="")
     print(f"wrote {out}.md and {out}.csv")
 

@@ -252,3 +252,11 @@ def test_lqr_init_needs_a_quadratic_basis():
     cfg = validate(_compose("controller=asymptotic_l1zero", "basis@critic_basis=rbf"))
     with pytest.raises(ConfigError, match=r"controller\.critic_init\.init"):
         build(cfg)
+
+
+def test_comparison_refuses_bad_jobs(capsys):
+    from ftadp_torch.compare import main
+
+    with pytest.raises(SystemExit) as e:  # refused before any job runs
+        main(["--jobs", "0", "--out", "/nonexistent/cmp"])
+    assert e.value.code == 2 and "--jobs" in capsys.readouterr().err
