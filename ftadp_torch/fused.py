@@ -50,6 +50,12 @@ across runs; the first call pays the compilation, which ``ftadp-bench`` and
   barrier after each of a step's ~20 loops, which costs more than the work of a few
   hundred robots; shards never meet inside a call, only at its end.
 
+Tried on the rows loop, no faster (a 2-core AMD EPYC): glibc ``mallopt`` and a larger
+thread cache, inductor's ``memory_planning`` (the compiled loop crashes),
+``aggressive_fusion``, two steps per loop iteration (a 60 s compilation), a step with
+every row stored by itself (the compiler then writes each row in a loop of its own),
+torch's pointwise ``cat``.
+
 ``advance(k, rec=recorder)`` also writes the run's decimated samples
 (:class:`~ftadp_torch.samples.Recorder`) of the ``k`` steps: the CPU loop inside its
 compiled graph (:meth:`FusedLoop._sample_rows`), every other form in pieces that end on
