@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import math
 import os
 import platform
@@ -24,6 +23,7 @@ import torch
 from .bases import PolynomialBasis
 from .config import ConfigError, check_device, int_at_least
 from .controller import FTADPController
+from .io import save_json
 from .networks import Actor, Critic
 from .sim import Simulator
 from .systems import SinusoidReference, WheeledMobileRobot
@@ -412,13 +412,21 @@ def main(argv=None) -> None:
             p.error(f"--shards {a.shards} > 1 is the CPU loop's, not {a.device}'s")
     if a.device.startswith("cuda"):
         results["gpu"] = torch.cuda.get_device_name()
+    results["complete"] = False
+    print(
+        f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
+        f"{a.device}, {a.dtype}" + (f" ({results['gpu']})" if "gpu" in results else "")
+    )
+    head = f"{'loop':<48}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
+    print(head + f"{'us/robot-step':>15}{'MiB':>8}{'warm-up s':>11}", flush=True)
     results["numpy_B1"] = time_numpy(a.steps, a.repeats)
-    runs = []
+    base = results["numpy_B1"]["steps_per_s"]
+    print(_row_line("numpy per-step", results["numpy_B1"], base, a.compile_chunk), flush=True)
+    results["torch"] = runs = []
     for backend in a.backends:
         if backend == "compiled" and not a.compile_chunk:
             continue
-        sizes = [1] + a.sizes
-        for b in sizes:
+        for b in [1] + a.sizes:
             runs.append(
                 time_torch(
                     b,
@@ -433,44 +441,42 @@ def main(argv=None) -> None:
                     a.record_every,
                 )
             )
-    results["torch"] = runs
-    if "compiled" in a.backends and a.compile_chunk:
-        results["compiled_call_floor_us"] = compiled_call_floor(a.device, dtype)
-    results["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    base = results["numpy_B1"]["steps_per_s"]
-    print(
-        f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
-        f"{a.device}, {a.dtype}"
-    )
-    head = f"{'loop':<48}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
-    print(head + f"{'us/robot-step':>15}{'MiB':>8}{'warm-up s':>11}")
-    rows = [("numpy per-step", results["numpy_B1"])]
-    rows += [(f"torch {r['backend']}", r) for r in runs]
-    for name, r in rows:
-        rs = r.get("robot_steps_per_s", r["steps_per_s"])
-        if r.get("backend") == "compiled":
-            if r.get("layout") == "rows":
-                name += f" (rows, {r['steps_per_call']}/call"
-                if r["shards"] > 1:
-                    name += f", {r['shards']} shards on {r['workers']}"
-                name += ")"
-            else:
-                name += f" (chunk {a.compile_chunk if r['batch'] == 1 else 1})"
-        print(
-            f"{name:<48}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
-            f"{rs / base:>9.2f}{1e6 / rs:>15.2f}{r.get('state_MiB', float('nan')):>8.1f}"
-            f"{r.get('warmup_s', float('nan')):>11.2f}"
-        )
+            # each row as it is measured, and the figures so far on disk: a crash or
+            # Ctrl-C later keeps them ("complete": false)
+            print(_row_line(f"torch {backend}", runs[-1], base, a.compile_chunk), flush=True)
+            save_json(out, results)
     if a.record_every:
         print(f"the fused loops record a sample every {a.record_every} steps, as the trainer's do")
-    if "compiled_call_floor_us" in results:
+    if "compiled" in a.backends and a.compile_chunk:
+        results["compiled_call_floor_us"] = compiled_call_floor(a.device, dtype)
         print(
             f"one compiled call with no work: {results['compiled_call_floor_us']:.0f} us "
             "(a floor under every compiled call)"
         )
+    results["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS {results['peak_rss_MiB']:.0f} MiB")
-    out.write_text(json.dumps(results, indent=2))
+    results["complete"] = True
+    save_json(out, results)
     print(f"wrote {out}")
+
+
+def _row_line(name: str, r: dict, base: float, compile_chunk: int) -> str:
+    """One row of the printed table (``r``: a timing of :func:`time_torch` or
+    :func:`time_numpy`; ``base``: the NumPy loop's steps/s)."""
+    rs = r.get("robot_steps_per_s", r["steps_per_s"])
+    if r.get("backend") == "compiled":
+        if r.get("layout") == "rows":
+            name += f" (rows, {r['steps_per_call']}/call"
+            if r["shards"] > 1:
+                name += f", {r['shards']} shards on {r['workers']}"
+            name += ")"
+        else:
+            name += f" (chunk {compile_chunk if r['batch'] == 1 else 1})"
+    return (
+        f"{name:<48}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
+        f"{rs / base:>9.2f}{1e6 / rs:>15.2f}{r.get('state_MiB', float('nan')):>8.1f}"
+        f"{r.get('warmup_s', float('nan')):>11.2f}"
+    )
 
 
 if __name__ == "__main__":

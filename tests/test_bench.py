@@ -29,6 +29,7 @@ def test_bench_writes_its_table(tmp_path, capsys):
         + ["--backends", "eager", "fused", "--repeats", "2", "--record-every", "5"]
     )
     res = json.loads(out.read_text())
+    assert res["complete"] is True
     for r in [res["numpy_B1"], *res["torch"]]:  # the best of two timed runs
         assert len(r["walls_s"]) == 2 and r["wall_s"] == min(r["walls_s"])
     rows = [(r["backend"], r["batch"]) for r in res["torch"]]
@@ -68,3 +69,27 @@ def test_bench_refuses_a_folder_for_its_json(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["--json", str(tmp_path), "--backends", "eager", "--sizes", "2"])
     assert e.value.code == 2 and "--json" in capsys.readouterr().err
+
+
+def test_bench_keeps_the_rows_measured_before_a_crash(tmp_path, monkeypatch, capsys):
+    import ftadp_torch.bench as bench
+
+    real, calls = bench.time_torch, []
+
+    def dies_on_the_third(*args):
+        calls.append(args)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(bench, "time_torch", dies_on_the_third)
+    out = tmp_path / "b.json"
+    argv = ["--sizes", "4", "--steps", "20", "--batch-steps", "10", "--repeats", "1"]
+    with pytest.raises(KeyboardInterrupt):
+        main(argv + ["--backends", "eager", "fused", "--json", str(out)])
+    res = json.loads(out.read_text())
+    assert res["complete"] is False
+    assert [(r["backend"], r["batch"]) for r in res["torch"]] == [("eager", 1), ("eager", 4)]
+    assert res["numpy_B1"]["steps_per_s"] > 0
+    printed = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("torch eager")]
+    assert len(printed) == 2  # each row printed as it was measured
