@@ -14,7 +14,10 @@ AMD EPYC, calls of 100 steps).
 subgraphs too, only while it is active (the compile of one of this library's graphs).
 Subgraph buffers carry their graph's name (``while_loop_body_graph_0_buf7``), so a name
 never stands for a buffer of another graph.  On a torch without these internals, or one
-that plans subgraphs correctly, it changes nothing.  The on-disk cache keys a graph by its
+that plans subgraphs correctly, it changes nothing; nor on a torch before
+:data:`VERIFIED_SINCE` (2.13, the first whose generated code these fixes were checked
+against: torch 2.6 names the same internals, but its subgraph buffers and loop code
+differ, and the fixed wrapper's code does not build there).  The on-disk cache keys a graph by its
 code and the compiler's settings, not by this fix: a graph cached before it loads without it
 (clear the cache, ``/tmp/torchinductor_$USER``, to recompile).
 
@@ -43,6 +46,8 @@ import dataclasses
 import threading
 from collections.abc import Iterator
 
+import torch
+
 _lock = threading.Lock()
 _depth = 0
 _saved: dict = {}
@@ -63,8 +68,31 @@ STACK_OPTIONS = {
 STACK_BYTES = 512 * 1024
 
 
+#: the first torch whose inductor wrapper these fixes are checked against (the tests of
+#: ``tests/test_compile_fixes.py`` passed on 2.13.0 and 2.14.1); before it they do nothing
+VERIFIED_SINCE = (2, 13)
+
+
+def torch_at_least(release: tuple[int, int], version: str | None = None) -> bool:
+    """Whether torch (or ``version``, a torch version string) is ``release`` or later; a
+    version string of another form counts as not (it is not one that was checked)."""
+    parts = (version or torch.__version__).split("+")[0].split(".")[:2]
+    try:
+        return tuple(int(v) for v in parts) >= tuple(release)
+    except ValueError:
+        return False
+
+
+def verified(version: str | None = None) -> bool:
+    """Whether the fixes apply to this torch (``version``: torch's, by default)."""
+    return torch_at_least(VERIFIED_SINCE, version)
+
+
 def _wrapper_codegen():
-    """``(PythonWrapperCodegen, EnterSubgraphLine, V)`` or ``None`` where torch lacks them."""
+    """``(PythonWrapperCodegen, EnterSubgraphLine, V)`` or ``None`` where torch lacks them
+    (or is older than :data:`VERIFIED_SINCE`)."""
+    if not verified():
+        return None
     try:
         from torch._inductor.codegen.wrapper import EnterSubgraphLine, PythonWrapperCodegen
         from torch._inductor.virtualized import V
@@ -121,7 +149,10 @@ def loop_buffers_dropped() -> Iterator[None]:
 
 def _array_ref_codegen():
     """``(common, array_ref module, EnterSubgraphLine, V)`` or ``None`` where torch lacks
-    the internals :func:`loop_buffers_on_stack` works on."""
+    the internals :func:`loop_buffers_on_stack` works on (or is older than
+    :data:`VERIFIED_SINCE`)."""
+    if not verified():
+        return None
     try:
         from torch._inductor import config
         from torch._inductor.codegen import common
@@ -172,11 +203,11 @@ def _loop_stack_wrapper(aref, EnterSubgraphLine, V):
                 return False
             return super().can_stack_allocate_buffer(buffer)
 
-        def codegen_while_loop(self, while_loop, stack_output=False):
+        def codegen_while_loop(self, while_loop, *args, **kwargs):  # (torch's own arguments)
             self._borrowing = f"{_BORROW_NAME}_{while_loop.get_name()}"  # one per loop
             self.writeline(_BORROW_TYPE.format(name=self._borrowing))
             try:
-                return super().codegen_while_loop(while_loop, stack_output)
+                return super().codegen_while_loop(while_loop, *args, **kwargs)
             finally:
                 self._borrowing = None
 

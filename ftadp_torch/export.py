@@ -119,7 +119,9 @@ def export(
     n = module.n
     like = module.w
     example = (like.new_zeros(2, n), like.new_zeros(2, n), like.new_zeros(2, 2 * n))
-    batch = torch.export.Dim("batch", min=1)
+    # (a finite bound: with none, torch before 2.7 guards the batch against int64's
+    # largest value and refuses the dimension as not free)
+    batch = torch.export.Dim("batch", min=1, max=2**31 - 1)
     program = torch.export.export(
         module, example, dynamic_shapes=({0: batch}, {0: batch}, {0: batch})
     )

@@ -90,6 +90,7 @@ from .compile_fixes import (
     loop_buffers_dropped,
     loop_buffers_on_stack,
     stack_supported,
+    torch_at_least,
 )
 from .controller import FTADPController, sig
 from .cost import saturation_cost
@@ -100,9 +101,16 @@ from .sim.integrators import RK4
 from .systems import SinusoidReference, WheeledMobileRobot
 from .systems.base import small_matmul
 
-try:  # a loop of steps inside one compiled graph (torch >= 2.6)
+#: the first torch whose compiled loop of steps (``while_loop``, the stores updated in
+#: place) was checked to equal the generic loop (``tests/test_fused.py`` on 2.13.0 and
+#: 2.14.1); torch 2.6 compiles the same loop but loses the body's in-place writes (its
+#: states do not advance), so before this release the rows layout runs one graph per step
+LOOP_SINCE = (2, 13)
+try:  # a loop of steps inside one compiled graph
     from torch._higher_order_ops.while_loop import while_loop
 except ImportError:  # pragma: no cover - older torch: one graph per step
+    while_loop = None
+if not torch_at_least(LOOP_SINCE):  # pragma: no cover - older torch: one graph per step
     while_loop = None
 
 

@@ -14,9 +14,19 @@ import torch
 
 from ftadp_torch import compile_fixes
 from ftadp_torch.compile_fixes import STACK_OPTIONS, loop_buffers_dropped, loop_buffers_on_stack
-from ftadp_torch.fused import while_loop
+
+try:  # torch's own (the library's fused.while_loop is None before fused.LOOP_SINCE)
+    from torch._higher_order_ops.while_loop import while_loop
+except ImportError:
+    while_loop = None
 
 pytestmark = pytest.mark.skipif(while_loop is None, reason="torch without while_loop")
+#: the fixes' effects, where they apply (the torch of CI and later); before it they must do
+#: nothing (``test_the_fixes_leave_an_older_torch_alone``)
+applies = pytest.mark.skipif(
+    not compile_fixes.verified(),
+    reason=f"the fixes apply from torch {compile_fixes.VERIFIED_SINCE}: {torch.__version__}",
+)
 
 
 def _loop(n, stop, x, w):
@@ -80,6 +90,7 @@ def _compiled_body(fix: bool, stack: bool = False, loop=_loop):
     return out, allocated, unused, body, code
 
 
+@applies
 def test_loop_body_allocates_only_the_buffers_its_kernels_use():
     out0, alloc0, unused0, _, _ = _compiled_body(fix=False)
     out1, alloc1, unused1, _, _ = _compiled_body(fix=True)
@@ -91,6 +102,7 @@ def test_loop_body_allocates_only_the_buffers_its_kernels_use():
     assert torch.equal(out1[1], out0[1])
 
 
+@applies
 def test_torch_planning_is_restored_after_the_last_user():
     found = compile_fixes._wrapper_codegen()
     assert found is not None  # torch 2.13 has the internals the fix works on
@@ -108,6 +120,7 @@ def test_torch_planning_is_restored_after_the_last_user():
     assert cls.memory_plan_reuse is own
 
 
+@applies
 def test_loop_temporaries_on_the_stack():
     """Under ``loop_buffers_on_stack`` the body allocates as tensors only the values it
     carries to the next iteration (the counter and ``x``: 2; without it also its
@@ -137,3 +150,26 @@ def test_loop_temporaries_on_the_stack():
             inner = common.device_codegens["cpu"]
         assert common.device_codegens["cpu"] is inner is not own
     assert common.device_codegens["cpu"] is own
+
+
+def test_the_fixes_apply_from_the_verified_torch():
+    assert not compile_fixes.verified("2.6.0+cu124") and not compile_fixes.verified("2.12.1")
+    assert compile_fixes.verified("2.13.0") and compile_fixes.verified("2.14.1+cu130")
+    assert compile_fixes.verified("3.0.0") and not compile_fixes.verified("nightly")
+
+
+def test_the_fixes_leave_an_older_torch_alone(monkeypatch):
+    """Before :data:`VERIFIED_SINCE` both contexts change nothing: torch's own planning and
+    wrapper stay, and a graph must not be compiled with the stack options."""
+    from torch._inductor.codegen import common
+
+    monkeypatch.setattr(torch, "__version__", "2.6.0+cu124")
+    assert compile_fixes._wrapper_codegen() is None and not compile_fixes.stack_supported()
+    common.init_backend_registration()
+    own = common.device_codegens["cpu"]
+    from torch._inductor.codegen.wrapper import PythonWrapperCodegen
+
+    plan = PythonWrapperCodegen.memory_plan_reuse
+    with loop_buffers_dropped(), loop_buffers_on_stack():
+        assert PythonWrapperCodegen.memory_plan_reuse is plan
+        assert common.device_codegens["cpu"] is own

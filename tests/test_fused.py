@@ -1,13 +1,22 @@
 """The fused (and compiled) closed loop equals the generic one."""
 
+import re
+
 import pytest
 import torch
 from helpers import assert_same_run, noise, wmr_controller
 
+import ftadp_torch.fused as fused_mod
 from ftadp_torch.bench import torch_loop
 from ftadp_torch.fused import FusedLoop, own_code, robots_innermost
 from ftadp_torch.samples import Recorder
 from ftadp_torch.sim import Simulator
+
+#: the compiled loop of steps and its shards (before ``fused.LOOP_SINCE`` the rows layout
+#: runs one graph per step: ``test_rows_step_graph_where_the_loop_does_not_compile``)
+needs_loop = pytest.mark.skipif(
+    fused_mod.while_loop is None, reason=f"the compiled loop of steps: torch {fused_mod.LOOP_SINCE}"
+)
 
 
 def _pair(batch=3, delay=0.5, **kw):
@@ -241,6 +250,7 @@ def test_rows_layout_freezes_a_diverged_robot_exactly():
         torch.testing.assert_close(x[live], y[live], rtol=1e-10, atol=1e-10)
 
 
+@needs_loop
 def test_rows_loop_follows_replaced_tensors_and_masks():
     """The rows layout reuses its views of the run's tensors and its mask between calls:
     a weight's ``.data`` replaced, a new learning mask and one changed in place between
@@ -296,7 +306,6 @@ def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
     and compiles one step per call instead, with the same results; the recorder's
     samples are written after the steps that end on them (in the call that found the
     loop failing, and in pieces after)."""
-    import ftadp_torch.fused as fused_mod
 
     def no_loop(*args, **kw):
         raise NotImplementedError("no loops here")
@@ -325,6 +334,7 @@ def two_threads():
     torch.set_num_threads(t)
 
 
+@needs_loop
 def test_sharded_rows_loop_equals_the_generic_loop(two_threads):
     """The rows loop split into 3 shards of 2 robots on 2 workers (each shard's loop on
     one thread, worker 0 running shards 0 and 2 one after the other, worker 1 shard 1 at
@@ -360,6 +370,7 @@ def test_sharded_rows_loop_equals_the_generic_loop(two_threads):
     assert torch.equal(b.controller.actor.weight[4], w0[1])
 
 
+@needs_loop
 def test_sharded_loop_reads_weights_changed_between_calls():
     """A shard steps on its own copies of the weights and the window of rewards
     (``_views_of_shards``), copied in before each call and back after it: weights and
@@ -392,6 +403,7 @@ def test_sharded_loop_reads_weights_changed_between_calls():
     )
 
 
+@needs_loop
 def test_a_failing_shard_is_waited_for_and_raised(two_threads):
     """When one shard's call raises, ``advance`` returns only after every shard's call
     has ended (none goes on writing the run's tensors), then raises the error."""
@@ -415,6 +427,7 @@ def test_a_failing_shard_is_waited_for_and_raised(two_threads):
     assert ended == ["shard 0", "shard 1"]
 
 
+@needs_loop
 def test_shard_choice_and_errors():
     m = FusedLoop.SHARD_MIN_ROBOTS
     sim = torch_loop(2 * m, "cpu", torch.float64)
@@ -452,11 +465,10 @@ def test_shard_choice_and_errors():
 
 
 def test_layout_choice_and_errors(monkeypatch):
-    import ftadp_torch.fused as fused_mod
-
     sim = torch_loop(16, "cpu", torch.float64)
     assert FusedLoop(sim, compile=True).layout == "rows"  # auto on a CPU: the rows loop
-    assert FusedLoop(torch_loop(1, "cpu", torch.float64), compile=True).layout == "rows"
+    one = FusedLoop(torch_loop(1, "cpu", torch.float64), compile=True).layout
+    assert one == ("batch" if fused_mod.while_loop is None else "rows")  # (from one robot)
     small = FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True, layout="batch")
     assert small.layout == "batch" and small.shards == 1
     monkeypatch.setattr(fused_mod, "while_loop", None)  # no loop of steps (a GPU's case)
@@ -516,6 +528,7 @@ def test_trainer_backends_agree_and_report(tmp_path):
         assert proc.returncode == 2 and len(lines) == 1 and key in lines[0], proc.stderr
 
 
+@needs_loop
 def test_trainer_blocks_follow_its_calls(two_threads):
     """The trainer calls the loop once per interval between logs and checkpoints, and
     tells the loop so: 1024 robots on 2 threads in 4 blocks at 100 steps per call, in 2
@@ -613,14 +626,16 @@ def test_own_code_lifts_the_recompile_limit():
     def step(x):
         return x * 2 + 1
 
-    before = torch._dynamo.config.recompile_limit
-    with torch._dynamo.config.patch(recompile_limit=1):
+    cfg = torch._dynamo.config  # (torch before 2.7 names the limit cache_size_limit)
+    key = "recompile_limit" if hasattr(cfg, "recompile_limit") else "cache_size_limit"
+    before = getattr(cfg, key)
+    with cfg.patch(**{key: 1}):
         shared = [torch.compile(step, fullgraph=True, dynamic=False) for _ in range(2)]
         shared[0](torch.ones(3))
-        with pytest.raises(Exception) as e:  # FailOnRecompileLimitHit
+        with pytest.raises(Exception) as e:  # FailOnRecompileLimitHit (CacheLimit before)
             shared[1](torch.ones(4))
-        assert "RecompileLimit" in type(e.value).__name__
+        assert re.search("RecompileLimit|CacheLimit", type(e.value).__name__)
         own = [torch.compile(own_code(step), fullgraph=True, dynamic=False) for _ in range(2)]
         for n, fn in zip((3, 4), own):
             assert torch.equal(fn(torch.ones(n)), torch.full((n,), 3.0))
-    assert torch._dynamo.config.recompile_limit == before  # restored
+    assert getattr(cfg, key) == before  # restored
