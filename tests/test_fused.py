@@ -634,7 +634,7 @@ def test_own_code_lifts_the_recompile_limit():
         shared[0](torch.ones(3))
         with pytest.raises(Exception) as e:  # FailOnRecompileLimitHit (CacheLimit before)
             shared[1](torch.ones(4))
-        assert re.search("RecompileLimit|CacheLimit", type(e.value).__name__)
+        assert re.search("RecompileLimit|CacheLimit", type(e.value).__name__), e.value
         own = [torch.compile(own_code(step), fullgraph=True, dynamic=False) for _ in range(2)]
         for n, fn in zip((3, 4), own):
             assert torch.equal(fn(torch.ones(n)), torch.full((n,), 3.0))
