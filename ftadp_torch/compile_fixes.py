@@ -17,9 +17,9 @@ never stands for a buffer of another graph.  On a torch without these internals,
 that plans subgraphs correctly, it changes nothing; nor on a torch before
 :data:`VERIFIED_SINCE` (2.13, the first whose generated code these fixes were checked
 against: torch 2.6 names the same internals, but its subgraph buffers and loop code
-differ, and the fixed wrapper's code does not build there).  The on-disk cache keys a graph by its
-code and the compiler's settings, not by this fix: a graph cached before it loads without it
-(clear the cache, ``/tmp/torchinductor_$USER``, to recompile).
+differ, and the fixed wrapper's code does not build there).  The on-disk cache keys a
+graph by its code and the compiler's settings, not by this fix: a graph cached before it
+loads without it (clear the cache, ``/tmp/torchinductor_$USER``, to recompile).
 
 :func:`loop_buffers_on_stack` goes further for a loop graph: the wrapper that inductor
 keeps for ahead-of-time models (``CppWrapperCpuArrayRef``, chosen once per process at the

@@ -88,7 +88,7 @@ def tabulate(sweep_dir: Path, metrics=None, group_by: list[str] | None = None):
     if unknown:
         raise ValueError(
             f"no job's metrics.json has the number {', '.join(unknown)}; "
-            f"the keys it has: {', '.join(known)}"
+            f"the numbers the jobs hold: {', '.join(known)}"
         )
     values: dict[str, set] = defaultdict(set)
     for ov, _ in jobs:
@@ -98,8 +98,7 @@ def tabulate(sweep_dir: Path, metrics=None, group_by: list[str] | None = None):
         group_by = sorted(
             k for k, v in values.items() if len(v) > 1 and not any(k.startswith(p) for p in IGNORED)
         )
-    elif any(k not in values for k in group_by):
-        bad = [k for k in group_by if k not in values]
+    elif bad := [k for k in group_by if k not in values]:
         raise ValueError(
             f"no job overrides {', '.join(bad)}; the jobs override: "
             f"{', '.join(sorted(values)) or 'nothing'}"
