@@ -383,14 +383,6 @@ def main(argv=None) -> None:
     )
     p.add_argument("--json", default="bench.json", help="where the figures go (JSON)")
     a = p.parse_args(argv)
-    out = Path(a.json)
-    try:  # before any timing: a path that cannot be written fails now, not at the end
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        p.error(f"--json {a.json}: cannot make its folder ({e.strerror})")
-    if out.is_dir() or not os.access(out.parent, os.W_OK):
-        p.error(f"--json {a.json}: not a file this user can write")
-
     try:
         check_device("--device", a.device)
     except ConfigError as e:
@@ -410,6 +402,14 @@ def main(argv=None) -> None:
             p.error(f"--shards {a.shards} must divide every size of --sizes {a.sizes}")
         if a.shards > 1 and not a.device.startswith("cpu"):
             p.error(f"--shards {a.shards} > 1 is the CPU loop's, not {a.device}'s")
+    out = Path(a.json)
+    # the last check, before any timing: a path that cannot be written fails now
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        p.error(f"--json {a.json}: cannot make its folder ({e.strerror})")
+    if out.is_dir() or not os.access(out.parent, os.W_OK):
+        p.error(f"--json {a.json}: not a file this user can write")
     if a.device.startswith("cuda"):
         results["gpu"] = torch.cuda.get_device_name()
     results["complete"] = False

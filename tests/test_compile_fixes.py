@@ -25,7 +25,7 @@ pytestmark = pytest.mark.skipif(while_loop is None, reason="torch without while_
 #: nothing (``test_the_fixes_leave_an_older_torch_alone``)
 applies = pytest.mark.skipif(
     not compile_fixes.verified(),
-    reason=f"the fixes apply from torch {compile_fixes.VERIFIED_SINCE}: {torch.__version__}",
+    reason="the fixes apply from torch " + ".".join(map(str, compile_fixes.VERIFIED_SINCE)),
 )
 
 

@@ -15,7 +15,8 @@ from ftadp_torch.sim import Simulator
 #: the compiled loop of steps and its shards (before ``fused.LOOP_SINCE`` the rows layout
 #: runs one graph per step: ``test_rows_step_graph_where_the_loop_does_not_compile``)
 needs_loop = pytest.mark.skipif(
-    fused_mod.while_loop is None, reason=f"the compiled loop of steps: torch {fused_mod.LOOP_SINCE}"
+    fused_mod.while_loop is None,
+    reason="the compiled loop of steps needs torch " + ".".join(map(str, fused_mod.LOOP_SINCE)),
 )
 
 
