@@ -1,4 +1,5 @@
-# ftadp-train: the paper's delayed-WMR run by default (experiment=paper).
+# ftadp-train: the paper's delayed-WMR run, weighted so that optimal means tracking
+# (experiment=tracking); experiment=paper_literal has the paper's printed values.
 defaults:
   - system: wmr
   - reference: sinusoid
@@ -8,10 +9,13 @@ defaults:
   - logger: tensorboard
   - hydra: default
   - _self_
-  - experiment: paper
+  - experiment: tracking
 
 # the actor's basis: null = the critic's (the paper's (62) uses the critic basis);
 # or a basis config, e.g. `+basis@actor_basis=rbf`
 actor_basis: null
+# learning on (true) or off (false): both laws; controller.learn_critic / learn_actor
+# set them one by one
+learning: true
 # known optimum for the SPEC section 9 checks (set by their experiments)
 check: null

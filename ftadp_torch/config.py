@@ -34,6 +34,13 @@ class ProbingConfig:
 
 
 @dataclass
+class ReplayConfig:
+    size: int = 0  # slots of the critic's replay stack, 0 = off
+    every: int = 10  # critic steps between recordings
+    keep: str = "recent"  # recent (a ring) | largest (the windows of largest |Delta_phi|)
+
+
+@dataclass
 class InitConfig:
     init: Any = "uniform"  # "uniform" | "zeros" | list of l values
     low: float = 0.0
@@ -65,6 +72,7 @@ class ControllerConfig:
     learn_critic: bool = True
     learn_actor: bool = True
     probing: ProbingConfig = field(default_factory=ProbingConfig)
+    replay: ReplayConfig = field(default_factory=lambda: ReplayConfig())
     critic_init: InitConfig = field(default_factory=InitConfig)
     actor_init: InitConfig = field(default_factory=InitConfig)
     nominal: dict = field(default_factory=dict)
@@ -107,6 +115,20 @@ def is_adp(cfg: DictConfig) -> bool:
 
 
 @dataclass
+class ValueCheckConfig:
+    samples: int = 8  # initial states of the Monte Carlo check of the critic, 0 = off
+    horizon: float = 30.0  # s, the rollouts' length (e^{-chi H} the tail left to the critic)
+    spread: float = 0.2  # half-width of U(-s, s) about the run's x0 (units of the states)
+
+
+@dataclass
+class OptimumConfig:
+    enabled: bool = False  # compute J* (CasADi, extra [opt]) for the run's x0 and horizon
+    h: float = 0.01  # s, the optimum's interval
+    starts: list = field(default_factory=lambda: [0.0, 5.0, 50.0])  # initial-guess gains
+
+
+@dataclass
 class TrainerConfig:
     t_final: float = 15.0  # s
     dt: float = 1e-3  # s
@@ -130,6 +152,8 @@ class TrainerConfig:
     divergence_threshold: float = 1e6
     tail_fraction: float = 0.5
     settle_deltas: list = field(default_factory=lambda: [0.1, 0.05, 0.02, 0.01])
+    value_check: ValueCheckConfig = field(default_factory=ValueCheckConfig)
+    optimum: OptimumConfig = field(default_factory=OptimumConfig)
 
 
 @dataclass
@@ -272,6 +296,14 @@ def validate(
     _num("trainer.x0_spread", t.x0_spread, 0)
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)
+    vc = t.value_check
+    if vc.samples < 0:
+        raise ConfigError("trainer.value_check.samples", vc.samples, "must be an integer >= 0")
+    _num("trainer.value_check.horizon", vc.horizon, dt, None)
+    _num("trainer.value_check.spread", vc.spread, 0)
+    _num("trainer.optimum.h", t.optimum.h, dt, None)
+    if t.optimum.enabled and not t.optimum.starts:
+        raise ConfigError("trainer.optimum.starts", [], "must list at least one guess gain")
     if state_dim is not None and t.x0 is not None and len(t.x0) != state_dim:
         raise ConfigError(
             "trainer.x0", list(t.x0), f"must have {state_dim} values (the plant's state)"
@@ -340,6 +372,12 @@ def _validate_adp(
     if c.n_lkf < 1:
         raise ConfigError("controller.n_lkf", c.n_lkf, "must be an integer >= 1")
     _num("controller.probing.amplitude", c.probing.amplitude, 0)
+    if c.replay.size < 0:
+        raise ConfigError("controller.replay.size", c.replay.size, "must be an integer >= 0")
+    if c.replay.keep not in ("recent", "largest"):
+        raise ConfigError("controller.replay.keep", c.replay.keep, "must be 'recent' or 'largest'")
+    if c.replay.every < 1:
+        raise ConfigError("controller.replay.every", c.replay.every, "must be an integer >= 1")
     l1 = OmegaConf.to_object(c.l1) if OmegaConf.is_config(c.l1) else c.l1
     l1s = l1 if isinstance(l1, list) else [l1]
     for v in l1s:

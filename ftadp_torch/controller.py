@@ -116,6 +116,13 @@ class FTADPController(nn.Module):
        equation of u_hat), so the excitation biases nothing; with ``e = 0`` it is (63).
     5. The input error (66) ``z_u = u_hat - u_1``, ``u_1 = -eps tanh(A(w_c))`` (61), and
        the actor law (68).
+    6. Experience replay (an extension beyond the paper, ``replay_size > 0``): every
+       ``replay_every`` critic steps the window's ``(Delta_phi, kappa I)`` is recorded
+       into a ring of ``replay_size`` slots, and the critic law adds the same law on the
+       whole stack with the current weights (:func:`~ftadp_torch.optim.critic_replay_rate`,
+       concurrent learning after Modares, Lewis and Naghibi-Sistani, Automatica 2014):
+       once the stack spans the features (:meth:`replay_rank`), the critic converges
+       without persistent excitation.
 
     The paper's simulation lists ``lambda = 0.05`` and ``gamma = 0.10`` without defining
     them (SPEC section 8); they are read as the IRL window ``T`` and the discount ``chi``
@@ -125,6 +132,23 @@ class FTADPController(nn.Module):
     matrix ``G_hat`` (SPEC section 5), which may differ from the plant's.
     Shapes: ``y [B, n]``, ``u [B, m]``, weights ``[B, l]``.  Units: those of the plant.
     """
+
+    #: the attributes that select a variant of the step's maths: a fast execution of the
+    #: step (:class:`~ftadp_torch.fused.FusedLoop`) runs a controller only if it has been
+    #: shown to implement each of these at the controller's value (an allow-list)
+    OPTIONS: tuple[str, ...] = (
+        "mode",
+        "probing",
+        "probing_correction",
+        "basis_opt",
+        "replay_size",
+        "learn_critic",
+        "learn_actor",
+        "leak_to_critic",
+        "has_q2",
+        "share_basis",
+        "G_const",
+    )
 
     def __init__(
         self,
@@ -156,6 +180,9 @@ class FTADPController(nn.Module):
         learn_actor: bool = True,
         actor_leak_target: str = "zero",
         probing_correction: bool = True,
+        replay_size: int = 0,
+        replay_every: int = 10,
+        replay_keep: str = "recent",
     ):
         super().__init__()
         n, m = nominal.state_dim, nominal.input_dim
@@ -192,6 +219,15 @@ class FTADPController(nn.Module):
             )
         self.leak_to_critic = actor_leak_target == "critic"
         self.probing_correction = bool(probing_correction)
+        if int(replay_size) < 0 or int(replay_every) < 1:
+            raise ValueError(
+                f"replay_size must be >= 0 and replay_every >= 1, got {replay_size}, "
+                f"{replay_every}"
+            )
+        if replay_keep not in ("recent", "largest"):
+            raise ValueError(f"replay_keep must be 'recent' or 'largest', got {replay_keep!r}")
+        self.replay_size, self.replay_every = int(replay_size), int(replay_every)
+        self.replay_keep = replay_keep
         R_m = as_matrix(R, m, m, "R")
         if not torch.equal(R_m, torch.diag(torch.diagonal(R_m))) or bool(
             (torch.diagonal(R_m) <= 0).any()
@@ -283,6 +319,11 @@ class FTADPController(nn.Module):
             self.probing.reset(batch, self.m)
         self.diverged_mask = None
         self.last: dict[str, Tensor] = {}
+        P, lc = self.replay_size, self.critic.n_features
+        # the replay stack: recorded Delta_phi [P, B, l] and kappa * I [P, B] (zeros: empty)
+        self.rp_phi = torch.zeros(P, batch, lc, dtype=dtype, device=device)
+        self.rp_target = torch.zeros(P, batch, dtype=dtype, device=device)
+        self.rp_count = 0
 
     def _xi(self, G: Tensor) -> Tensor:
         """``Xi = R^-1 G_hat^T / (2 eps kappa)``, ``[B, m, n]`` from ``G_hat [B, n, m]``."""
@@ -332,9 +373,12 @@ class FTADPController(nn.Module):
         else:
             u = u_hat
         # the utility of the actor's input u_hat, as (64) has it (not of the probed u)
-        r = quadratic(z, self.Q1) + saturation_cost(u_hat, self.eps, self.R)
+        q = quadratic(z, self.Q1)
         if self.has_q2:
-            r = r + quadratic(z_del, self.Q2)
+            q = q + quadratic(z_del, self.Q2)
+        r = q + saturation_cost(u_hat, self.eps, self.R)
+        # the realised cost of (8) is that of the applied input
+        self.last["r_applied"] = r if u is u_hat else q + saturation_cost(u, self.eps, self.R)
         self.gamma_buf.push(G)
         self.r_buf.push(r.unsqueeze(-1))
         if self.q_buf is not None:  # probing correction: dphi/dz G_hat (u - u_hat), [B, l]
@@ -359,7 +403,12 @@ class FTADPController(nn.Module):
             z_B = integral * self.kappa + (w_c * delta_phi).sum(-1)
             if self.basis_opt is not None:
                 self._train_basis(G, self.gamma_buf.lag(M), integral)
-            self.critic_opt.step(delta_phi, z_B, mask)
+            replay = None
+            if self.replay_size:
+                if (self.count - M) % self.replay_every == 0:
+                    self._record(delta_phi, integral * self.kappa)
+                replay = (self.rp_phi, self.rp_target)
+            self.critic_opt.step(delta_phi, z_B, mask, replay)
             self.last["z_B"] = z_B
         if self.learn_actor:
             z_u = u_hat - torch.tanh(A_c) * (-self.eps)
@@ -394,6 +443,36 @@ class FTADPController(nn.Module):
         pts = [self.psi_buf(t - k * step) for k in range(self.n_lkf + 1)]
         return sum(((pts[k] - pts[k + 1]) ** 2).sum(-1) for k in range(self.n_lkf)) * self.Q3
 
+    def _record(self, delta_phi: Tensor, target: Tensor) -> None:
+        """Put one window ``(Delta_phi [B, l], kappa I [B])`` into the replay stack: into
+        the oldest slot (``replay_keep="recent"``), or, once the stack is full, into the
+        slot of the smallest ``|Delta_phi|`` where the new one is larger (``"largest"``:
+        the stack keeps the most exciting windows, also after the excitation has gone)."""
+        P = self.replay_size
+        if self.replay_keep == "recent" or self.rp_count < P:
+            k = self.rp_count % P
+            self.rp_phi[k] = delta_phi
+            self.rp_target[k] = target
+        else:
+            norms = (self.rp_phi * self.rp_phi).sum(-1)  # [P, B]
+            low, k = norms.min(0)  # [B]
+            take = (delta_phi * delta_phi).sum(-1) > low  # [B]
+            idx = k.unsqueeze(0)  # [1, B]
+            old_phi = self.rp_phi.gather(0, idx.unsqueeze(-1).expand(1, *delta_phi.shape))[0]
+            old_t = self.rp_target.gather(0, idx)[0]
+            new_phi = torch.where(take.unsqueeze(-1), delta_phi, old_phi)
+            new_t = torch.where(take, target, old_t)
+            self.rp_phi.scatter_(0, idx.unsqueeze(-1).expand(1, *delta_phi.shape), new_phi[None])
+            self.rp_target.scatter_(0, idx, new_t[None])
+        self.rp_count += 1
+
+    def replay_rank(self) -> Tensor | None:
+        """The rank of each robot's replay stack ``[P, l]`` (``[B]``; None without replay):
+        the critic's weights are identified where it equals the number of features."""
+        if not self.replay_size:
+            return None
+        return torch.linalg.matrix_rank(self.rp_phi.transpose(0, 1)).to(self.rp_phi.dtype)
+
     def diagnostics(self) -> dict[str, Tensor]:
         """The computable parts of (69): ``L_hat_1``, ``L2`` (70), ``|w_a - w_c|^2/alpha_a``."""
         dw = self.actor.weight - self.critic.weight
@@ -410,6 +489,7 @@ class FTADPController(nn.Module):
             "psi": self.psi_buf.state_dict(),
             "gamma": self.gamma_buf.state_dict(),
             "r": self.r_buf.state_dict(),
+            "replay": (self.rp_phi.clone(), self.rp_target.clone(), self.rp_count),
         }
 
     def load_buffers_state(self, state: dict) -> None:
@@ -417,5 +497,8 @@ class FTADPController(nn.Module):
         self.psi_buf.load_state_dict(state["psi"])
         self.gamma_buf.load_state_dict(state["gamma"])
         self.r_buf.load_state_dict(state["r"])
+        phi, target, self.rp_count = state["replay"]
+        self.rp_phi.copy_(phi)
+        self.rp_target.copy_(target)
         if self.q_buf is not None:
             self.q_buf.load_state_dict(state["q"])

@@ -8,6 +8,8 @@ import math
 import torch
 from torch import Tensor
 
+from .ops import math_of
+
 
 def _diag(R: Tensor | float, m: int, like: Tensor) -> Tensor:
     R = torch.as_tensor(R, dtype=like.dtype, device=like.device)
@@ -38,12 +40,21 @@ def saturation_cost(u: Tensor, eps: float, R: Tensor | float = 1.0) -> Tensor:
         raise ValueError(f"eps must be > 0, got {eps}")
     x = (u / eps).clamp(-1.0, 1.0)
     ax = x.abs()
-    big = torch.log1p(x) * (1 + x) + torch.log1p(-x) * (1 - x)
+    big = saturation_terms(x)
     big = torch.where(ax == 1.0, torch.full_like(x, 2 * math.log(2.0)), big)
     x2 = x * x
     small = x2 * (1 + x2 * (1.0 / 6.0 + x2 / 15.0))
     per = torch.where(ax < 1e-3, small, big)
     return (eps * eps) * (per * _diag(R, u.shape[-1], u)).sum(-1)
+
+
+def saturation_terms(x):
+    r"""The closed form of (9) per input in units of ``eps^2 R_i``:
+    ``(1 + x) ln(1 + x) + (1 - x) ln(1 - x)`` at ``x = u / eps``, ``|x| < 1``.  Elementwise
+    on a tensor or on a CasADi symbol (:func:`~ftadp_torch.ops.math_of`): the one source of
+    the penalty for :func:`saturation_cost` and the numerical optimum."""
+    ops = math_of(x)
+    return ops.log1p(x) * (1 + x) + ops.log1p(-x) * (1 - x)
 
 
 def quadratic(z: Tensor, Q: Tensor) -> Tensor:

@@ -94,6 +94,7 @@ from .compile_fixes import (
 )
 from .controller import FTADPController, sig
 from .cost import saturation_cost
+from .metrics import add_step_cost
 from .optim import critic_irl_rate
 from .samples import SERIES, Recorder
 from .sim import Simulator
@@ -197,6 +198,16 @@ def robots_innermost(t: Tensor, bdim: int) -> Tensor:
     return t.permute(perm).contiguous().permute(inv)
 
 
+def _accumulate(acc: Tensor, u2: Tensor, r: Tensor, t: Tensor, chi: float, dt: float) -> None:
+    """``acc [B]``: the energy; ``acc [2, B]``: the energy and the discounted cost
+    (:func:`~ftadp_torch.metrics.add_step_cost`, whose left rule the eager loop uses)."""
+    if acc.ndim == 1:
+        acc.add_(u2, alpha=dt)
+        return
+    acc[0].add_(u2, alpha=dt)
+    add_step_cost(acc[1], r, t, chi, dt)
+
+
 def _steps_of(delay: float, dt: float) -> int | None:
     k = round(delay / dt)
     return k if abs(k * dt - delay) <= 1e-9 * max(1.0, delay) else None
@@ -208,7 +219,9 @@ class FusedLoop:
     After :meth:`advance` the simulator and controller are exactly as if ``k`` calls of
     ``sim.step()`` had run (counters, buffers, weights, ``sim.u`` and ``ctrl.last``), so
     logging, checkpoints and metrics read them as usual.  ``energy [B]`` and ``max_u [B]``
-    accumulate ``int |u|^2 dt`` and ``max |u|`` over the steps when given.
+    accumulate ``int |u|^2 dt`` and ``max |u|`` over the steps when given; an ``energy``
+    of ``[2, B]`` also accumulates the realised discounted cost of (8) in its second row
+    (:func:`~ftadp_torch.metrics.add_step_cost`, the trainer's accumulators).
 
     ``shards`` (compiled rows layout on a CPU only): how many blocks of robots the loop
     splits the batch into, each block's ``k`` steps one call of the loop graph on one
@@ -414,12 +427,35 @@ class FusedLoop:
         return shards
 
     # ----------------------------------------------------------------- support
+    #: the allow-list: each controller option (:attr:`FTADPController.OPTIONS`) the fused
+    #: step implements, with the values it has been shown (tests/test_fused.py) to run;
+    #: an option missing here, or another value, is refused with its name
+    OPTIONS: dict[str, Callable] = {
+        "mode": lambda v: v == "sliding",
+        "probing": lambda v: v is None,
+        "probing_correction": lambda v: True,  # only read with probing noise
+        "basis_opt": lambda v: v is None,
+        "replay_size": lambda v: v == 0,
+        "learn_critic": lambda v: True,
+        "learn_actor": lambda v: True,
+        "leak_to_critic": lambda v: True,
+        "has_q2": lambda v: True,
+        "share_basis": lambda v: v is True,
+        "G_const": lambda v: v is not None,
+    }
+
     @staticmethod
     def supports(sim: Simulator) -> str:
         """``""`` if the fused loop can run this simulator, else the reason it cannot."""
         ctrl = sim.controller
-        if not isinstance(ctrl, FTADPController):
-            return "the controller is not an FTADPController"
+        if type(ctrl) is not FTADPController:
+            return "the controller is not an FTADPController (a subclass may change a law)"
+        for name in ctrl.OPTIONS:
+            check = FusedLoop.OPTIONS.get(name)
+            if check is None:
+                return f"the controller option {name!r} is not implemented in the fused step"
+            if not check(getattr(ctrl, name)):
+                return f"the fused step does not implement {name}={getattr(ctrl, name)!r}"
         if type(sim.system) is not WheeledMobileRobot or sim.system.disturbance is not None:
             return "the plant is not the undisturbed WheeledMobileRobot"
         if not ctrl.nominal.constant_input_matrix or ctrl.Xi_const is None:
@@ -435,14 +471,8 @@ class FusedLoop:
         if _steps_of(ctrl.delay_estimate, sim.dt) is None:
             return "the delay estimate is not a whole number of steps"
         b = ctrl.critic.basis
-        if not (isinstance(b, PolynomialBasis) and b.degree == b.min_degree == 2):
+        if not (type(b) is PolynomialBasis and b.degree == b.min_degree == 2):
             return "the basis is not the quadratic polynomial one"
-        if not ctrl.share_basis:
-            return "the actor has its own basis"
-        if ctrl.mode != "sliding":
-            return "the critic is in the sampled mode"
-        if ctrl.probing is not None or ctrl.basis_opt is not None:
-            return "probing noise or a trainable basis"
         if sim.t_start != ctrl.t_start:
             return "the controller started at another time"
         return ""
@@ -551,7 +581,7 @@ class FusedLoop:
         k4 = self.plant.f(t, x + dt * k3, d4, u)
         x_new = x + (dt / 6.0) * ((k2 + k3) * 2.0 + k1 + k4)
         if energy is not None:
-            energy.add_((u * u).sum(-1), alpha=dt)
+            _accumulate(energy, (u * u).sum(-1), r, t, ctrl.chi, dt)
             torch.maximum(max_u, u.abs().amax(-1), out=max_u)
         return x_new, u, z, r, z_B, z_u, value
 
@@ -728,7 +758,7 @@ class FusedLoop:
             [xr[i] + (dt / 6.0) * ((k2[i] + k3[i]) * 2.0 + k1[i] + k4[i]) for i in range(N)]
         )
         if energy is not None:
-            energy.add_((u * u).sum(0), alpha=dt)
+            _accumulate(energy, (u * u).sum(0), r, t, ctrl.chi, dt)
             torch.maximum(max_u, u.abs().amax(0), out=max_u)
         return x_new, u, z, r, z_B, z_u, value, n + 1
 
@@ -1003,7 +1033,7 @@ class FusedLoop:
                     *(t[..., s] for t in (hx, hf, psi_b, gam_b)),
                     *(_own_copy(t[..., s], own) for t in (r_b, w_c, w_a)),
                     live[s],
-                    None if energy is None else _own_copy(energy[s], own),
+                    None if energy is None else _own_copy(energy[..., s], own),
                     None if max_u is None else _own_copy(max_u[s], own),
                     h0[:, s] if h0.shape[1] == B else h0,
                     None
@@ -1063,7 +1093,7 @@ class FusedLoop:
         for buf in (ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf):
             buf.count += k
         ctrl.count += k
-        last = {"u": u, "r": r, "z": z, "value": value}
+        last = {"u": u, "r": r, "r_applied": r, "z": z, "value": value}
         if z_B is not None and ctrl.count > ctrl.window_steps:
             last["z_B"] = z_B
         if ctrl.learn_actor:

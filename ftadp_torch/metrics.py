@@ -1,6 +1,9 @@
-"""Finite-time convergence figures of SPEC section 7, batched over robots."""
+"""The figures of a run, batched over robots: finite-time convergence (SPEC section 7) and
+the measures of learning (the realised cost of (8), the actor-critic gap, the drift)."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
@@ -46,3 +49,28 @@ def control_energy(t: Tensor, u: Tensor) -> Tensor:
 def saturation_fraction(u: Tensor, eps: float, level: float = 0.95) -> Tensor:
     """Fraction of samples where any ``|u_i| > level * eps``; ``[B]``."""
     return (u.abs() > level * eps).any(-1).to(u.dtype).mean(0)
+
+
+def add_step_cost(acc: Tensor, r: Tensor, t: float | Tensor, chi: float, dt: float) -> None:
+    r"""One step of the realised discounted cost of (8)-(9), in place:
+    ``acc += dt e^{-chi t_n} r(t_n)`` (the left rule: the input is held over the step), so
+    that over a run ``acc = int_0^T e^{-chi t} (z^T Q1 z + z_del^T Q2 z_del + U(u)) dt``.
+    ``acc [B]``, ``r [B]`` (the utility of the applied input), ``t`` the step's time (s,
+    a number or a 0-d tensor).  Not scaled by kappa: the quantity the optimum ``J*``
+    minimises (:mod:`ftadp_torch.optimum`)."""
+    disc = math.exp(-chi * t) if isinstance(t, int | float) else torch.exp(t * (-chi))
+    acc.add_(r * disc * dt)
+
+
+def relative_gap(a: Tensor, b: Tensor) -> Tensor:
+    """``|a - b| / |b|`` per row of ``[B, l]`` weights (``actor_critic_gap``: a = w_a,
+    b = w_c); ``[B]``."""
+    return (a - b).norm(dim=-1) / b.norm(dim=-1)
+
+
+def drift(w: Tensor, fraction: float = 0.2) -> Tensor:
+    """How far the weights ``w [K, B, l]`` (samples over time) moved over the last
+    ``fraction`` of the samples, relative to where they end: ``|w_K - w_k0| / |w_K|``,
+    ``[B]``.  Near 0: the law has settled."""
+    k0 = min(int(w.shape[0] * (1 - fraction)), w.shape[0] - 1)
+    return (w[-1] - w[k0]).norm(dim=-1) / w[-1].norm(dim=-1)

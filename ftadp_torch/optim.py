@@ -29,6 +29,31 @@ def critic_irl_rate(delta_phi: Tensor, residual: Tensor, alpha_c: float) -> Tens
     return (-alpha_c) * delta_phi * (residual.unsqueeze(-1) / (norm * norm))
 
 
+def critic_replay_rate(
+    delta_phi: Tensor, target: Tensor, w_c: Tensor, alpha_c: float
+) -> Tensor:
+    r"""The experience-replay term of the critic flow (concurrent learning; Modares, Lewis
+    and Naghibi-Sistani, Automatica 2014): the law (52)/(65) summed over a stack of
+    recorded windows ``j``, each residual taken with the *current* weights,
+
+    .. math:: \dot w_c \mathrel{+}= -\frac{\alpha_c}{P} \sum_{j=1}^{P}
+              \frac{\Delta\varphi_j\,(\kappa I_j + w_c^T\Delta\varphi_j)}
+                   {(1 + \Delta\varphi_j^T\Delta\varphi_j)^2},
+
+    so that the recorded regressors, once they span the features (the stack's rank
+    condition), make the weights converge without persistent excitation.
+    ``delta_phi [P, B, l]`` (the stack), ``target [P, B]`` (``kappa I_j``, the scaled
+    reward integrals), ``w_c [B, l]``; returns ``[B, l]``.  Each term is
+    :func:`critic_irl_rate` (one source of the law).  Empty slots hold zeros and add
+    nothing.  The sum is divided by the stack's size ``P`` (Modares et al. sum it with a
+    gain of their own): each term's gain is at most ``alpha_c / 4``, so the forward-Euler
+    step of the law stays stable for ``alpha_c dt < 8`` whatever ``P``."""
+    P, B, l = delta_phi.shape
+    residual = target + (delta_phi * w_c).sum(-1)  # [P, B]
+    rate = critic_irl_rate(delta_phi.reshape(P * B, l), residual.reshape(P * B), alpha_c)
+    return rate.reshape(P, B, l).sum(0) / P
+
+
 def actor_gradient(
     Jz: Tensor, Xi: Tensor, sech2: Tensor, R: Tensor, z_u: Tensor, eps: float
 ) -> Tensor:
@@ -75,8 +100,9 @@ class CriticIRL(Optimizer):
 
     ``lr`` is ``alpha_c``; ``dt`` the span the flow is integrated over per ``step``: the
     simulation step in the sliding-window mode, the window T in the sampled mode.
-    ``step(delta_phi, residual, mask=None)`` takes ``Delta_phi [B, l]`` (47) and
-    ``z_B [B]`` (63); ``mask [B]`` (bool) freezes the learners where it is False.
+    ``step(delta_phi, residual, mask=None, replay=None)`` takes ``Delta_phi [B, l]`` (47)
+    and ``z_B [B]`` (63); ``mask [B]`` (bool) freezes the learners where it is False;
+    ``replay`` a stack of recorded windows (:func:`critic_replay_rate`).
     """
 
     def __init__(self, params: Iterable[Tensor], lr: float, dt: float):
@@ -84,10 +110,18 @@ class CriticIRL(Optimizer):
         super().__init__(params, defaults)
 
     @torch.no_grad()
-    def step(self, delta_phi: Tensor, residual: Tensor, mask: Tensor | None = None):  # type: ignore[override]
+    def step(  # type: ignore[override]
+        self,
+        delta_phi: Tensor,
+        residual: Tensor,
+        mask: Tensor | None = None,
+        replay: tuple[Tensor, Tensor] | None = None,
+    ):
         for group in self.param_groups:
             for p in group["params"]:
                 rate = critic_irl_rate(delta_phi, residual, group["lr"])
+                if replay is not None:  # (stack of Delta_phi [P, B, l], kappa I [P, B])
+                    rate = rate + critic_replay_rate(replay[0], replay[1], p, group["lr"])
                 if mask is not None:  # where, not a product: a NaN rate must not leak in
                     rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
                 p.add_(rate, alpha=group["dt"])

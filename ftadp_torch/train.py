@@ -26,8 +26,10 @@ from .io import save_json, save_npz, save_torch
 from .networks import Actor, Critic
 from .samples import Recorder
 from .sim import Simulator, n_steps
+from .value_check import value_check
 
 CHECKPOINT = "checkpoint.pt"
+CONFIG_PATH = str(Path(__file__).resolve().parent.parent / "conf")
 
 
 class Interrupted(Exception):
@@ -229,6 +231,9 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
         learn_actor=c.learn_actor,
         actor_leak_target=c.actor_leak_target,
         probing_correction=c.probing_correction,
+        replay_size=c.replay.size,
+        replay_every=c.replay.every,
+        replay_keep=c.replay.keep,
     )
     if critic_basis.trainable:
         ctrl.set_basis_optimizer(
@@ -297,13 +302,16 @@ def train(cfg: DictConfig) -> dict:
         dtype,
         device,
     )
-    energy = torch.zeros(B, dtype=dtype, device=device)
+    # accumulators: row 0 the control energy, row 1 the realised discounted cost of (8)
+    acc = torch.zeros(2, B, dtype=dtype, device=device)
+    energy = acc[0]
+    chi = _cost_discount(ctrl)
     max_u = torch.zeros(B, dtype=dtype, device=device)
     diverged_at = torch.full((B,), float("nan"), dtype=torch.float64)
     start, wall_before = 0, 0.0
     if ckpt is not None:
         start = _restore(ckpt, run, rec)
-        energy.copy_(ckpt["energy"])
+        acc.copy_(ckpt["acc"])
         max_u.copy_(ckpt["max_u"])
         diverged_at = ckpt["diverged_at"].clone()
         wall_before = float(ckpt["wall_time_s"])
@@ -343,14 +351,18 @@ def train(cfg: DictConfig) -> dict:
         step = start
         while step < run.steps:
             if fused is None:
+                t_n = sim.t
                 u = sim.step()
                 energy.add_((u * u).sum(-1), alpha=dt)
+                if chi is not None:
+                    last = ctrl.last
+                    M.add_step_cost(acc[1], last.get("r_applied", last["r"]), t_n, chi, dt)
                 torch.maximum(max_u, u.abs().amax(-1), out=max_u)
                 k = step + 1
             else:
                 c = min(chunk - step % chunk, run.steps - step)
                 t_c = time.perf_counter()
-                u = fused.advance(c, energy, max_u, rec)
+                u = fused.advance(c, acc, max_u, rec)
                 if loop_t0 is None:
                     compile_s = time.perf_counter() - t_c
                 k = step + c
@@ -376,7 +388,7 @@ def train(cfg: DictConfig) -> dict:
                     run,
                     rec,
                     k,
-                    energy,
+                    acc,
                     max_u,
                     diverged_at,
                     wall_before + _elapsed(loop_t0),
@@ -393,7 +405,7 @@ def train(cfg: DictConfig) -> dict:
     loop_wall = _elapsed(loop_t0)
     if status != "diverged":
         _save_checkpoint(
-            run_dir, cfg, run, rec, k_done, energy, max_u, diverged_at, wall_before + loop_wall
+            run_dir, cfg, run, rec, k_done, acc, max_u, diverged_at, wall_before + loop_wall
         )
     if bool(torch.isfinite(diverged_at).any()) and status == "ok":
         status = "partially_diverged"
@@ -401,7 +413,7 @@ def train(cfg: DictConfig) -> dict:
         cfg,
         run,
         rec,
-        energy,
+        acc,
         max_u,
         diverged_at,
         status,
@@ -415,6 +427,10 @@ def train(cfg: DictConfig) -> dict:
         state_names=np.array(plant.state_names),
         state_units=np.array(plant.state_units),
     )
+    if status in ("ok", "partially_diverged"):
+        metrics.update(value_check(cfg, ctrl, build))
+        metrics.update(_optimum_metrics(cfg, run, metrics))
+        metrics["status"] = status = _judge(cfg, metrics, rec, status)
     metrics["backend"] = backend
     metrics["layout"] = fused.layout if fused is not None else "batch"
     metrics["shards"] = fused.shards if fused is not None else 1
@@ -487,6 +503,13 @@ def _weights(ctrl, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         empty = like.new_empty(like.shape[0], 0)
         return empty, empty
     return ctrl.critic.weight, ctrl.actor.weight
+
+
+def _cost_discount(ctrl) -> float | None:
+    """The discount chi (1/s) of the realised cost of (8): the learning controller's; a
+    controller without one (a baseline) reports no cost."""
+    chi = getattr(ctrl, "chi", None)
+    return None if chi is None else float(chi)
 
 
 def _elapsed(t0: float | None) -> float:
@@ -595,6 +618,10 @@ def _log(logger, cfg: DictConfig, ctrl: FTADPController, sim: Simulator, k: int,
     if "z_u" in ctrl.last:
         tags.append("actor/input_error")
         rows.append(ctrl.last["z_u"].norm(dim=-1))
+    rank = ctrl.replay_rank() if hasattr(ctrl, "replay_rank") else None
+    if rank is not None:
+        tags.append("critic/replay_rank")
+        rows.append(rank)
     for key, v in ctrl.diagnostics().items():
         if v is not None:
             tags.append(f"lyapunov/{key}")
@@ -647,7 +674,7 @@ def _save_checkpoint(
     run: Run,
     rec: Recorder,
     step: int,
-    energy,
+    acc,
     max_u,
     diverged_at,
     wall: float,
@@ -664,7 +691,7 @@ def _save_checkpoint(
         "basis_opt": None if ctrl.basis_opt is None else ctrl.basis_opt.state_dict(),
         "last": {k: v.clone() for k, v in ctrl.last.items()},
         "recorder": rec.state(),
-        "energy": energy.cpu(),
+        "acc": acc.cpu(),
         "max_u": max_u.cpu(),
         "diverged_at": diverged_at.clone(),
         "rng": torch.get_rng_state(),
@@ -697,7 +724,7 @@ def compute_metrics(
     cfg: DictConfig,
     run: Run,
     rec: Recorder,
-    energy: torch.Tensor,
+    acc: torch.Tensor,
     max_u: torch.Tensor,
     diverged_at: torch.Tensor,
     status: str,
@@ -714,6 +741,7 @@ def compute_metrics(
     ok = ~torch.isfinite(diverged_at)
     ctrl = run.controller
     B = err.shape[1]
+    energy = acc[0]
 
     def mean(v: torch.Tensor) -> float | None:
         v = v.to(torch.float64)[ok]
@@ -760,9 +788,26 @@ def compute_metrics(
             "diverged_at": per(diverged_at),
         },
     }
+    if _cost_discount(ctrl) is not None:
+        out["cost"] = mean(acc[1].cpu())
+        out["per_robot"]["cost"] = per(acc[1].cpu())
     if ctrl.critic is not None:
-        out["critic_weights"] = ctrl.critic.weight.detach().cpu().tolist()
-        out["actor_weights"] = ctrl.actor.weight.detach().cpu().tolist()
+        w_c, w_a = ctrl.critic.weight.detach().cpu(), ctrl.actor.weight.detach().cpu()
+        out["critic_weights"] = w_c.tolist()
+        out["actor_weights"] = w_a.tolist()
+        rank = ctrl.replay_rank()
+        if rank is not None:
+            out["replay_rank"] = per(rank.cpu())
+            out["n_features"] = ctrl.critic.n_features
+        gap = M.relative_gap(w_a.double(), w_c.double())
+        out["actor_critic_gap"] = mean(gap)
+        out["per_robot"]["actor_critic_gap"] = per(gap)
+        # the drift over the last fifth, of the robots whose weights are recorded
+        for name in ("w_c", "w_a"):
+            w = torch.from_numpy(d[name]).to(torch.float64)
+            w = w[torch.isfinite(w).all(-1).all(-1)]
+            key = "critic_drift" if name == "w_c" else "actor_drift"
+            out[key] = _nan_to_none(float(M.drift(w).mean())) if w.shape[0] > 1 else None
     optimum = _optimum(cfg, ctrl)
     if optimum is not None:
         w_star = torch.tensor(optimum, dtype=torch.float64)
@@ -773,6 +818,78 @@ def compute_metrics(
             res[f"{name}_max_abs_error"] = per((w - w_star).abs().amax(-1))
         out["optimum"] = res
     return out
+
+
+def _judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
+    """The run's status after its figures: ``unstable`` where the error of a robot that
+    did not diverge grew (its maximum over the last tenth of the run above ten times that
+    over the first tenth and above 1), ``critic_indefinite`` where a check of SPEC section
+    9 learned a value that is not positive definite (the optimum's is)."""
+    err = torch.from_numpy(rec.numpy()["err"]).to(torch.float64)
+    K = err.shape[0]
+    if K >= 10:
+        head = err[: max(1, K // 10)].amax(0)
+        tail = err[K - max(1, K // 10) :].amax(0)
+        fin = torch.isfinite(tail)
+        if bool((fin & (tail > 10 * head) & (tail > 1.0)).any()):
+            return "unstable"
+    opt = metrics.get("optimum")
+    if opt is not None and opt.get("critic_min_eigenvalue") is not None:
+        if min(opt["critic_min_eigenvalue"]) <= 0:
+            return "critic_indefinite"
+    return status
+
+
+def optimum_of(cfg: DictConfig, x0: torch.Tensor):
+    """``J*`` (:func:`ftadp_torch.optimum.solve`) of a run's config from the controlled
+    initial state ``x0 [n]``: the true plant, the controller's cost (Q1, Q2, R, eps, chi,
+    the delay estimate), the run's horizon; the best of ``trainer.optimum.starts``."""
+    from .optimum import solve
+
+    c, t = cfg.controller, cfg.trainer
+    plant = _instantiate(cfg.system, "system")
+    reference = _instantiate(cfg.reference, "reference")
+    n, m = plant.state_dim, plant.input_dim
+    from .systems.base import as_matrix
+
+    best = None
+    for gain in t.optimum.starts:
+        sol = solve(
+            plant,
+            reference,
+            x0=x0.detach().cpu().to(torch.float64),
+            horizon=float(t.t_final),
+            eps=float(c.eps),
+            Q1=as_matrix(_plain(c.Q), n, n, "Q"),
+            Q2=as_matrix(_plain(c.Q_delay), n, n, "Q_delay"),
+            R=as_matrix(_plain(c.R), m, m, "R"),
+            chi=float(c.chi),
+            delay_estimate=float(
+                plant.delay if c.get("delay_estimate") is None else c.delay_estimate
+            ),
+            h=float(t.optimum.h),
+            tail_fraction=float(t.tail_fraction),
+            guess_gain=float(gain),
+        )
+        if sol.success and (best is None or sol.cost < best.cost):
+            best = sol
+    return best
+
+
+def _optimum_metrics(cfg: DictConfig, run: Run, metrics: dict) -> dict:
+    """``optimal_cost`` (J* for robot 0's initial state) and ``optimality_gap``
+    ``(cost - J*) / J*`` of robot 0, where ``trainer.optimum.enabled``."""
+    if not cfg.trainer.optimum.enabled or metrics.get("cost") is None:
+        return {}
+    sol = optimum_of(cfg, run.x0[0])
+    if sol is None:
+        return {"optimal_cost": None, "optimum_solution": "no start converged"}
+    cost0 = metrics["per_robot"]["cost"][0]
+    return {
+        "optimal_cost": sol.cost,
+        "optimality_gap": None if cost0 is None else (cost0 - sol.cost) / sol.cost,
+        "optimum_solution": sol.summary(),
+    }
 
 
 def _optimum(cfg: DictConfig, ctrl: FTADPController) -> list[float] | None:
@@ -798,11 +915,7 @@ def main() -> None:
     """``ftadp-train``: Hydra's command line over :func:`train`; a bad value exits with 2."""
     import hydra
 
-    @hydra.main(
-        config_path=str(Path(__file__).resolve().parent.parent / "conf"),
-        config_name="config",
-        version_base="1.3",
-    )
+    @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
     def _main(cfg: DictConfig) -> float | None:
         try:
             metrics = train(cfg)
@@ -810,6 +923,40 @@ def main() -> None:
             print(str(e), file=sys.stderr)
             raise SystemExit(2) from None
         return metrics.get("rms_error_tail")
+
+    _main()
+
+
+def optimum_main() -> None:
+    """``ftadp-optimum [overrides]``: ``J*`` of the run that ``ftadp-train`` with the same
+    overrides would make (robot 0's initial state), printed and written to
+    ``optimum.json`` in the run directory; needs the extra ``[opt]`` (CasADi)."""
+    import json
+
+    import hydra
+
+    from .io import save_json
+    from .optimum import MissingExtra
+
+    @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
+    def _main(cfg: DictConfig) -> float | None:
+        try:
+            cfg = validate(cfg)
+            run = build(cfg)
+            sol = optimum_of(cfg, run.x0[0])
+        except (ConfigError, MissingExtra) as e:
+            print(str(e), file=sys.stderr)
+            raise SystemExit(2) from None
+        if sol is None:
+            print("no start of the optimum converged", file=sys.stderr)
+            raise SystemExit(3)
+        out = sol.summary()
+        run_dir = run_dir_of(cfg)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_json(run_dir / "optimum.json", out)
+        save_npz(run_dir / "optimum.npz", t=sol.t, x=sol.x, u=sol.u)
+        print(json.dumps(out, indent=1))
+        return sol.cost
 
     _main()
 

@@ -141,6 +141,8 @@ def test_bad_baseline_arguments_raise():
 
 def _compose(*overrides):
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        if not any(o.startswith("experiment=") for o in overrides):
+            overrides = ("experiment=paper", *overrides)
         return compose("config", overrides=list(overrides))
 
 

@@ -17,7 +17,7 @@ from ftadp_torch.train import _guard, build
 CONF = Path(__file__).resolve().parent.parent / "conf"
 
 with initialize_config_dir(str(CONF), version_base="1.3"):
-    BASE = compose("config")
+    BASE = compose("config", overrides=["experiment=paper"])
 
 BAD = {
     "controller.b": st.one_of(st.floats(-10, 0.5), st.floats(1.0001, 10), st.just(math.nan)),

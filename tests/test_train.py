@@ -20,10 +20,18 @@ from ftadp_torch.train import build
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 EXE = [sys.executable, "-m", "ftadp_torch.train"]
+PAPER = "experiment=paper"
 
 
 def ftadp_train(run_dir: Path, *overrides: str, check: bool = True, **kw):
-    cmd = EXE + [f"hydra.run.dir={run_dir}", "trainer.progress=false", *overrides]
+    """``ftadp-train`` into ``run_dir``; the Monte Carlo value check is off unless the
+    overrides set it (its rollouts take longer than most of these runs), and the
+    experiment is ``paper`` (Q1 = I, the basis on [z, z_delayed]: the settings these
+    tests of the machinery were written for) unless they name one."""
+    extra = [] if any("value_check" in o for o in overrides) else ["trainer.value_check.samples=0"]
+    if not any(o.startswith("experiment=") for o in overrides):
+        extra.append(PAPER)
+    cmd = EXE + [f"hydra.run.dir={run_dir}", "trainer.progress=false", *extra, *overrides]
     proc = subprocess.run(cmd, capture_output=True, text=True, **kw)
     if check and proc.returncode != 0:
         raise AssertionError(f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}")

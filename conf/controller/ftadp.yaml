@@ -19,14 +19,18 @@ actor_leak_target: zero   # zero (paper) | critic
 probing_correction: true  # the noise term of the IRL residual (see FTADPController)
 n_lkf: 10             # pieces of the Lyapunov-Krasovskii functional (70)
 Q3: 1.0
-learn_critic: true
-learn_actor: true
+learn_critic: ${learning}
+learn_actor: ${learning}
 probing:
   amplitude: 0.0      # input units, N m
   frequencies: [1.0, 3.7, 7.3, 11.1]  # rad/s
   t_off: .inf         # s
   decay: null         # s
   seed: 0
+replay:               # experience replay of the critic (concurrent learning), beyond the paper
+  size: 0             # slots of recorded windows, 0 = off
+  every: 10           # critic steps between recordings
+  keep: recent        # recent (a ring) | largest (keeps the windows of largest |Delta_phi|)
 critic_init: {init: uniform, low: 0.0, high: 1.0}  # the paper's rand(1, l)
 actor_init: {init: uniform, low: 0.0, high: 1.0}
 nominal: {}           # overrides of the system config for the controller's model G_hat

@@ -1,2 +1,3 @@
 # @package _global_
-# The paper's delayed-WMR run (section 4): the defaults as they are.
+# The paper's delayed-WMR run as earlier versions defaulted to it (the figures of the
+# README's tables of baselines and robustness): Q1 = I and a basis on [z, z_delayed].

@@ -20,3 +20,11 @@ figures: true
 divergence_threshold: 1.0e6
 tail_fraction: 0.5   # the "tail" of the tail metrics
 settle_deltas: [0.1, 0.05, 0.02, 0.01]
+value_check:          # the critic against Monte Carlo rollouts of its frozen policy (metrics value_error)
+  samples: 8          # initial states about the run's x0, 0 = off
+  horizon: 30.0       # s; the tail beyond it, e^{-chi H} L_hat / kappa, from the critic
+  spread: 0.2         # half-width of U(-s, s) per state (units of the states)
+optimum:              # J*, the numerical optimum of the run (CasADi, pip install 'ftadp_torch[opt]')
+  enabled: false
+  h: 0.01             # s, the interval of the piecewise-constant input
+  starts: [0.0, 5.0, 50.0]  # gains of the initial guesses (the best solution is kept)

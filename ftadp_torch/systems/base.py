@@ -8,6 +8,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from ..ops import math_of  # noqa: F401  (re-exported for the plants)
+
 
 class DelaySystem(nn.Module):
     r"""A batched delay differential equation, the plant of eq. (1):
@@ -71,6 +73,16 @@ class DelaySystem(nn.Module):
         """Right-hand side ``x'`` of eq. (1): ``[B, N]`` from ``x [B, N]``,
         ``x_delayed [B, n]`` (the controlled states at ``t - delay``), ``u [B, m]``."""
         raise NotImplementedError
+
+    def f_rows(
+        self, t: float | Tensor, x: Sequence, x_delayed: Sequence, u: Sequence
+    ) -> list:
+        """:meth:`f` on rows: each state, delayed state and input one element (a tensor of
+        the robots' values ``[B]``, or a CasADi symbol), the ``N`` rates back as a list in
+        the order and units of :meth:`f`'s columns.  The elementwise functions come from
+        :func:`math_of`, so the one expression serves torch and the numerical optimum
+        (:mod:`ftadp_torch.optimum`).  A plant without it cannot be given to the optimum."""
+        raise NotImplementedError(f"{type(self).__name__} does not define f_rows")
 
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         """``g(t, x)`` of eq. (1), ``[B, n, m]``, for input-affine plants; ``x`` is ``[B, n]``."""

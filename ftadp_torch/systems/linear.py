@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .base import DelaySystem, as_matrix
+from .base import DelaySystem, as_matrix, math_of
 
 
 class LinearSystem(DelaySystem):
@@ -47,10 +47,23 @@ class LinearSystem(DelaySystem):
         self.has_delayed_term = A_delay is not None
 
     def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
-        out = x @ self.A.T + u @ self.B.T
+        """``A x + A_d x_delayed + B u``, ``[B, n]`` (:meth:`f_rows` stacked)."""
+        return torch.stack(self.f_rows(t, x.unbind(-1), x_delayed.unbind(-1), u.unbind(-1)), -1)
+
+    def f_rows(self, t, x, x_delayed, u) -> list:
+        """:meth:`f` on rows (see :meth:`DelaySystem.f_rows`); zero coefficients dropped."""
+        terms = [(self.A.tolist(), x), (self.B.tolist(), u)]
         if self.has_delayed_term:
-            out = out + x_delayed @ self.A_delay.T
-        return out
+            terms.append((self.A_delay.tolist(), x_delayed))
+        rows = []
+        for i in range(self.state_dim):
+            acc = x[0] * 0.0  # a zero of the rows' kind (tensor or symbol)
+            for mat, vec in terms:
+                for j, a in enumerate(mat[i]):
+                    if a != 0.0:
+                        acc = acc + a * vec[j]
+            rows.append(acc)
+        return rows
 
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         return self.B.expand(x.shape[0], *self.B.shape)
@@ -75,11 +88,13 @@ class VamvoudakisLewis2010(DelaySystem):
         return torch.cos(2 * x[:, 0]) + 2
 
     def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
-        x1, x2 = x[:, 0], x[:, 1]
-        g = self._g(x)
-        dx1 = -x1 + x2
-        dx2 = -0.5 * x1 - 0.5 * x2 * (1 - g * g) + g * u[:, 0]
-        return torch.stack((dx1, dx2), dim=-1)
+        return torch.stack(self.f_rows(t, x.unbind(-1), x_delayed.unbind(-1), u.unbind(-1)), -1)
+
+    def f_rows(self, t, x, x_delayed, u) -> list:
+        """The two rates on rows (see :meth:`DelaySystem.f_rows`)."""
+        x1, x2 = x
+        g = math_of(x1).cos(2 * x1) + 2
+        return [-x1 + x2, -0.5 * x1 - 0.5 * x2 * (1 - g * g) + g * u[0]]
 
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         g = self._g(x)

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .base import DelaySystem, as_matrix, small_matmul
+from .base import DelaySystem, as_matrix, math_of, small_matmul
 
 
 class WheeledMobileRobot(DelaySystem):
@@ -278,9 +278,10 @@ class WheeledMobileRobot(DelaySystem):
         k = self._k
         v, omega, _, _, phi, th1, th2 = x
         u1, u2 = u
-        d1, d2 = torch.tanh(x_delayed[0]), torch.tanh(x_delayed[1])
-        r1 = torch.cos(th1 * self.ripple_lugs - k["xi"][0])
-        r2 = torch.cos(th2 * self.ripple_lugs - k["xi"][1])
+        ops = math_of(v)
+        d1, d2 = ops.tanh(x_delayed[0]), ops.tanh(x_delayed[1])
+        r1 = ops.cos(th1 * self.ripple_lugs - k["xi"][0])
+        r2 = ops.cos(th2 * self.ripple_lugs - k["xi"][1])
         drag = (v * self.v_coeff + omega * omega * self.omega2_coeff) * self._minv0
         acc = [
             k["c"][i]
@@ -297,7 +298,7 @@ class WheeledMobileRobot(DelaySystem):
             w = self.disturbance(t)  # [B, 2] or [2]
             acc = [acc[i] + w[..., i] for i in range(2)]
         W = k["W"]
-        rows = [v * torch.cos(phi), v * torch.sin(phi), omega]
+        rows = [v * ops.cos(phi), v * ops.sin(phi), omega]
         rows += [W[0][0] * v + W[0][1] * omega, W[1][0] * v + W[1][1] * omega]
         return [*acc, *rows]
 

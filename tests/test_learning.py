@@ -1,0 +1,178 @@
+"""The measures of learning and the yardstick: the realised cost, the actor-critic gap, the
+drift, the Monte Carlo value check, experience replay, and the numerical optimum J*."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.linalg import solve_continuous_are
+
+from ftadp_torch import metrics as M
+from ftadp_torch.optim import critic_irl_rate, critic_replay_rate
+from ftadp_torch.systems import ConstantReference, LinearSystem
+
+casadi = pytest.importorskip("casadi", reason="the optimum needs the extra [opt] (CasADi)")
+
+
+def test_step_cost_is_the_left_rule_of_the_discounted_integral():
+    # constant r: sum_n dt e^{-chi n dt} r = r dt (1 - q^N) / (1 - q), q = e^{-chi dt}
+    r, chi, dt, N = 3.0, 0.7, 0.01, 250
+    acc = torch.zeros(2, dtype=torch.float64)
+    for n in range(N):
+        M.add_step_cost(acc, torch.full((2,), r, dtype=torch.float64), n * dt, chi, dt)
+    q = math.exp(-chi * dt)
+    exact = r * dt * (1 - q**N) / (1 - q)
+    assert torch.allclose(acc, torch.full((2,), exact, dtype=torch.float64), rtol=1e-13)
+    # the tensor form of the time (the fused loop's) gives the same numbers
+    acc2 = torch.zeros(2, dtype=torch.float64)
+    for n in range(N):
+        t = torch.tensor(n * dt, dtype=torch.float64)
+        M.add_step_cost(acc2, torch.full((2,), r, dtype=torch.float64), t, chi, dt)
+    assert torch.allclose(acc, acc2, rtol=1e-14)
+
+
+def test_gap_and_drift_on_hand_made_weights():
+    w_c = torch.tensor([[3.0, 4.0]], dtype=torch.float64)  # norm 5
+    w_a = torch.tensor([[3.0, 4.0 + 0.5]], dtype=torch.float64)
+    assert float(M.relative_gap(w_a, w_c)) == pytest.approx(0.1, rel=1e-14)
+    # weights [K=10, B=1, l=2]: still for the first 8 samples, then a step of 1 in w1
+    w = torch.zeros(10, 1, 2, dtype=torch.float64)
+    w[..., 0] = 2.0
+    w[9, 0, 1] = 1.0
+    # the last fifth starts at sample 8: |w_9 - w_8| / |w_9| = 1 / sqrt(5)
+    assert float(M.drift(w, 0.2)) == pytest.approx(1 / math.sqrt(5), rel=1e-14)
+    w[:] = w[0]
+    assert float(M.drift(w, 0.2)) == 0.0
+
+
+def test_replay_rate_is_the_law_summed_over_the_stack():
+    g = torch.Generator().manual_seed(0)
+    P, B, l = 5, 3, 4
+    dphi = torch.randn(P, B, l, generator=g, dtype=torch.float64)
+    target = torch.randn(P, B, generator=g, dtype=torch.float64)
+    w = torch.randn(B, l, generator=g, dtype=torch.float64)
+    dphi[3:] = 0.0  # empty slots
+    target[3:] = 0.0
+    terms = (critic_irl_rate(dphi[j], target[j] + (w * dphi[j]).sum(-1), 0.7) for j in range(3))
+    want = sum(terms) / P
+    got = critic_replay_rate(dphi, target, w, 0.7)
+    assert torch.allclose(got, want, rtol=1e-14, atol=1e-15)
+
+
+@pytest.mark.parametrize("chi", [0.0, 0.5])
+def test_optimum_of_a_linear_plant_is_the_riccati_value(chi):
+    """A long horizon, a large eps (U(u) -> u'Ru): J* of the multiple-shooting problem is
+    the discounted LQR value x0' P x0, P from the Riccati equation of A - chi/2 I."""
+    from ftadp_torch.optimum import solve
+
+    A = np.array([[0.0, 1.0], [-1.0, -2.0]])
+    B = np.array([[0.0], [1.0]])
+    Q, R = np.diag([2.0, 1.0]), np.array([[0.5]])
+    plant = LinearSystem(A.tolist(), B.tolist())
+    x0 = np.array([1.0, -1.0])
+    sol = solve(
+        plant, ConstantReference([0.0, 0.0]), x0=x0, horizon=20.0, eps=1000.0,
+        Q1=Q, R=R, chi=chi, h=0.02,
+    )  # fmt: skip
+    P = solve_continuous_are(A - chi / 2 * np.eye(2), B, Q, R)
+    # the horizon leaves e^{-2 * 20 * (decay rate ~0.9)} of the value, the piecewise-
+    # constant input costs O(h^2) relative, the U(u) - u'Ru excess (u/eps)^2 / 6 < 1e-6:
+    # 1e-4 is well above all three and far below any slip of chi, R or the weight order
+    assert sol.success
+    assert sol.cost == pytest.approx(float(x0 @ P @ x0), rel=1e-4)
+
+
+def test_optimum_refuses_a_delay_off_its_grid():
+    from ftadp_torch.optimum import solve
+
+    plant = LinearSystem([[0.0, 1.0], [-1.0, -2.0]], [[0.0], [1.0]], delay=0.015)
+    with pytest.raises(ValueError, match="whole number"):
+        solve(plant, ConstantReference([0.0, 0.0]), x0=[1.0, 0.0], horizon=1.0, eps=10.0,
+              Q1=np.eye(2), R=np.eye(1), h=0.01)  # fmt: skip
+
+
+def test_value_error_is_small_where_the_value_is_known(tmp_path):
+    """The critic at the Riccati weights (``init: lqr`` on the undelayed linear plant of
+    ``experiment=lqr_check``), learning off: its value x'Px is the cost-to-go of its own
+    (nearly linear, eps = 100) policy, so the Monte Carlo check must agree.  What is left
+    is the policy's zero-order hold and the left rule of the cost, both O(dt): at dt =
+    5 ms about dt/2 * r(0)/V(0) ~ 0.3 %, so 1 % (the figure asked of the check) holds
+    with room, and a wrong kappa, discount or tail would be off by far more."""
+    from test_train import ftadp_train, read_metrics
+
+    run = tmp_path / "v"
+    ftadp_train(
+        run, "experiment=lqr_check", "controller.critic_init.init=lqr",
+        "controller.actor_init.init=lqr", "learning=false", "controller.probing.amplitude=0",
+        "trainer.dt=0.005", "trainer.t_final=0.5", "trainer.value_check.horizon=20",
+        "trainer.value_check.spread=1.0", "logger=none", "trainer.figures=false",
+    )  # fmt: skip
+    m = read_metrics(run)
+    assert m["value_error"] < 0.01, m["value_check"]
+    assert m["value_check"]["samples"] == 8 and len(m["value_check"]["monte_carlo_value"]) == 8
+
+
+def test_a_growing_state_is_not_ok():
+    from types import SimpleNamespace
+
+    from ftadp_torch.train import _judge
+
+    t = np.linspace(0, 10, 101)
+    grows = np.exp(t)[:, None]  # [K, B=1]
+    settles = np.exp(-t)[:, None]
+    rec = lambda e: SimpleNamespace(numpy=lambda: {"err": e})  # noqa: E731
+    assert _judge(None, {}, rec(grows), "ok") == "unstable"
+    assert _judge(None, {}, rec(settles), "ok") == "ok"
+    # a NaN (a diverged robot, out of the means already) is not judged here
+    assert _judge(None, {}, rec(np.full((101, 1), np.nan)), "ok") == "ok"
+
+
+def test_the_fused_loop_refuses_what_it_does_not_implement():
+    from helpers import wmr_controller
+
+    from ftadp_torch.controller import FTADPController
+    from ftadp_torch.fused import FusedLoop
+    from ftadp_torch.sim import Simulator
+
+    def sim_of(**kw):
+        plant, ctrl = wmr_controller(**kw)
+        return Simulator(plant, 1e-3, history=torch.zeros(1, 2, dtype=torch.float64),
+                         controller=ctrl)  # fmt: skip
+
+    assert FusedLoop.supports(sim_of()) == ""
+    assert "replay_size=5" in FusedLoop.supports(sim_of(replay_size=5))
+    # an option the fast step has not been shown to run is refused by its name
+    old = FTADPController.OPTIONS
+    try:
+        FTADPController.OPTIONS = (*old, "eta")
+        assert "'eta' is not implemented" in FusedLoop.supports(sim_of())
+    finally:
+        FTADPController.OPTIONS = old
+
+    class Other(FTADPController):  # a subclass may change a law
+        pass
+
+    s = sim_of()
+    s.controller.__class__ = Other
+    assert "subclass" in FusedLoop.supports(s)
+
+
+def test_replay_keeps_the_largest_windows():
+    from helpers import wmr_controller
+
+    _, ctrl = wmr_controller(batch=2, replay_size=2, replay_keep="largest")
+    ctrl.to(torch.float64)
+    ctrl.reset(2)
+    l = ctrl.critic.n_features
+    row = lambda a, b: torch.tensor([[a] * l, [b] * l], dtype=torch.float64)  # noqa: E731
+    ctrl._record(row(1.0, 3.0), torch.tensor([1.0, 1.0], dtype=torch.float64))
+    ctrl._record(row(2.0, 1.0), torch.tensor([2.0, 2.0], dtype=torch.float64))
+    # full: robot 0 holds |1|, |2|; robot 1 holds |3|, |1|. A window of 1.5 / 0.5:
+    ctrl._record(row(1.5, 0.5), torch.tensor([3.0, 3.0], dtype=torch.float64))
+    assert sorted(ctrl.rp_phi[:, 0, 0].tolist()) == [1.5, 2.0]  # replaced the smallest
+    assert sorted(ctrl.rp_phi[:, 1, 0].tolist()) == [1.0, 3.0]  # smaller: not taken
+    assert sorted(ctrl.rp_target[:, 0].tolist()) == [2.0, 3.0]
+    assert int(ctrl.replay_rank()[0]) == 1  # two parallel rows
