@@ -118,6 +118,8 @@ def groups():
 def test_every_config_composes_and_builds(group, option):
     key = {"basis": "basis@critic_basis"}.get(group, group)
     overrides = [f"{key}={option}"]
+    if group != "experiment":  # the default experiment's LQR initial weights need a
+        overrides.append(PAPER)  # quadratic basis and an ADP controller
     if group == "system" and option != "wmr":
         overrides += ["reference=constant", "critic_basis.inputs=[z]", "controller.l1=1.0"]
     with initialize_config_dir(str(CONF), version_base="1.3"):
@@ -189,6 +191,7 @@ def test_interrupt_and_resume_equal_an_uninterrupted_run(tmp_path):
     ftadp_train(full, *args)
     part = tmp_path / "part"
     cmd = EXE + [f"hydra.run.dir={part}", "trainer.progress=false", *args]
+    cmd += [PAPER, "trainer.value_check.samples=0"]  # as ftadp_train has them
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not (part / "checkpoint.pt").exists() and time.time() < deadline:
