@@ -128,6 +128,11 @@ def test_a_growing_state_is_not_ok():
     assert _judge(None, {}, rec(settles), "ok") == "ok"
     # a NaN (a diverged robot, out of the means already) is not judged here
     assert _judge(None, {}, rec(np.full((101, 1), np.nan)), "ok") == "ok"
+    # a SPEC section 9 check whose learned value is indefinite
+    bad = {"optimum": {"critic_min_eigenvalue": [0.3, -0.1]}}
+    assert _judge(None, bad, rec(settles), "ok") == "critic_indefinite"
+    good = {"optimum": {"critic_min_eigenvalue": [0.3, 0.1]}}
+    assert _judge(None, good, rec(settles), "ok") == "ok"
 
 
 def test_the_fused_loop_refuses_what_it_does_not_implement():
