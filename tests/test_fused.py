@@ -9,6 +9,7 @@ from helpers import assert_same_run, noise, wmr_controller
 import ftadp_torch.fused as fused_mod
 from ftadp_torch.bench import torch_loop
 from ftadp_torch.fused import FusedLoop, own_code, robots_innermost
+from ftadp_torch.metrics import add_step_cost
 from ftadp_torch.samples import Recorder
 from ftadp_torch.sim import Simulator
 
@@ -33,20 +34,23 @@ def _pair(batch=3, delay=0.5, **kw):
 def _generic_steps(
     sim: Simulator, steps: int, rec: Recorder | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``steps`` generic steps; the control energy ``int |u|^2 dt`` and ``max |u|`` [B].
-    ``rec`` records them as the trainer's eager loop does."""
-    energy = torch.zeros(sim.x.shape[0], dtype=torch.float64)
-    max_u = torch.zeros_like(energy)
+    """``steps`` generic steps; the accumulators ``[2, B]`` (the control energy
+    ``int |u|^2 dt`` and the realised discounted cost of (8), as the trainer's eager loop
+    adds them) and ``max |u|`` [B].  ``rec`` records them as the trainer's eager loop does."""
+    acc = torch.zeros(2, sim.x.shape[0], dtype=torch.float64)
+    max_u = torch.zeros_like(acc[0])
     c = sim.controller
     with torch.no_grad():
         for _ in range(steps):
+            t_n = sim.t
             u = sim.step()
-            energy += (u * u).sum(-1) * sim.dt
+            acc[0] += (u * u).sum(-1) * sim.dt
+            add_step_cost(acc[1], c.last["r_applied"], t_n, c.chi, sim.dt)
             max_u = torch.maximum(max_u, u.abs().amax(-1))
             if rec is not None and sim.n % rec.every == 0:
                 w = (c.critic.weight, c.actor.weight)
                 rec.record(sim.t, sim.x, c.reference(sim.t), u, *w, c.n)
-    return energy, max_u
+    return acc, max_u
 
 
 def _recorder(sim: Simulator, every: int, K: int, R: int) -> Recorder:
@@ -209,7 +213,7 @@ def test_rows_layout_equals_the_generic_loop(case):
     assert fused.layout == "rows"
     assert b.controller.critic.weight.T.is_contiguous()
     assert b.buffer.values.permute(0, 2, 1).is_contiguous()
-    energy = torch.zeros(B, dtype=torch.float64) if accumulate else None
+    energy = torch.zeros(2, B, dtype=torch.float64) if accumulate else None  # energy, cost
     max_u = torch.zeros(B, dtype=torch.float64) if accumulate else None
     e_ref, m_ref = _generic_steps(a, 200)
     fused.advance(77, energy, max_u)
@@ -354,7 +358,7 @@ def test_sharded_rows_loop_equals_the_generic_loop(two_threads):
     rec_a, rec_b = _recorder(a, 10, 21, 2), _recorder(b, 10, 21, 2)
     fused = FusedLoop(b, compile=True, layout="rows", shards=3)
     assert fused.workers == 2
-    energy, max_u = torch.zeros(6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
+    energy, max_u = torch.zeros(2, 6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)
     e_ref, m_ref = _generic_steps(a, 200, rec_a)
     fused.advance(77, energy, max_u, rec_b)
     assert fused._pool is None  # the compiling call: the shards in turn
@@ -505,7 +509,7 @@ def test_trainer_backends_agree_and_report(tmp_path):
         out[backend] = read_metrics(tmp_path / backend)
     assert out["eager"]["backend"] == "eager" and out["auto"]["backend"] == "fused"
     assert out["eager"]["shards"] == out["auto"]["shards"] == 1
-    for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u"):
+    for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u", "cost"):
         assert out["auto"][key] == pytest.approx(out["eager"][key], rel=1e-12)
     torch.testing.assert_close(
         torch.tensor(out["auto"]["actor_weights"]),
@@ -568,7 +572,7 @@ def test_trainer_compiled_rows_record_inside_the_loop(tmp_path):
     for key in ("err", "x", "xd", "u", "w_c", "w_a"):
         assert a[key].shape == b[key].shape and np.isfinite(b[key]).all(), key
         np.testing.assert_allclose(b[key], a[key], rtol=1e-10, atol=1e-10, err_msg=key)
-    for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u"):
+    for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u", "cost"):
         assert met["compiled"][key] == pytest.approx(met["eager"][key], rel=1e-9)
 
 
