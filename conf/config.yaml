@@ -17,5 +17,8 @@ actor_basis: null
 # learning on (true) or off (false): both laws; controller.learn_critic / learn_actor
 # set them one by one
 learning: true
+# the cost (8)-(9) a baseline controller is measured by (realised cost, J*): {Q, R, chi};
+# null: none. A learning controller is measured by its own (controller.Q, R, chi).
+cost: null
 # known optimum for the SPEC section 9 checks (set by their experiments)
 check: null

@@ -3,7 +3,9 @@
 Runs ``ftadp-train -m experiment=compare`` (the controllers x seeds of
 ``conf/experiment/compare.yaml``, or those given) into one sweep directory, then writes
 ``comparison.md`` and ``comparison.csv`` (each metric as mean +- std over seeds, one row
-per controller) and ``comparison.png`` (the tracking-error norm over time, mean over seeds
+per controller, among them the realised cost of (8) under the ADP's weights and the
+optimality gap ``(cost - J*) / J*`` against the numerical optimum of each seed's initial
+state) and ``comparison.png`` (the tracking-error norm over time, mean over seeds
 with the min-max band, and the tail RMS per controller).  ``--table-only`` redoes the
 table and plot of an existing sweep.
 """
@@ -29,6 +31,8 @@ METRICS = (
     "settling_time.0.01",
     "control_energy",
     "max_abs_u",
+    "cost",
+    "optimality_gap",
 )
 
 

@@ -115,6 +115,13 @@ def is_adp(cfg: DictConfig) -> bool:
 
 
 @dataclass
+class CostConfig:
+    Q: Any = 1.0  # Q1 on z
+    R: Any = 1.0  # diagonal input weight of U(u) (9)
+    chi: float = 0.1  # discount, 1/s
+
+
+@dataclass
 class ValueCheckConfig:
     samples: int = 8  # initial states of the Monte Carlo check of the critic, 0 = off
     horizon: float = 30.0  # s, the rollouts' length (e^{-chi H} the tail left to the critic)
@@ -315,11 +322,33 @@ def validate(
         _validate_baseline(c, state_dim, input_dim)
     else:
         _validate_adp(c, dt, t_final, state_dim, input_dim)
+    cost = None
+    if cfg.get("cost") is not None:
+        cost = _merge(CostConfig, cfg.cost, "cost")
+        _num("cost.chi", cost.chi, 0)
+        if state_dim is not None:
+            _matrix("cost.Q", cost.Q, state_dim, "psd")
+        if input_dim is not None:
+            _matrix("cost.R", cost.R, input_dim, "pd_diag")
+        if target == ControllerConfig._target_:
+            mine = (c.Q, c.R, c.chi, c.Q_delay)
+            theirs = (cost.Q, cost.R, cost.chi, 0.0)
+            plain = [OmegaConf.to_object(v) if OmegaConf.is_config(v) else v for v in mine]
+            wanted = [OmegaConf.to_object(v) if OmegaConf.is_config(v) else v for v in theirs]
+            if plain != wanted:
+                raise ConfigError(
+                    "cost",
+                    OmegaConf.to_container(cost),
+                    "the learning controller is measured by its own cost: give its "
+                    "controller.Q, R, chi (and Q_delay 0) the same values, or cost=null",
+                )
     if logger.histograms_every < 0 or logger.robots_logged < 0:
         raise ConfigError("logger", OmegaConf.to_container(logger), "counts must be >= 0")
     out = cfg.copy()
     OmegaConf.set_struct(out, False)
     out.trainer, out.controller, out.logger = trainer, controller, logger
+    if cost is not None:
+        out.cost = cost
     return out
 
 

@@ -305,7 +305,7 @@ def train(cfg: DictConfig) -> dict:
     # accumulators: row 0 the control energy, row 1 the realised discounted cost of (8)
     acc = torch.zeros(2, B, dtype=dtype, device=device)
     energy = acc[0]
-    chi = _cost_discount(ctrl)
+    spec = cost_spec(cfg, n, m, plant.delay)
     max_u = torch.zeros(B, dtype=dtype, device=device)
     diverged_at = torch.full((B,), float("nan"), dtype=torch.float64)
     start, wall_before = 0, 0.0
@@ -354,9 +354,8 @@ def train(cfg: DictConfig) -> dict:
                 t_n = sim.t
                 u = sim.step()
                 energy.add_((u * u).sum(-1), alpha=dt)
-                if chi is not None:
-                    last = ctrl.last
-                    M.add_step_cost(acc[1], last.get("r_applied", last["r"]), t_n, chi, dt)
+                if spec is not None:
+                    M.add_step_cost(acc[1], _utility_of(ctrl, spec), t_n, spec.chi, dt)
                 torch.maximum(max_u, u.abs().amax(-1), out=max_u)
                 k = step + 1
             else:
@@ -505,11 +504,55 @@ def _weights(ctrl, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return ctrl.critic.weight, ctrl.actor.weight
 
 
-def _cost_discount(ctrl) -> float | None:
-    """The discount chi (1/s) of the realised cost of (8): the learning controller's; a
-    controller without one (a baseline) reports no cost."""
-    chi = getattr(ctrl, "chi", None)
-    return None if chi is None else float(chi)
+@dataclass
+class CostSpec:
+    """The cost (8)-(9) a run is measured by: ``Q1, Q2 [n, n]``, diagonal ``R [m, m]``,
+    ``eps``, the discount ``chi`` (1/s) and the delay estimate of the ``Q2`` term (s)."""
+
+    Q1: torch.Tensor
+    Q2: torch.Tensor
+    R: torch.Tensor
+    eps: float
+    chi: float
+    delay_estimate: float
+
+
+def cost_spec(cfg: DictConfig, n: int, m: int, delay: float) -> CostSpec | None:
+    """The learning controller's own cost, or for a baseline the root ``cost`` node
+    (``Q``, ``R``, ``chi``; no delayed term), or None (a baseline with no ``cost``: it
+    reports no realised cost and no optimum)."""
+    from .systems.base import as_matrix
+
+    c = cfg.controller
+    if is_adp(cfg):
+        t1 = delay if c.get("delay_estimate") is None else float(c.delay_estimate)
+        q, q2, r, chi = c.Q, c.Q_delay, c.R, c.chi
+    elif cfg.get("cost") is not None:
+        t1, q, q2, r, chi = 0.0, cfg.cost.Q, 0.0, cfg.cost.R, cfg.cost.chi
+    else:
+        return None
+    return CostSpec(
+        as_matrix(_plain(q), n, n, "Q"),
+        as_matrix(_plain(q2), n, n, "Q_delay"),
+        as_matrix(_plain(r), m, m, "R"),
+        float(c.eps),
+        float(chi),
+        float(t1),
+    )
+
+
+def _utility_of(ctrl, spec: CostSpec) -> torch.Tensor:
+    """The utility of (8) at the step just taken: the learning controller's own of the
+    applied input (``r_applied``); for a baseline ``z^T Q1 z + U(u)`` of its ``z`` and
+    ``u`` with the spec's weights (:func:`~ftadp_torch.cost.quadratic`,
+    :func:`~ftadp_torch.cost.saturation_cost`, the functions the controller uses)."""
+    last = ctrl.last
+    if "r_applied" in last:
+        return last["r_applied"]
+    from .cost import quadratic, saturation_cost
+
+    z, u = last["z"], last["u"]
+    return quadratic(z, spec.Q1.to(z)) + saturation_cost(u, spec.eps, spec.R.to(u))
 
 
 def _elapsed(t0: float | None) -> float:
@@ -788,7 +831,7 @@ def compute_metrics(
             "diverged_at": per(diverged_at),
         },
     }
-    if _cost_discount(ctrl) is not None:
+    if cost_spec(cfg, ctrl.n, ctrl.m, run.plant.delay) is not None:
         out["cost"] = mean(acc[1].cpu())
         out["per_robot"]["cost"] = per(acc[1].cpu())
     if ctrl.critic is not None:
@@ -851,12 +894,12 @@ def optimum_of(cfg: DictConfig, x0: torch.Tensor):
     the delay estimate), the run's horizon; the best of ``trainer.optimum.starts``."""
     from .optimum import solve
 
-    c, t = cfg.controller, cfg.trainer
+    t = cfg.trainer
     plant = _instantiate(cfg.system, "system")
     reference = _instantiate(cfg.reference, "reference")
-    n, m = plant.state_dim, plant.input_dim
-    from .systems.base import as_matrix
-
+    spec = cost_spec(cfg, plant.state_dim, plant.input_dim, plant.delay)
+    if spec is None:
+        raise ConfigError("cost", None, "a baseline needs the root cost node for J*")
     best = None
     for gain in t.optimum.starts:
         sol = solve(
@@ -864,14 +907,12 @@ def optimum_of(cfg: DictConfig, x0: torch.Tensor):
             reference,
             x0=x0.detach().cpu().to(torch.float64),
             horizon=float(t.t_final),
-            eps=float(c.eps),
-            Q1=as_matrix(_plain(c.Q), n, n, "Q"),
-            Q2=as_matrix(_plain(c.Q_delay), n, n, "Q_delay"),
-            R=as_matrix(_plain(c.R), m, m, "R"),
-            chi=float(c.chi),
-            delay_estimate=float(
-                plant.delay if c.get("delay_estimate") is None else c.delay_estimate
-            ),
+            eps=spec.eps,
+            Q1=spec.Q1,
+            Q2=spec.Q2,
+            R=spec.R,
+            chi=spec.chi,
+            delay_estimate=spec.delay_estimate,
             h=float(t.optimum.h),
             tail_fraction=float(t.tail_fraction),
             guess_gain=float(gain),
@@ -886,15 +927,56 @@ def _optimum_metrics(cfg: DictConfig, run: Run, metrics: dict) -> dict:
     ``(cost - J*) / J*`` of robot 0, where ``trainer.optimum.enabled``."""
     if not cfg.trainer.optimum.enabled or metrics.get("cost") is None:
         return {}
-    sol = optimum_of(cfg, run.x0[0])
-    if sol is None:
+    summary = _cached_optimum(cfg, run)
+    if summary is None:
         return {"optimal_cost": None, "optimum_solution": "no start converged"}
+    j_star = summary["optimal_cost"]
     cost0 = metrics["per_robot"]["cost"][0]
     return {
-        "optimal_cost": sol.cost,
-        "optimality_gap": None if cost0 is None else (cost0 - sol.cost) / sol.cost,
-        "optimum_solution": sol.summary(),
+        "optimal_cost": j_star,
+        "optimality_gap": None if cost0 is None else (cost0 - j_star) / j_star,
+        "optimum_solution": summary,
     }
+
+
+def _cached_optimum(cfg: DictConfig, run: Run) -> dict | None:
+    """:func:`optimum_of`'s summary, kept on disk under the problem's hash (the plant,
+    reference and cost configs, ``x0``, horizon, interval and starts): the jobs of a
+    comparison that share an initial state solve it once.  The folder is
+    ``$FTADP_CACHE`` or ``$XDG_CACHE_HOME/ftadp_torch`` (``~/.cache/ftadp_torch``)."""
+    import hashlib
+    import json
+    import os
+
+    from .io import save_json
+
+    p = run.plant
+    spec = cost_spec(cfg, p.state_dim, p.input_dim, p.delay)
+    q2 = bool(spec.Q2.any())
+    key = {
+        "system": OmegaConf.to_container(cfg.system, resolve=True),
+        "reference": OmegaConf.to_container(cfg.reference, resolve=True),
+        "cost": [spec.Q1.tolist(), spec.Q2.tolist(), spec.R.tolist(), spec.eps, spec.chi,
+                 spec.delay_estimate if q2 else 0.0],  # fmt: skip
+        "x0": run.x0[0].detach().cpu().to(torch.float64).tolist(),
+        "horizon": float(cfg.trainer.t_final),
+        "h": float(cfg.trainer.optimum.h),
+        "starts": [float(g) for g in cfg.trainer.optimum.starts],
+        "tail_fraction": float(cfg.trainer.tail_fraction),
+    }
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:24]
+    root = os.environ.get("FTADP_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "ftadp_torch"
+    )
+    path = Path(root) / "optimum" / f"{digest}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    sol = optimum_of(cfg, run.x0[0])
+    if sol is None:
+        return None
+    summary = sol.summary()
+    save_json(path, summary)
+    return summary
 
 
 def _optimum(cfg: DictConfig, ctrl: FTADPController) -> list[float] | None:

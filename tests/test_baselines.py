@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -229,7 +230,9 @@ def test_comparison_on_a_tiny_multirun(tmp_path):
     cmd = [sys.executable, "-m", "ftadp_torch.compare", "--out", str(out)]
     cmd += ["--controllers", "ftadp,pi", "--seeds", "0,1"]
     cmd += ["trainer.t_final=0.2", "logger=none", "trainer.figures=false"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    cmd += ["trainer.value_check.samples=0"]
+    env = {**os.environ, "FTADP_CACHE": str(tmp_path / "cache")}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     assert proc.returncode == 0, proc.stderr
     md = (out / "comparison.md").read_text()
     rows = [line for line in md.splitlines()[2:] if line.startswith("|")]
@@ -246,6 +249,19 @@ def test_comparison_on_a_tiny_multirun(tmp_path):
     assert len(vals) == 2
     cell = rows[1].split("|")[3].strip()
     assert cell.startswith(f"{np.mean(vals):.4g} ± ")
+    # every job is measured by the same cost and has its seed's J*, computed once per seed
+    gaps = {}
+    for f in out.rglob("metrics.json"):
+        m = json.loads(f.read_text())
+        ov = yaml.safe_load((f.parent / ".hydra" / "overrides.yaml").read_text())
+        seed = [o for o in ov if o.startswith("trainer.seed=")][0]
+        assert m["optimal_cost"] > 0 and m["cost"] >= m["optimal_cost"] * (1 - 1e-3), m
+        j_star = m["optimal_cost"]
+        assert m["optimality_gap"] == pytest.approx((m["cost"] - j_star) / j_star)
+        gaps.setdefault(seed, set()).add(m["optimal_cost"])
+    assert all(len(v) == 1 for v in gaps.values()) and len(gaps) == 2
+    assert len(list((tmp_path / "cache" / "optimum").glob("*.json"))) == 2
+    assert "optimality_gap" in md.splitlines()[0]
 
 
 def test_lqr_init_needs_a_quadratic_basis():
