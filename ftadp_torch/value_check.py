@@ -99,9 +99,14 @@ def value_check(cfg: DictConfig, controller, build: Callable) -> dict:
             "samples": int(vc.samples),
             "horizon_s": float(vc.horizon),
             "spread": float(vc.spread),
-            "critic_value": v_hat.tolist(),
-            "monte_carlo_value": v_mc.tolist(),
+            "critic_value": _finite_or_none(v_hat),
+            "monte_carlo_value": _finite_or_none(v_mc),
             "tail_fraction": float((tail.double().cpu() / v_mc).abs().mean()) if finite else None,
             "backend": "fused" if fused is not None else "eager",
         },
     }
+
+
+def _finite_or_none(v: torch.Tensor) -> list:
+    """A list for metrics.json (which holds no NaN or inf): a non-finite entry is None."""
+    return [float(x) if math.isfinite(x) else None for x in v.tolist()]
