@@ -38,13 +38,17 @@ class ReplayConfig:
     size: int = 0  # slots of the critic's replay stack, 0 = off
     every: int = 10  # critic steps between recordings
     keep: str = "recent"  # recent (a ring) | largest (the windows of largest |Delta_phi|)
+    solver: str = "gradient"  # gradient (the law (65) on the stack) | least_squares
+    gain: float = 10.0  # 1/s, the least-squares form's rate (gain * dt < 2)
+    actor_waits: bool = False  # the actor learns only once the stack spans the features
 
 
 @dataclass
 class InitConfig:
-    init: Any = "uniform"  # "uniform" | "zeros" | list of l values
+    init: Any = "uniform"  # "uniform" | "zeros" | "lqr" | list of l values
     low: float = 0.0
     high: float = 1.0
+    q_scale: float = 1.0  # init lqr: the LQR of Q1 * q_scale (1: of the ADP's own cost)
 
 
 @dataclass
@@ -405,6 +409,11 @@ def _validate_adp(
         raise ConfigError("controller.replay.size", c.replay.size, "must be an integer >= 0")
     if c.replay.keep not in ("recent", "largest"):
         raise ConfigError("controller.replay.keep", c.replay.keep, "must be 'recent' or 'largest'")
+    if c.replay.solver not in ("gradient", "least_squares"):
+        raise ConfigError(
+            "controller.replay.solver", c.replay.solver, "must be 'gradient' or 'least_squares'"
+        )
+    _num("controller.replay.gain", c.replay.gain, 0, 2 / dt, lo_open=True, hi_open=True)
     if c.replay.every < 1:
         raise ConfigError("controller.replay.every", c.replay.every, "must be an integer >= 1")
     l1 = OmegaConf.to_object(c.l1) if OmegaConf.is_config(c.l1) else c.l1
@@ -424,6 +433,7 @@ def _validate_adp(
             raise ConfigError(
                 f"controller.{key}.init", node.init, "must be 'uniform', 'zeros', 'lqr' or a list"
             )
+        _num(f"controller.{key}.q_scale", node.q_scale, 0, None, lo_open=True)
         if node.high < node.low:
             raise ConfigError(f"controller.{key}.high", node.high, f"must be >= low={node.low}")
 

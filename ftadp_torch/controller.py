@@ -11,7 +11,14 @@ from torch import Tensor, nn
 
 from .cost import quadratic, resolve_kappa, saturation_cost, window_weights
 from .networks import Actor, Critic
-from .optim import ActorLaw, CriticIRL, actor_gradient
+from .optim import (
+    ActorLaw,
+    CriticIRL,
+    actor_gradient,
+    critic_replay_ls_rate,
+    critic_replay_rate,
+    replay_least_squares,
+)
 from .sim.history import HistoryBuffer
 from .systems.base import DelaySystem, as_matrix
 from .systems.references import Reference
@@ -116,13 +123,19 @@ class FTADPController(nn.Module):
        equation of u_hat), so the excitation biases nothing; with ``e = 0`` it is (63).
     5. The input error (66) ``z_u = u_hat - u_1``, ``u_1 = -eps tanh(A(w_c))`` (61), and
        the actor law (68).
-    6. Experience replay (an extension beyond the paper, ``replay_size > 0``): every
-       ``replay_every`` critic steps the window's ``(Delta_phi, kappa I)`` is recorded
-       into a ring of ``replay_size`` slots, and the critic law adds the same law on the
-       whole stack with the current weights (:func:`~ftadp_torch.optim.critic_replay_rate`,
-       concurrent learning after Modares, Lewis and Naghibi-Sistani, Automatica 2014):
-       once the stack spans the features (:meth:`replay_rank`), the critic converges
-       without persistent excitation.
+    6. Experience replay, off-policy (an extension beyond the paper, ``replay_size > 0``):
+       every ``replay_every`` critic steps the window's Gamma and applied inputs
+       (``[M + 1]`` points each) are recorded into a stack of ``replay_size`` slots; at
+       each recording the stack's IRL equations are re-evaluated for the *current* actor
+       :meth:`replay_equations` (the utility of its input ``mu`` at the recorded points
+       and the correction ``-int e^{-chi(tau - t + T)} (dphi_c/dz) G_hat (u - mu) dtau``
+       of the probing case above, with ``u`` the input that was applied), and the critic
+       law adds the law (65) averaged over them with the current weights
+       (:func:`~ftadp_torch.optim.critic_replay_rate`; concurrent learning after Modares,
+       Lewis and Naghibi-Sistani, Automatica 2014, in the off-policy form of Jiang and
+       Jiang, Automatica 2012).  So recorded data keep evaluating the policy the actor has
+       now, and once the stack spans the features (:meth:`replay_rank`) the critic
+       converges without persistent excitation.
 
     The paper's simulation lists ``lambda = 0.05`` and ``gamma = 0.10`` without defining
     them (SPEC section 8); they are read as the IRL window ``T`` and the discount ``chi``
@@ -183,6 +196,9 @@ class FTADPController(nn.Module):
         replay_size: int = 0,
         replay_every: int = 10,
         replay_keep: str = "recent",
+        replay_solver: str = "gradient",
+        replay_gain: float = 10.0,
+        replay_actor_waits: bool = False,
     ):
         super().__init__()
         n, m = nominal.state_dim, nominal.input_dim
@@ -226,8 +242,18 @@ class FTADPController(nn.Module):
             )
         if replay_keep not in ("recent", "largest"):
             raise ValueError(f"replay_keep must be 'recent' or 'largest', got {replay_keep!r}")
+        if replay_solver not in ("gradient", "least_squares"):
+            raise ValueError(
+                f"replay_solver must be 'gradient' or 'least_squares', got {replay_solver!r}"
+            )
+        if not 0 < float(replay_gain) * float(dt) < 2:
+            raise ValueError(
+                f"replay_gain must be in (0, 2/dt) = (0, {2 / dt:g}) 1/s, got {replay_gain}"
+            )
         self.replay_size, self.replay_every = int(replay_size), int(replay_every)
-        self.replay_keep = replay_keep
+        self.replay_keep, self.replay_solver = replay_keep, replay_solver
+        self.replay_gain = float(replay_gain)
+        self.replay_actor_waits = bool(replay_actor_waits)
         R_m = as_matrix(R, m, m, "R")
         if not torch.equal(R_m, torch.diag(torch.diagonal(R_m))) or bool(
             (torch.diagonal(R_m) <= 0).any()
@@ -320,10 +346,22 @@ class FTADPController(nn.Module):
         self.diverged_mask = None
         self.last: dict[str, Tensor] = {}
         P, lc = self.replay_size, self.critic.n_features
-        # the replay stack: recorded Delta_phi [P, B, l] and kappa * I [P, B] (zeros: empty)
+        # the replay stack: each slot a window of Gamma [M + 1, B, 4n] and of the applied
+        # inputs [M + 1, B, m], oldest first; its IRL equations for the current actor,
+        # Delta_phi [P, B, l] and kappa I [P, B] (zeros where a slot is empty)
+        self.rp_gamma = torch.zeros(P, M + 1, batch, 4 * self.n, dtype=dtype, device=device)
+        self.rp_u = torch.zeros(P, M + 1, batch, self.m, dtype=dtype, device=device)
+        self.rp_norm = torch.zeros(P, batch, dtype=dtype, device=device)  # |Delta_phi|^2 then
         self.rp_phi = torch.zeros(P, batch, lc, dtype=dtype, device=device)
         self.rp_target = torch.zeros(P, batch, dtype=dtype, device=device)
         self.rp_count = 0
+        self.rp_ls = (
+            torch.zeros(batch, lc, lc, dtype=dtype, device=device),
+            torch.zeros(batch, lc, dtype=dtype, device=device),
+        )
+        self.u_buf = ring(self.m, M + 1) if P else None
+        # whether each robot's stack spans the critic's features (replay_actor_waits)
+        self.rp_spans = torch.zeros(batch, dtype=torch.bool, device=device)
 
     def _xi(self, G: Tensor) -> Tensor:
         """``Xi = R^-1 G_hat^T / (2 eps kappa)``, ``[B, m, n]`` from ``G_hat [B, n, m]``."""
@@ -381,6 +419,8 @@ class FTADPController(nn.Module):
         self.last["r_applied"] = r if u is u_hat else q + saturation_cost(u, self.eps, self.R)
         self.gamma_buf.push(G)
         self.r_buf.push(r.unsqueeze(-1))
+        if self.u_buf is not None:
+            self.u_buf.push(u)
         if self.q_buf is not None:  # probing correction: dphi/dz G_hat (u - u_hat), [B, l]
             Gh = self.G_const if self.G_const is not None else self.nominal.input_matrix(t, y)
             Ge = torch.matmul(Gh, (u - u_hat).unsqueeze(-1))  # [B, n, 1]
@@ -406,15 +446,22 @@ class FTADPController(nn.Module):
             replay = None
             if self.replay_size:
                 if (self.count - M) % self.replay_every == 0:
-                    self._record(delta_phi, integral * self.kappa)
-                replay = (self.rp_phi, self.rp_target)
+                    self._record(delta_phi, mask)
+                    self.rp_phi, self.rp_target = self.replay_equations()
+                    if self.replay_solver == "least_squares":
+                        self.rp_ls = replay_least_squares(self.rp_phi, self.rp_target)
+                    self.rp_spans = self.replay_rank() == self.critic.n_features  # [B]
+                replay = self._replay_term
             self.critic_opt.step(delta_phi, z_B, mask, replay)
             self.last["z_B"] = z_B
         if self.learn_actor:
             z_u = u_hat - torch.tanh(A_c) * (-self.eps)
             sech2 = 1 - tanh_a * tanh_a
             grad = actor_gradient(Jz_a, Xi, sech2, self.R, z_u, self.eps)
-            self.actor_opt.step(grad, mask, w_c if self.leak_to_critic else None)
+            a_mask = mask
+            if self.replay_size and self.replay_actor_waits:  # policy evaluation first
+                a_mask = self.rp_spans if mask is None else mask & self.rp_spans
+            self.actor_opt.step(grad, a_mask, w_c if self.leak_to_critic else None)
             self.last["z_u"] = z_u
         self.last["u"], self.last["r"], self.last["z"] = u, r, z
         self.last["value"] = (w_c * phi_c).sum(-1)
@@ -443,28 +490,101 @@ class FTADPController(nn.Module):
         pts = [self.psi_buf(t - k * step) for k in range(self.n_lkf + 1)]
         return sum(((pts[k] - pts[k + 1]) ** 2).sum(-1) for k in range(self.n_lkf)) * self.Q3
 
-    def _record(self, delta_phi: Tensor, target: Tensor) -> None:
-        """Put one window ``(Delta_phi [B, l], kappa I [B])`` into the replay stack: into
+    def _replay_term(self, w: Tensor, group: dict) -> Tensor:
+        """The replay term's rate at the critic's weights ``w [B, l]`` (for
+        :meth:`CriticIRL.step`): the gradient form with the law's ``alpha_c``, or the
+        least-squares form with ``replay_gain``."""
+        if self.replay_solver == "least_squares":
+            return critic_replay_ls_rate(*self.rp_ls, w, self.replay_gain)
+        return critic_replay_rate(self.rp_phi, self.rp_target, w, group["lr"])
+
+    def _window(self, buf: HistoryBuffer) -> Tensor:
+        """The ring ``buf`` of ``M + 1`` points, oldest first, ``[M + 1, B, dim]``."""
+        return torch.roll(buf.values, shifts=-(buf.count % buf.capacity), dims=0)
+
+    def _record(self, delta_phi: Tensor, mask: Tensor | None) -> None:
+        """Put the window just closed (Gamma and the applied inputs) into the stack: into
         the oldest slot (``replay_keep="recent"``), or, once the stack is full, into the
-        slot of the smallest ``|Delta_phi|`` where the new one is larger (``"largest"``:
-        the stack keeps the most exciting windows, also after the excitation has gone)."""
-        P = self.replay_size
+        slot whose window had the smallest ``|Delta_phi|`` where this one's is larger
+        (``"largest"``: the stack keeps the most exciting windows, also after the
+        excitation has gone).  A frozen (diverged) robot records nothing."""
+        P, B = self.replay_size, self.batch
+        norm = (delta_phi * delta_phi).sum(-1)  # [B]
         if self.replay_keep == "recent" or self.rp_count < P:
-            k = self.rp_count % P
-            self.rp_phi[k] = delta_phi
-            self.rp_target[k] = target
+            pick = torch.zeros(P, B, dtype=torch.bool, device=norm.device)
+            pick[self.rp_count % P] = True
         else:
-            norms = (self.rp_phi * self.rp_phi).sum(-1)  # [P, B]
-            low, k = norms.min(0)  # [B]
-            take = (delta_phi * delta_phi).sum(-1) > low  # [B]
-            idx = k.unsqueeze(0)  # [1, B]
-            old_phi = self.rp_phi.gather(0, idx.unsqueeze(-1).expand(1, *delta_phi.shape))[0]
-            old_t = self.rp_target.gather(0, idx)[0]
-            new_phi = torch.where(take.unsqueeze(-1), delta_phi, old_phi)
-            new_t = torch.where(take, target, old_t)
-            self.rp_phi.scatter_(0, idx.unsqueeze(-1).expand(1, *delta_phi.shape), new_phi[None])
-            self.rp_target.scatter_(0, idx, new_t[None])
+            low, k = self.rp_norm.min(0)  # [B]
+            pick = torch.nn.functional.one_hot(k, P).T.bool() & (norm > low)
+        if mask is not None:
+            pick = pick & mask
         self.rp_count += 1
+        g, u = self._window(self.gamma_buf), self._window(self.u_buf)
+        self.rp_gamma = torch.where(pick[:, None, :, None], g[None], self.rp_gamma)
+        self.rp_u = torch.where(pick[:, None, :, None], u[None], self.rp_u)
+        self.rp_norm = torch.where(pick, norm, self.rp_norm)
+
+    def actor_input(self, G: Tensor, w_a: Tensor) -> Tensor:
+        """The actor's input (62) ``mu = -eps tanh(A(w_a))`` at Gamma points ``G [K, 4n]``
+        with one weight row per point ``w_a [K, l]``; ``[K, m]``.  The same
+        :meth:`preactivation` as the step; the input matrix at the points' states."""
+        n = self.n
+        z = G[:, :n]
+        Xi = self.Xi_const
+        if Xi is None:
+            Xi = self._xi(self.nominal.input_matrix(self.psi_buf.t_newest, z + G[:, n : 2 * n]))
+        Jz = self.actor.z_jacobian(self.actor.features_and_jacobian(G)[1])
+        grad = torch.bmm(w_a.unsqueeze(1), Jz).squeeze(1)
+        A = self.preactivation(Xi, grad, sig(z, 2 * self.b - 1) * self.l1)
+        return torch.tanh(A) * (-self.eps)
+
+    def replay_equations(self) -> tuple[Tensor, Tensor]:
+        r"""The IRL equations (63) of the recorded windows for the current actor ``mu``
+        (:meth:`actor_input`): along any trajectory, the value ``L`` of ``mu`` obeys
+        ``e^{-chi T} L(t) - L(t - T) = int e^{-chi(tau - t + T)} (-kappa r(Gamma, mu)
+        + (dL/dz) G_hat (u - mu)) dtau``, ``u`` the input that was applied, so
+        ``kappa I_j + w^T Delta_phi_j = 0`` for the weights ``w`` of ``mu``'s value with
+        ``kappa I_j = kappa sum_k c_k r(Gamma_{j,k}, mu_{j,k})`` (``c`` the window's
+        trapezoid weights) and ``Delta_phi_j = e^{-chi T} phi_c(Gamma_{j,M}) -
+        phi_c(Gamma_{j,0}) - Q_j``, ``Q_j`` the input term integrated with the input
+        held over each step as it was applied: on ``[t_k, t_{k+1}]`` the trapezoid of
+        ``(dphi_c/dz) G_hat (u_k - mu)`` at both ends with ``u_k`` (a trapezoid of the
+        point values would charge the step with ``u_{k+1}``, an ``O(dt)`` bias where the
+        applied input is not the actor's).  ``([P, B, l], [P, B])``, zeros for empty
+        slots."""
+        P, M, B, n = self.replay_size, self.window_steps, self.batch, self.n
+        K = P * (M + 1)
+        G = self.rp_gamma.reshape(K * B, 4 * n)
+        w_a = self.actor.weight.repeat(K, 1)
+        mu = self.actor_input(G, w_a)
+        z = G[:, :n]
+        r = quadratic(z, self.Q1) + saturation_cost(mu, self.eps, self.R)
+        if self.has_q2:
+            r = r + quadratic(G[:, 2 * n : 3 * n], self.Q2)
+        phi, J = self.critic.features_and_jacobian(G)
+        Jz = self.critic.z_jacobian(J)  # [KB, l, n]
+        if self.G_const is not None:
+            JG = torch.matmul(Jz, self.G_const)  # [KB, l, m]
+        else:
+            Gh = self.nominal.input_matrix(self.psi_buf.t_newest, z + G[:, n : 2 * n])
+            JG = torch.bmm(Jz, Gh)
+        lc, m = phi.shape[-1], self.m
+        phi, r = phi.reshape(P, M + 1, B, lc), r.reshape(P, M + 1, B)
+        JG, mu = JG.reshape(P, M + 1, B, lc, m), mu.reshape(P, M + 1, B, m)
+        u = self.rp_u[:, :M]  # [P, M, B, m]: held over each step
+        ends = torch.stack(
+            (
+                (JG[:, :M] @ (u - mu[:, :M]).unsqueeze(-1)).squeeze(-1),
+                (JG[:, 1:] @ (u - mu[:, 1:]).unsqueeze(-1)).squeeze(-1),
+            )
+        )  # [2, P, M, B, l]: at the step's start and end, with its input
+        disc = torch.exp(-self.chi * self.dt * torch.arange(M + 1, dtype=r.dtype, device=r.device))
+        q = 0.5 * self.dt * (torch.einsum("k,pkbl->pbl", disc[:M], ends[0])
+                             + torch.einsum("k,pkbl->pbl", disc[1:], ends[1]))  # fmt: skip
+        target = torch.einsum("k,pkb->pb", self.window_c.to(r), r) * self.kappa
+        dphi = phi[:, M] * self.discount_T - phi[:, 0] - q
+        filled = (self.rp_norm > 0).to(r.dtype)  # [P, B]
+        return dphi * filled.unsqueeze(-1), target * filled
 
     def replay_rank(self) -> Tensor | None:
         """The rank of each robot's replay stack ``[P, l]`` (``[B]``; None without replay):
@@ -489,7 +609,19 @@ class FTADPController(nn.Module):
             "psi": self.psi_buf.state_dict(),
             "gamma": self.gamma_buf.state_dict(),
             "r": self.r_buf.state_dict(),
-            "replay": (self.rp_phi.clone(), self.rp_target.clone(), self.rp_count),
+            "replay": None
+            if not self.replay_size
+            else {
+                "gamma": self.rp_gamma.clone(),
+                "u": self.rp_u.clone(),
+                "norm": self.rp_norm.clone(),
+                "phi": self.rp_phi.clone(),
+                "target": self.rp_target.clone(),
+                "ls": tuple(t.clone() for t in self.rp_ls),
+                "count": self.rp_count,
+                "spans": self.rp_spans.clone(),
+                "u_buf": self.u_buf.state_dict(),
+            },
         }
 
     def load_buffers_state(self, state: dict) -> None:
@@ -497,8 +629,13 @@ class FTADPController(nn.Module):
         self.psi_buf.load_state_dict(state["psi"])
         self.gamma_buf.load_state_dict(state["gamma"])
         self.r_buf.load_state_dict(state["r"])
-        phi, target, self.rp_count = state["replay"]
-        self.rp_phi.copy_(phi)
-        self.rp_target.copy_(target)
+        rp = state["replay"]
+        if rp is not None:
+            for key in ("gamma", "u", "norm", "phi", "target"):
+                setattr(self, f"rp_{key}", rp[key].to(self.R.device))
+            self.rp_count = int(rp["count"])
+            self.rp_spans = rp["spans"].to(self.R.device)
+            self.rp_ls = tuple(t.to(self.R.device) for t in rp["ls"])
+            self.u_buf.load_state_dict(rp["u_buf"])
         if self.q_buf is not None:
             self.q_buf.load_state_dict(state["q"])

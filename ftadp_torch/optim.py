@@ -4,7 +4,7 @@ actor's law (68).  Both are continuous-time flows; ``step`` integrates them over
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import torch
 from torch import Tensor
@@ -52,6 +52,35 @@ def critic_replay_rate(
     residual = target + (delta_phi * w_c).sum(-1)  # [P, B]
     rate = critic_irl_rate(delta_phi.reshape(P * B, l), residual.reshape(P * B), alpha_c)
     return rate.reshape(P, B, l).sum(0) / P
+
+
+def replay_least_squares(
+    delta_phi: Tensor, target: Tensor, ridge: float = 1e-9
+) -> tuple[Tensor, Tensor]:
+    r"""The least-squares form of the replay term, set up once per stack: with
+    ``H = Phi^T Phi / P`` and ``b = Phi^T (kappa I) / P`` over the stack ``Phi [P, l]`` of
+    each robot, ``(A, c) = ((H + lambda I)^{-1} H, (H + lambda I)^{-1} b)``, ``lambda``
+    ``ridge`` times the mean eigenvalue of ``H``.  Then :func:`critic_replay_ls_rate`
+    is ``-gain (w - w_LS)`` in the directions the stack excites, ``w_LS`` the least-squares
+    solution of the stack's equations ``kappa I_j + w^T Delta_phi_j = 0``, and zero in
+    the directions it does not.  ``delta_phi [P, B, l]``, ``target [P, B]``; returns
+    ``A [B, l, l]``, ``c [B, l]``."""
+    P, B, l = delta_phi.shape
+    Phi = delta_phi.transpose(0, 1)  # [B, P, l]
+    H = Phi.transpose(1, 2) @ Phi / P
+    b = (Phi.transpose(1, 2) @ target.T.unsqueeze(-1)).squeeze(-1) / P
+    lam = ridge * torch.diagonal(H, dim1=1, dim2=2).mean(-1) + torch.finfo(H.dtype).tiny
+    Hr = H + lam[:, None, None] * torch.eye(l, dtype=H.dtype, device=H.device)
+    return torch.linalg.solve(Hr, H), torch.linalg.solve(Hr, b.unsqueeze(-1)).squeeze(-1)
+
+
+def critic_replay_ls_rate(A: Tensor, c: Tensor, w_c: Tensor, gain: float) -> Tensor:
+    r"""``w_c' += -gain (A w_c + c)`` (:func:`replay_least_squares`): the critic relaxes
+    to the least-squares solution of the replayed IRL equations at the rate ``gain``
+    (1/s) in every excited direction, whatever the stack's conditioning (the gradient
+    form :func:`critic_replay_rate` moves each direction at its own eigenvalue's rate).
+    Forward Euler is stable for ``gain dt < 2``.  ``A [B, l, l]``, ``c, w_c [B, l]``."""
+    return (torch.bmm(A, w_c.unsqueeze(-1)).squeeze(-1) + c) * (-gain)
 
 
 def actor_gradient(
@@ -102,7 +131,8 @@ class CriticIRL(Optimizer):
     simulation step in the sliding-window mode, the window T in the sampled mode.
     ``step(delta_phi, residual, mask=None, replay=None)`` takes ``Delta_phi [B, l]`` (47)
     and ``z_B [B]`` (63); ``mask [B]`` (bool) freezes the learners where it is False;
-    ``replay`` a stack of recorded windows (:func:`critic_replay_rate`).
+    ``replay(w, group)`` the rate of a replay term at the weights ``w`` with the group's
+    hyperparameters (:func:`critic_replay_rate`, :func:`critic_replay_ls_rate`).
     """
 
     def __init__(self, params: Iterable[Tensor], lr: float, dt: float):
@@ -115,13 +145,13 @@ class CriticIRL(Optimizer):
         delta_phi: Tensor,
         residual: Tensor,
         mask: Tensor | None = None,
-        replay: tuple[Tensor, Tensor] | None = None,
+        replay: Callable[[Tensor, dict], Tensor] | None = None,
     ):
         for group in self.param_groups:
             for p in group["params"]:
                 rate = critic_irl_rate(delta_phi, residual, group["lr"])
-                if replay is not None:  # (stack of Delta_phi [P, B, l], kappa I [P, B])
-                    rate = rate + critic_replay_rate(replay[0], replay[1], p, group["lr"])
+                if replay is not None:  # the replay term's rate at these weights
+                    rate = rate + replay(p, group)
                 if mask is not None:  # where, not a product: a NaN rate must not leak in
                     rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
                 p.add_(rate, alpha=group["dt"])

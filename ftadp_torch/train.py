@@ -124,10 +124,18 @@ def build(cfg: DictConfig) -> Run:
 
 
 def _lqr_weights(
-    cfg: DictConfig, nominal, reference, basis: Basis, inputs: tuple, n: int, key: str
+    cfg: DictConfig,
+    nominal,
+    reference,
+    basis: Basis,
+    inputs: tuple,
+    n: int,
+    key: str,
+    q_scale: float = 1.0,
 ) -> list[float]:
-    r"""Initial weights that make the ADP's first policy the LQR of its own cost (a
-    stabilising initial policy): ``L = kappa z^T P z`` with ``P`` the discounted Riccati
+    r"""Initial weights that make the ADP's first policy the LQR of its own cost, ``Q1``
+    scaled by ``q_scale`` (a stabilising initial policy; with ``q_scale != 1`` one that
+    is not the optimum): ``L = kappa z^T P z`` with ``P`` the discounted Riccati
     solution of the nominal model linearised without its delay at ``x_d(0)``
     (``(A - chi/2 I)^T P + P (A - chi/2 I) - P B R^-1 B^T P + Q1 = 0``), so that
     ``u = -eps tanh(R^-1 G^T P z / eps) ~ -R^-1 G^T P z`` for small errors.  Needs a
@@ -143,7 +151,7 @@ def _lqr_weights(
     if mono is None or any(len(mn) != 2 for mn in mono):
         raise ConfigError(f"{key}.init", "lqr", "needs a polynomial basis of degree 2 only")
     _, A, Bm = linearize(nominal, reference(0.0).detach().to(torch.float64).reshape(-1))
-    Q = as_matrix(_plain(c.Q), n, n, "Q").numpy()
+    Q = as_matrix(_plain(c.Q), n, n, "Q").numpy() * float(q_scale)
     R = as_matrix(_plain(c.R), nominal.input_dim, nominal.input_dim, "R").numpy()
     P = solve_continuous_are(A.numpy() - c.chi / 2 * np.eye(n), Bm.numpy(), Q, R)
     d = n * len(inputs)
@@ -162,14 +170,15 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
         actor_basis, a_inputs = critic_basis, c_inputs
     else:
         actor_basis, a_inputs = build_basis(cfg.actor_basis, n, "actor_basis")
-    lqr: dict = {}  # one Riccati solution per (basis, inputs): a shared basis solves once
+    lqr: dict = {}  # one Riccati solution per (basis, inputs, scale): shared ones solve once
 
     def init_of(node, basis: Basis, inputs: tuple, key: str):
         if node.init != "lqr":
             return _plain(node.init)
-        if (id(basis), inputs) not in lqr:
-            lqr[id(basis), inputs] = _lqr_weights(cfg, nominal, reference, basis, inputs, n, key)
-        return lqr[id(basis), inputs]
+        k = (id(basis), inputs, float(node.q_scale))
+        if k not in lqr:
+            lqr[k] = _lqr_weights(cfg, nominal, reference, basis, inputs, n, key, node.q_scale)
+        return lqr[k]
 
     critic, actor = (
         cls(
@@ -234,6 +243,9 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
         replay_size=c.replay.size,
         replay_every=c.replay.every,
         replay_keep=c.replay.keep,
+        replay_solver=c.replay.solver,
+        replay_gain=c.replay.gain,
+        replay_actor_waits=c.replay.actor_waits,
     )
     if critic_basis.trainable:
         ctrl.set_basis_optimizer(

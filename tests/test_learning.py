@@ -165,6 +165,57 @@ def test_the_fused_loop_refuses_what_it_does_not_implement():
     assert "subclass" in FusedLoop.supports(s)
 
 
+def _replay_residual(dt: float) -> float:
+    """The largest relative residual ``(kappa I_j + w^T Delta_phi_j) / kappa I_j`` of the
+    replayed IRL equations of a linear plant driven by a linear policy ``mu = -B^T P_a x``
+    plus probing noise (so the applied input is not the actor's), ``w`` the policy's
+    exact value from its Lyapunov equation (eps = 1e4: ``U(u) = u^2`` and ``tanh`` linear
+    to 1e-8)."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    from ftadp_torch.bases import PolynomialBasis
+    from ftadp_torch.controller import FTADPController, ProbingNoise
+    from ftadp_torch.networks import Actor, Critic
+    from ftadp_torch.sim import Simulator
+
+    A, Bm = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    plant = LinearSystem(A.tolist(), Bm.tolist())
+    basis = PolynomialBasis(2, 2)
+    Pa = np.array([[1.0, 0.3], [0.3, 0.8]])
+    wa = basis.matrix_to_weights(torch.tensor(Pa)).tolist()
+    critic = Critic(basis, 2, inputs=("z",), init=[0.0, 0.0, 0.0])
+    actor = Actor(basis, 2, inputs=("z",), init=wa)
+    ctrl = FTADPController(
+        plant, ConstantReference([0.0, 0.0]), critic, actor, dt=dt, eps=1e4, Q=1.0, R=1.0,
+        chi=0.0, kappa=1.0, b=1.0, l1=0.0, window=0.5, alpha_c=0.0, alpha_a=0.0,
+        learn_actor=False, replay_size=4, replay_every=round(0.1 / dt),
+        probing=ProbingNoise(amplitude=1.0, seed=3),
+    )  # fmt: skip
+    sim = Simulator(plant, dt, history=torch.tensor([[1.0, -1.0]], dtype=torch.float64),
+                    controller=ctrl)  # fmt: skip
+    with torch.no_grad():
+        for _ in range(round(1.5 / dt)):
+            sim.step()
+    K = Bm.T @ Pa
+    P = solve_continuous_lyapunov((A - Bm @ K).T, -(np.eye(2) + K.T @ K))
+    w = basis.matrix_to_weights(torch.tensor(P))
+    dphi, target = ctrl.replay_equations()
+    assert ctrl.rp_count >= 4 and bool((target > 0).all())
+    return float(((target + (w * dphi).sum(-1)) / target).abs().max())
+
+
+def test_replayed_equations_hold_for_the_actors_value_to_second_order():
+    """Off-policy replay: the recorded windows' IRL equations, re-evaluated for the
+    current actor, hold for that actor's exact value although the data were made with
+    another input (the probing noise), with the error of a second-order quadrature
+    (the input held over each step as applied): the residual falls four times when dt
+    halves.  A quadrature that charged a step with the next step's input would leave an
+    O(dt) residual (halving, not quartering)."""
+    r1, r2 = _replay_residual(0.01), _replay_residual(0.005)
+    assert r1 < 2e-4  # measured 6.6e-5
+    assert 3.5 < r1 / r2 < 4.5, (r1, r2)
+
+
 def test_replay_keeps_the_largest_windows():
     from helpers import wmr_controller
 
@@ -172,12 +223,89 @@ def test_replay_keeps_the_largest_windows():
     ctrl.to(torch.float64)
     ctrl.reset(2)
     l = ctrl.critic.n_features
-    row = lambda a, b: torch.tensor([[a] * l, [b] * l], dtype=torch.float64)  # noqa: E731
-    ctrl._record(row(1.0, 3.0), torch.tensor([1.0, 1.0], dtype=torch.float64))
-    ctrl._record(row(2.0, 1.0), torch.tensor([2.0, 2.0], dtype=torch.float64))
+    M = ctrl.window_steps
+
+    def record(a, b, mark):
+        ctrl.gamma_buf.values.fill_(mark)  # a window whose points all read `mark`
+        ctrl._record(torch.tensor([[a] * l, [b] * l], dtype=torch.float64), None)
+
+    record(1.0, 3.0, 1.0)
+    record(2.0, 1.0, 2.0)
     # full: robot 0 holds |1|, |2|; robot 1 holds |3|, |1|. A window of 1.5 / 0.5:
-    ctrl._record(row(1.5, 0.5), torch.tensor([3.0, 3.0], dtype=torch.float64))
-    assert sorted(ctrl.rp_phi[:, 0, 0].tolist()) == [1.5, 2.0]  # replaced the smallest
-    assert sorted(ctrl.rp_phi[:, 1, 0].tolist()) == [1.0, 3.0]  # smaller: not taken
-    assert sorted(ctrl.rp_target[:, 0].tolist()) == [2.0, 3.0]
-    assert int(ctrl.replay_rank()[0]) == 1  # two parallel rows
+    record(1.5, 0.5, 3.0)
+    marks = ctrl.rp_gamma[:, 0, :, 0]  # [P, B]: which window each slot holds
+    assert sorted(marks[:, 0].tolist()) == [2.0, 3.0]  # replaced the smallest
+    assert sorted(marks[:, 1].tolist()) == [1.0, 2.0]  # smaller than both: not taken
+    assert ctrl.rp_gamma.shape[1] == M + 1
+    # a frozen robot records nothing
+    record(9.0, 9.0, 4.0)
+    ctrl_mask = torch.tensor([False, True])
+    ctrl.gamma_buf.values.fill_(5.0)
+    ctrl._record(torch.full((2, l), 10.0, dtype=torch.float64), ctrl_mask)
+    assert 5.0 not in ctrl.rp_gamma[:, 0, 0, 0].tolist()
+    assert 5.0 in ctrl.rp_gamma[:, 0, 1, 0].tolist()
+
+
+def _linear_family(seed: int = 0):
+    """Seeded linear plants: stable and unstable, 2 to 4 states, 1 and 2 inputs, each
+    controllable (unstable: the largest real part of an eigenvalue in (0.2, 1.5))."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for n, m, stable in [(2, 1, True), (2, 1, False), (3, 1, True), (3, 2, False),
+                         (4, 2, True), (4, 1, False)]:  # fmt: skip
+        while True:
+            A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
+            top = np.linalg.eigvals(A).real.max()
+            ctrb = np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])
+            if (top < -0.2 if stable else 0.2 < top < 1.5) and np.linalg.matrix_rank(ctrb) == n:
+                out.append((A, B, stable))
+                break
+    return out
+
+
+def _lqr_run(tmp_path, name, *overrides):
+    from hydra import compose, initialize_config_dir
+    from test_train import CONF
+
+    from ftadp_torch.train import train
+
+    base = ["experiment=lqr_check", "logger=none", "trainer.figures=false",
+            "trainer.progress=false", "trainer.value_check.samples=0",
+            f"+run_dir={tmp_path / name}"]  # fmt: skip
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=[*base, *overrides])
+    return train(cfg)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("k", range(6))
+def test_lqr_check_learns_the_riccati_value_on_a_family_of_plants(tmp_path, k):
+    """One setting (``experiment=lqr_check``: off-policy replay by least squares, the
+    actor improving once the stack spans the features, a stabilising initial policy
+    that is not the optimum, the LQR of 10 Q1) on each plant of a seeded family: the
+    critic ends within 2 % of kappa * CARE (the initial critic is far from it: the Riccati
+    solution of 10 Q1)."""
+    A, B, _ = _linear_family()[k]
+    n = A.shape[0]
+    m = _lqr_run(
+        tmp_path, f"p{k}", f"system.A={A.tolist()}", f"system.B={B.tolist()}",
+        f"trainer.x0={[1.0 if i % 2 == 0 else -1.0 for i in range(n)]}",
+        f"reference.value={[0.0] * n}", "trainer.t_final=40",
+    )  # fmt: skip
+    opt = m["optimum"]
+    assert m["status"] == "ok", m["status"]
+    assert opt["critic_rel_error"][0] < 0.02, opt
+    assert min(opt["critic_min_eigenvalue"]) > 0
+
+
+@pytest.mark.slow
+def test_replay_learns_the_lqr_check_without_probing(tmp_path):
+    """No probing noise: the replayed windows of the transient alone identify the value
+    (to 2 %); without replay the same run does not get there.  (The experiment's x0 =
+    [1, -1] is an eigenvector of its initial closed loop: its trajectory is a line, its
+    windows span one direction; x0 = [1, 0] is not.)"""
+    args = ("controller.probing.amplitude=0", "trainer.x0=[1.0,0.0]", "trainer.t_final=40")
+    with_replay = _lqr_run(tmp_path, "on", *args)
+    without = _lqr_run(tmp_path, "off", *args, "controller.replay.size=0")
+    assert with_replay["optimum"]["critic_rel_error"][0] < 0.02, with_replay["optimum"]
+    assert without["optimum"]["critic_rel_error"][0] > 0.02, without["optimum"]

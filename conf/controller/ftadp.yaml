@@ -31,7 +31,10 @@ replay:               # experience replay of the critic (concurrent learning), b
   size: 0             # slots of recorded windows, 0 = off
   every: 10           # critic steps between recordings
   keep: recent        # recent (a ring) | largest (keeps the windows of largest |Delta_phi|)
-critic_init: {init: uniform, low: 0.0, high: 1.0}  # the paper's rand(1, l)
-actor_init: {init: uniform, low: 0.0, high: 1.0}
+  solver: gradient    # gradient (the law (65) on the stack) | least_squares
+  gain: 10.0          # 1/s, the least-squares form's rate (gain * dt < 2)
+  actor_waits: false  # the actor learns only once the stack spans the critic's features
+critic_init: {init: uniform, low: 0.0, high: 1.0, q_scale: 1.0}  # the paper's rand(1, l); q_scale: init lqr's Q1 factor
+actor_init: {init: uniform, low: 0.0, high: 1.0, q_scale: 1.0}
 nominal: {}           # overrides of the system config for the controller's model G_hat
 basis_lr: 0.001       # Adam step of a trainable basis

@@ -17,10 +17,16 @@ controller:
   window: 0.5
   delay_estimate: 0.0
   alpha_c: 500.0
-  alpha_a: 20.0
+  alpha_a: 2.0
   eta: 1.0
   actor_leak_target: critic
   probing: {amplitude: 2.0, decay: 30.0}
+  # off-policy experience replay, solved by least squares; the actor improves only once
+  # the stack spans the features (policy evaluation before improvement)
+  replay: {size: 50, keep: largest, solver: least_squares, gain: 10.0, actor_waits: true}
+  # a stabilising initial policy that is not the optimum: the LQR of 10 Q1
+  critic_init: {init: lqr, q_scale: 10.0}
+  actor_init: {init: lqr, q_scale: 10.0}
 trainer:
   t_final: 100.0
   dt: 0.01
