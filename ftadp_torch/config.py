@@ -41,6 +41,7 @@ class ReplayConfig:
     solver: str = "gradient"  # gradient (the law (65) on the stack) | least_squares
     gain: float = 10.0  # 1/s, the least-squares form's rate (gain * dt < 2)
     actor_waits: bool = False  # the actor learns only once the stack spans the features
+    rcond: float = 1e-6  # excited directions: Gram eigenvalues above rcond * the largest
 
 
 @dataclass
@@ -414,6 +415,7 @@ def _validate_adp(
             "controller.replay.solver", c.replay.solver, "must be 'gradient' or 'least_squares'"
         )
     _num("controller.replay.gain", c.replay.gain, 0, 2 / dt, lo_open=True, hi_open=True)
+    _num("controller.replay.rcond", c.replay.rcond, 0, 1, lo_open=True, hi_open=True)
     if c.replay.every < 1:
         raise ConfigError("controller.replay.every", c.replay.every, "must be an integer >= 1")
     l1 = OmegaConf.to_object(c.l1) if OmegaConf.is_config(c.l1) else c.l1

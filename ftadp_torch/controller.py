@@ -199,6 +199,7 @@ class FTADPController(nn.Module):
         replay_solver: str = "gradient",
         replay_gain: float = 10.0,
         replay_actor_waits: bool = False,
+        replay_rcond: float = 1e-6,
     ):
         super().__init__()
         n, m = nominal.state_dim, nominal.input_dim
@@ -254,6 +255,9 @@ class FTADPController(nn.Module):
         self.replay_keep, self.replay_solver = replay_keep, replay_solver
         self.replay_gain = float(replay_gain)
         self.replay_actor_waits = bool(replay_actor_waits)
+        if not 0 < float(replay_rcond) < 1:
+            raise ValueError(f"replay_rcond must be in (0, 1), got {replay_rcond}")
+        self.replay_rcond = float(replay_rcond)
         R_m = as_matrix(R, m, m, "R")
         if not torch.equal(R_m, torch.diag(torch.diagonal(R_m))) or bool(
             (torch.diagonal(R_m) <= 0).any()
@@ -362,6 +366,7 @@ class FTADPController(nn.Module):
         self.u_buf = ring(self.m, M + 1) if P else None
         # whether each robot's stack spans the critic's features (replay_actor_waits)
         self.rp_spans = torch.zeros(batch, dtype=torch.bool, device=device)
+        self.rp_rank = torch.zeros(batch, dtype=torch.long, device=device)
 
     def _xi(self, G: Tensor) -> Tensor:
         """``Xi = R^-1 G_hat^T / (2 eps kappa)``, ``[B, m, n]`` from ``G_hat [B, n, m]``."""
@@ -448,9 +453,11 @@ class FTADPController(nn.Module):
                 if (self.count - M) % self.replay_every == 0:
                     self._record(delta_phi, mask)
                     self.rp_phi, self.rp_target = self.replay_equations()
-                    if self.replay_solver == "least_squares":
-                        self.rp_ls = replay_least_squares(self.rp_phi, self.rp_target)
-                    self.rp_spans = self.replay_rank() == self.critic.n_features  # [B]
+                    A, c, rank = replay_least_squares(
+                        self.rp_phi, self.rp_target, self.replay_rcond
+                    )
+                    self.rp_ls, self.rp_rank = (A, c), rank
+                    self.rp_spans = rank == self.critic.n_features  # [B]
                 replay = self._replay_term
             self.critic_opt.step(delta_phi, z_B, mask, replay)
             self.last["z_B"] = z_B
@@ -587,11 +594,13 @@ class FTADPController(nn.Module):
         return dphi * filled.unsqueeze(-1), target * filled
 
     def replay_rank(self) -> Tensor | None:
-        """The rank of each robot's replay stack ``[P, l]`` (``[B]``; None without replay):
-        the critic's weights are identified where it equals the number of features."""
+        """How many directions of the critic's weights the replay stack excites, per robot
+        (``[B]``, float; None without replay): the eigenvalues of its Gram matrix above
+        ``replay_rcond`` times the largest (:func:`~ftadp_torch.optim.replay_least_squares`).  The
+        weights are identified where it equals the number of features."""
         if not self.replay_size:
             return None
-        return torch.linalg.matrix_rank(self.rp_phi.transpose(0, 1)).to(self.rp_phi.dtype)
+        return self.rp_rank.to(self.rp_phi.dtype)
 
     def diagnostics(self) -> dict[str, Tensor]:
         """The computable parts of (69): ``L_hat_1``, ``L2`` (70), ``|w_a - w_c|^2/alpha_a``."""
@@ -620,6 +629,7 @@ class FTADPController(nn.Module):
                 "ls": tuple(t.clone() for t in self.rp_ls),
                 "count": self.rp_count,
                 "spans": self.rp_spans.clone(),
+                "rank": self.rp_rank.clone(),
                 "u_buf": self.u_buf.state_dict(),
             },
         }
@@ -635,6 +645,7 @@ class FTADPController(nn.Module):
                 setattr(self, f"rp_{key}", rp[key].to(self.R.device))
             self.rp_count = int(rp["count"])
             self.rp_spans = rp["spans"].to(self.R.device)
+            self.rp_rank = rp["rank"].to(self.R.device)
             self.rp_ls = tuple(t.to(self.R.device) for t in rp["ls"])
             self.u_buf.load_state_dict(rp["u_buf"])
         if self.q_buf is not None:

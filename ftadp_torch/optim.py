@@ -55,27 +55,33 @@ def critic_replay_rate(
 
 
 def replay_least_squares(
-    delta_phi: Tensor, target: Tensor, ridge: float = 1e-9
-) -> tuple[Tensor, Tensor]:
+    delta_phi: Tensor, target: Tensor, rcond: float = 1e-6
+) -> tuple[Tensor, Tensor, Tensor]:
     r"""The least-squares form of the replay term, set up once per stack: with
     ``H = Phi^T Phi / P`` and ``b = Phi^T (kappa I) / P`` over the stack ``Phi [P, l]`` of
-    each robot, ``(A, c) = ((H + lambda I)^{-1} H, (H + lambda I)^{-1} b)``, ``lambda``
-    ``ridge`` times the mean eigenvalue of ``H``.  Then :func:`critic_replay_ls_rate`
-    is ``-gain (w - w_LS)`` in the directions the stack excites, ``w_LS`` the least-squares
-    solution of the stack's equations ``kappa I_j + w^T Delta_phi_j = 0``, and zero in
-    the directions it does not.  ``delta_phi [P, B, l]``, ``target [P, B]``; returns
-    ``A [B, l, l]``, ``c [B, l]``."""
-    P, B, l = delta_phi.shape
+    each robot and the Tikhonov term ``mu = rcond max eig(H)``,
+    ``(A, c) = ((H + mu I)^{-1} H, (H + mu I)^{-1} b)``.  Then
+    :func:`critic_replay_ls_rate` is ``-gain (w - w_LS)`` in the directions the stack
+    excites well (eigenvalues ``lambda >> mu``), ``w_LS`` the least-squares solution of
+    the stack's equations ``kappa I_j + w^T Delta_phi_j = 0``, slowed by
+    ``lambda / (lambda + mu)`` in the weakly excited ones (which a plain inverse would
+    fit to the equations' noise) and zero in the unexcited ones.  ``delta_phi
+    [P, B, l]``, ``target [P, B]``; returns ``A [B, l, l]``, ``c [B, l]`` and the number
+    of directions excited above ``mu`` ``[B]`` (the stack's rank at ``rcond``)."""
+    P = delta_phi.shape[0]
     Phi = delta_phi.transpose(0, 1)  # [B, P, l]
     H = Phi.transpose(1, 2) @ Phi / P
-    b = (Phi.transpose(1, 2) @ target.T.unsqueeze(-1)).squeeze(-1) / P
-    lam = ridge * torch.diagonal(H, dim1=1, dim2=2).mean(-1) + torch.finfo(H.dtype).tiny
-    Hr = H + lam[:, None, None] * torch.eye(l, dtype=H.dtype, device=H.device)
-    return torch.linalg.solve(Hr, H), torch.linalg.solve(Hr, b.unsqueeze(-1)).squeeze(-1)
+    b = (Phi.transpose(1, 2) @ target.T.unsqueeze(-1)) / P  # [B, l, 1]
+    lam, V = torch.linalg.eigh(H)
+    lam = lam.clamp(min=0.0)
+    mu = rcond * lam[:, -1:] + torch.finfo(H.dtype).tiny  # [B, 1]
+    A = (V * (lam / (lam + mu)).unsqueeze(1)) @ V.transpose(1, 2)
+    c = ((V * (1.0 / (lam + mu)).unsqueeze(1)) @ (V.transpose(1, 2) @ b)).squeeze(-1)
+    return A, c, (lam > mu).sum(-1)
 
 
 def critic_replay_ls_rate(A: Tensor, c: Tensor, w_c: Tensor, gain: float) -> Tensor:
-    r"""``w_c' += -gain (A w_c + c)`` (:func:`replay_least_squares`): the critic relaxes
+    r"""``w_c' += -gain (A w_c + c)`` (:func:`replay_least_squares`'s ``A, c``): the critic relaxes
     to the least-squares solution of the replayed IRL equations at the rate ``gain``
     (1/s) in every excited direction, whatever the stack's conditioning (the gradient
     form :func:`critic_replay_rate` moves each direction at its own eigenvalue's rate).

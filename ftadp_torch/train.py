@@ -246,6 +246,7 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
         replay_solver=c.replay.solver,
         replay_gain=c.replay.gain,
         replay_actor_waits=c.replay.actor_waits,
+        replay_rcond=c.replay.rcond,
     )
     if critic_basis.trainable:
         ctrl.set_basis_optimizer(

@@ -62,6 +62,30 @@ def test_replay_rate_is_the_law_summed_over_the_stack():
     assert torch.allclose(got, want, rtol=1e-14, atol=1e-15)
 
 
+def test_replay_least_squares_is_the_least_squares_solution():
+    from ftadp_torch.optim import critic_replay_ls_rate, replay_least_squares
+
+    g = torch.Generator().manual_seed(1)
+    P, l = 12, 4
+    dphi = torch.randn(P, 2, l, generator=g, dtype=torch.float64)
+    target = torch.randn(P, 2, generator=g, dtype=torch.float64)
+    dphi[:, 1, 3] = 0.0  # robot 1's stack never excites the last feature
+    A, c, rank = replay_least_squares(dphi, target, rcond=1e-12)
+    assert rank.tolist() == [4, 3]
+    # robot 0: the rate vanishes exactly at lstsq's solution of Phi w = -kappa I
+    w0 = torch.linalg.lstsq(dphi[:, 0], -target[:, 0:1]).solution[:, 0]
+    w = torch.stack((w0, torch.zeros(l, dtype=torch.float64)))
+    w[1, :3] = torch.linalg.lstsq(dphi[:, 1, :3], -target[:, 1:2]).solution[:, 0]
+    w[1, 3] = 7.0  # an unexcited direction: left where it is
+    rate = critic_replay_ls_rate(A, c, w, 10.0)
+    torch.testing.assert_close(rate, torch.zeros_like(rate), atol=1e-12, rtol=0)
+    # away from it, the rate is -gain (w - w_LS) in the excited directions
+    rate = critic_replay_ls_rate(A, c, w + 1.0, 10.0)
+    torch.testing.assert_close(rate[0], torch.full((l,), -10.0, dtype=torch.float64))
+    torch.testing.assert_close(rate[1], torch.tensor([-10.0, -10.0, -10.0, 0.0],
+                                                     dtype=torch.float64))  # fmt: skip
+
+
 @pytest.mark.parametrize("chi", [0.0, 0.5])
 def test_optimum_of_a_linear_plant_is_the_riccati_value(chi):
     """A long horizon, a large eps (U(u) -> u'Ru): J* of the multiple-shooting problem is
@@ -95,18 +119,19 @@ def test_optimum_refuses_a_delay_off_its_grid():
 
 
 def test_value_error_is_small_where_the_value_is_known(tmp_path):
-    """The critic at the Riccati weights (``init: lqr`` on the undelayed linear plant of
-    ``experiment=lqr_check``), learning off: its value x'Px is the cost-to-go of its own
-    (nearly linear, eps = 100) policy, so the Monte Carlo check must agree.  What is left
-    is the policy's zero-order hold and the left rule of the cost, both O(dt): at dt =
-    5 ms about dt/2 * r(0)/V(0) ~ 0.3 %, so 1 % (the figure asked of the check) holds
-    with room, and a wrong kappa, discount or tail would be off by far more."""
+    """The critic at the Riccati weights (``init: lqr`` with the ADP's own Q1 on the
+    undelayed linear plant of ``experiment=lqr_check``), learning off: its value x'Px
+    is the cost-to-go of its own (nearly linear, eps = 100) policy, so the Monte Carlo
+    check must agree.  What is left is the policy's zero-order hold and the left rule
+    of the cost, both O(dt): at dt = 5 ms about dt/2 * r(0)/V(0) ~ 0.3 %, so 1 % (the
+    figure asked of the check) holds with room, and a wrong kappa, discount or tail
+    would be off by far more."""
     from test_train import ftadp_train, read_metrics
 
     run = tmp_path / "v"
     ftadp_train(
-        run, "experiment=lqr_check", "controller.critic_init.init=lqr",
-        "controller.actor_init.init=lqr", "learning=false", "controller.probing.amplitude=0",
+        run, "experiment=lqr_check", "controller.critic_init.q_scale=1",
+        "controller.actor_init.q_scale=1", "learning=false", "controller.probing.amplitude=0",
         "trainer.dt=0.005", "trainer.t_final=0.5", "trainer.value_check.horizon=20",
         "trainer.value_check.spread=1.0", "logger=none", "trainer.figures=false",
     )  # fmt: skip

@@ -34,6 +34,7 @@ replay:               # experience replay of the critic (concurrent learning), b
   solver: gradient    # gradient (the law (65) on the stack) | least_squares
   gain: 10.0          # 1/s, the least-squares form's rate (gain * dt < 2)
   actor_waits: false  # the actor learns only once the stack spans the critic's features
+  rcond: 1.0e-6       # excited directions: Gram eigenvalues above rcond * the largest
 critic_init: {init: uniform, low: 0.0, high: 1.0, q_scale: 1.0}  # the paper's rand(1, l); q_scale: init lqr's Q1 factor
 actor_init: {init: uniform, low: 0.0, high: 1.0, q_scale: 1.0}
 nominal: {}           # overrides of the system config for the controller's model G_hat

@@ -23,7 +23,8 @@ controller:
   probing: {amplitude: 2.0, decay: 30.0}
   # off-policy experience replay, solved by least squares; the actor improves only once
   # the stack spans the features (policy evaluation before improvement)
-  replay: {size: 50, keep: largest, solver: least_squares, gain: 10.0, actor_waits: true}
+  replay: {size: 50, keep: largest, solver: least_squares, gain: 10.0, actor_waits: true,
+           rcond: 1.0e-10}
   # a stabilising initial policy that is not the optimum: the LQR of 10 Q1
   critic_init: {init: lqr, q_scale: 10.0}
   actor_init: {init: lqr, q_scale: 10.0}
