@@ -33,6 +33,7 @@ METRICS = (
     "max_abs_u",
     "cost",
     "optimality_gap",
+    "ms_per_step",
 )
 
 

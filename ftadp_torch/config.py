@@ -106,11 +106,25 @@ class LQRControllerConfig:
     nominal: dict = field(default_factory=dict)
 
 
+@dataclass
+class NMPCControllerConfig:
+    _target_: str = "ftadp_torch.nmpc.NMPCController"
+    eps: float = 10.0  # input bound, input units
+    Q: Any = 1.0  # the cost (8): state weight
+    R: Any = 1.0  # input weight of U(u) (9), diagonal
+    horizon: float = 1.0  # s, the prediction horizon
+    interval: float = 0.05  # s, the input's interval and the solve period
+    delay_estimate: float | None = None  # s; None = the nominal model's delay
+    max_iter: int = 100  # IPOPT iterations per solve
+    nominal: dict = field(default_factory=dict)
+
+
 #: the schema of each controller ``_target_`` (the FTADP one is the default)
 CONTROLLER_SCHEMAS = {
     "ftadp_torch.controller.FTADPController": ControllerConfig,
     "ftadp_torch.baselines.PIController": PIControllerConfig,
     "ftadp_torch.baselines.LQRController": LQRControllerConfig,
+    "ftadp_torch.nmpc.NMPCController": NMPCControllerConfig,
 }
 
 

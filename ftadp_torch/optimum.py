@@ -84,8 +84,51 @@ class Optimum:
 def _whole(value: float, h: float, name: str) -> int:
     k = round(value / h)
     if abs(k * h - value) > 1e-9 * max(1.0, abs(value)):
-        raise ValueError(f"{name}={value} must be a whole number of optimum intervals h={h}")
+        raise ValueError(f"{name} must be a whole number of intervals of {h} s, got {value}")
     return int(k)
+
+
+def stage_function(plant: DelaySystem, *, Q1, R, eps: float, chi: float, h: float, Q2=None):
+    r"""One interval of the optimal control problem as a CasADi function: RK4 over ``h``
+    of the plant's :meth:`~DelaySystem.f_rows` with the input ``u`` held, and of the
+    discounted running cost ``e^{-chi t} (z^T Q1 z + z_d^T Q2 z_d + U(u))`` as a
+    quadrature state (``U`` from :func:`~ftadp_torch.cost.saturation_terms`).
+    ``F(x [N], u [m], t, d0, dm, d1, r0, rm, r1, zd0, zdm, zd1) -> (x_next [N], q)``:
+    ``d*`` the delayed controlled state and ``r*`` the reference at the interval's
+    start, middle and end, ``zd*`` the delayed error of the ``Q2`` term.  A plant
+    without a delay takes its own state as the delayed one.  The one source of the
+    problem for :func:`solve` and :class:`~ftadp_torch.nmpc.NMPCController`."""
+    ca = _casadi()
+    n, m, N = plant.state_dim, plant.input_dim, plant.integrated_dim
+    Q1 = np.asarray(Q1, dtype=float).reshape(n, n)
+    Rd = np.diag(np.asarray(R, dtype=float).reshape(m, m))
+    x = ca.SX.sym("x", N)
+    u = ca.SX.sym("u", m)
+    d = [ca.SX.sym(f"d{i}", n) for i in range(3)]  # delayed controlled state at 0, h/2, h
+    r = [ca.SX.sym(f"r{i}", n) for i in range(3)]  # reference at the three stage times
+    zd = [ca.SX.sym(f"zd{i}", n) for i in range(3)]  # delayed error (Q2 term)
+    tk = ca.SX.sym("t")
+    ul = [u[i] for i in range(m)]
+    U_u = sum(eps * eps * Rd[i] * saturation_terms(u[i] / eps) for i in range(m))
+    undelayed = plant.delay == 0
+
+    def rhs(xs, j, s):
+        xr = [xs[i] for i in range(N)]
+        dl = xr[:n] if undelayed else [d[j][i] for i in range(n)]
+        dx = ca.vertcat(*plant.f_rows(tk + s, xr, dl, ul))
+        z = xs[:n] - r[j]
+        run = ca.mtimes([z.T, Q1, z]) + U_u
+        if Q2 is not None:
+            run = run + ca.mtimes([zd[j].T, np.asarray(Q2, dtype=float), zd[j]])
+        return dx, ca.exp(-chi * (tk + s)) * run
+
+    k1, q1 = rhs(x, 0, 0.0)
+    k2, q2 = rhs(x + h / 2 * k1, 1, h / 2)
+    k3, q3 = rhs(x + h / 2 * k2, 1, h / 2)
+    k4, q4 = rhs(x + h * k3, 2, h)
+    x_next = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    q = h / 6 * (q1 + 2 * q2 + 2 * q3 + q4)
+    return ca.Function("F", [x, u, tk, *d, *r, *zd], [x_next, q])
 
 
 def solve(
@@ -130,7 +173,6 @@ def solve(
     plant = plant.to(f64)
     Q1 = np.asarray(torch.as_tensor(Q1, dtype=f64), dtype=float).reshape(n, n)
     Rm = np.asarray(torch.as_tensor(R, dtype=f64), dtype=float).reshape(m, m)
-    Rd = np.diag(Rm)
     Q2 = np.zeros((n, n)) if Q2 is None else np.asarray(Q2, dtype=float).reshape(n, n)
     has_q2 = bool(np.any(Q2))
     Dh = _whole(delay_estimate, h, "delay_estimate") if has_q2 else 0
@@ -141,33 +183,7 @@ def solve(
     ts = torch.arange(2 * K + 1, dtype=f64) * (h / 2)
     xd = np.stack([reference(float(s)).detach().to(f64).reshape(n).numpy() for s in ts])
 
-    # ---- one interval: RK4 of the plant and of the discounted running cost
-    x = ca.SX.sym("x", N)
-    u = ca.SX.sym("u", m)
-    d = [ca.SX.sym(f"d{i}", n) for i in range(3)]  # delayed controlled state at 0, h/2, h
-    r = [ca.SX.sym(f"r{i}", n) for i in range(3)]  # reference at the three stage times
-    zd = [ca.SX.sym(f"zd{i}", n) for i in range(3)]  # delayed error (Q2 term)
-    tk = ca.SX.sym("t")
-    ul = [u[i] for i in range(m)]
-    U_u = sum(eps * eps * Rd[i] * saturation_terms(u[i] / eps) for i in range(m))
-
-    def rhs(xs, j, s):
-        xr = [xs[i] for i in range(N)]
-        dl = xr[:n] if D == 0 else [d[j][i] for i in range(n)]
-        dx = ca.vertcat(*plant.f_rows(tk + s, xr, dl, ul))
-        z = xs[:n] - r[j]
-        run = ca.mtimes([z.T, Q1, z]) + U_u
-        if has_q2:
-            run = run + ca.mtimes([zd[j].T, Q2, zd[j]])
-        return dx, ca.exp(-chi * (tk + s)) * run
-
-    k1, q1 = rhs(x, 0, 0.0)
-    k2, q2 = rhs(x + h / 2 * k1, 1, h / 2)
-    k3, q3 = rhs(x + h / 2 * k2, 1, h / 2)
-    k4, q4 = rhs(x + h * k3, 2, h)
-    x_next = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    q = h / 6 * (q1 + 2 * q2 + 2 * q3 + q4)
-    F = ca.Function("F", [x, u, tk, *d, *r, *zd], [x_next, q])
+    F = stage_function(plant, Q1=Q1, R=Rm, eps=eps, chi=chi, h=h, Q2=Q2 if has_q2 else None)
 
     # ---- the stage data of every interval, in the layout of F.map: [dim, K]
     times = np.arange(K) * h

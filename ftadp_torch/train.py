@@ -834,6 +834,8 @@ def compute_metrics(
         "wall_time_s": wall,
         "steps_per_s": steps_per_s,
         "robot_steps_per_s": steps_per_s * B,
+        # the closed loop's wall time per step (controller, plant, logging), ms
+        "ms_per_step": 1e3 / steps_per_s if steps_per_s else None,
         "controller": type(ctrl).__name__,
         "per_robot": {
             "rms_error_tail": per(rms),

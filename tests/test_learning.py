@@ -334,3 +334,44 @@ def test_replay_learns_the_lqr_check_without_probing(tmp_path):
     without = _lqr_run(tmp_path, "off", *args, "controller.replay.size=0")
     assert with_replay["optimum"]["critic_rel_error"][0] < 0.02, with_replay["optimum"]
     assert without["optimum"]["critic_rel_error"][0] > 0.02, without["optimum"]
+
+
+def _nmpc_first_input(h: float) -> tuple[float, float]:
+    from ftadp_torch.nmpc import NMPCController
+
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    plant = LinearSystem(A.tolist(), B.tolist())
+    c = NMPCController(plant, ConstantReference([0.0, 0.0]), dt=h, eps=1000.0, Q=[2.0, 1.0],
+                       R=0.5, horizon=10.0, interval=h)  # fmt: skip
+    c.reset(1)
+    x = torch.tensor([[1.0, -1.0]], dtype=torch.float64)
+    u = float(c(0.0, x))
+    P = solve_continuous_are(A, B, np.diag([2.0, 1.0]), np.array([[0.5]]))
+    return u, float((-(B.T @ P @ x[0].numpy()) / 0.5)[0])
+
+
+def test_nmpc_on_a_linear_plant_is_the_lqr():
+    """A long horizon (10 s, the closed loop's slowest pole ~1/s leaves e^-20), a large
+    eps (U(u) -> u'Ru): NMPC's first input is the LQR's -R^-1 B'P x0 but for its
+    zero-order hold, an O(h) difference (about h |lambda| / 2 ~ 1 % at h = 10 ms) that
+    halves with h."""
+    u1, lqr = _nmpc_first_input(0.02)
+    u2, _ = _nmpc_first_input(0.01)
+    e1, e2 = abs(u1 / lqr - 1), abs(u2 / lqr - 1)
+    assert e2 < 0.015, (u2, lqr)  # measured 0.95 %
+    assert 1.8 < e1 / e2 < 2.2, (e1, e2)  # first order in h
+
+
+def test_nmpc_through_ftadp_train(tmp_path):
+    from test_train import ftadp_train, read_metrics
+
+    run = tmp_path / "nmpc"
+    args = ("controller=nmpc", "trainer.t_final=0.3", "logger=none", "trainer.figures=false",
+            "cost={Q:1.0,R:1.0,chi:0.1}")  # fmt: skip
+    ftadp_train(run, *args)
+    m = read_metrics(run)
+    assert m["status"] == "ok" and m["controller"] == "NMPCController"
+    assert m["u_below_eps"] and m["cost"] > 0 and m["ms_per_step"] > 0
+    bad = ftadp_train(tmp_path / "bad", *args, "controller.interval=0.0333", check=False)
+    lines = bad.stderr.strip().splitlines()
+    assert bad.returncode == 2 and len(lines) == 1 and "controller.interval" in lines[0], lines

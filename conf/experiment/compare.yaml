@@ -12,5 +12,5 @@ trainer:
 hydra:
   sweeper:
     params:
-      controller: ftadp,asymptotic,asymptotic_l1zero,undelayed,pi,lqr
+      controller: ftadp,asymptotic,asymptotic_l1zero,undelayed,pi,lqr,nmpc
       trainer.seed: 0,1,2
