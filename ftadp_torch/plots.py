@@ -123,10 +123,53 @@ def comparison_figure(curves: dict, rows):
     return fig
 
 
-def save_figures(run_dir: Path | str, traj: dict, names, units, eps=None) -> dict:
+def learning_figure(metrics: dict):
+    """The measures of learning of a run (``metrics.json``): the final critic's value
+    ``L_hat / kappa`` against the Monte Carlo cost-to-go of its frozen policy at the
+    check's initial states (on the diagonal where the critic knows its policy's value),
+    and the realised cost against ``J*`` with the gaps; None without a value check."""
+    vc = metrics.get("value_check")
+    if not vc:
+        return None
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
+    pairs = [(a, b) for a, b in zip(vc["monte_carlo_value"], vc["critic_value"])
+             if a is not None and b is not None]  # fmt: skip
+    if pairs:
+        mc, cv = np.array(pairs).T
+        ax.plot(mc, cv, "o", ms=5, label="samples")
+        lo, hi = min(mc.min(), cv.min()), max(mc.max(), cv.max())
+        ax.plot([lo, hi], [lo, hi], "k--", lw=1.0, label="L_hat / kappa = V_mc")
+        ax.legend(fontsize=8)
+    err = metrics.get("value_error")
+    ax.set_title(f"value_error = {err:.3g}" if err is not None else "value_error: n/a")
+    ax.set_xlabel("Monte Carlo cost-to-go of the frozen policy")
+    ax.set_ylabel("critic L_hat / kappa")
+    bars = [("cost", metrics.get("cost")), ("J*", metrics.get("optimal_cost"))]
+    bars = [(k, v) for k, v in bars if v is not None]
+    bx.bar([k for k, _ in bars], [v for _, v in bars], color=["C0", "C2"][: len(bars)])
+    lines = []
+    for key in ("optimality_gap", "actor_critic_gap", "critic_drift", "actor_drift"):
+        v = metrics.get(key)
+        if v is not None:
+            lines.append(f"{key} = {v:.3g}")
+    bx.set_title("; ".join(lines[:2]), fontsize=9)
+    bx.text(0.02, 0.95, "\n".join(lines[2:]), transform=bx.transAxes, va="top", fontsize=8)
+    bx.set_ylabel("discounted cost (8)")
+    fig.tight_layout()
+    return fig
+
+
+def save_figures(
+    run_dir: Path | str, traj: dict, names, units, eps=None, metrics: dict | None = None
+) -> dict:
+    """The run's figures into ``run_dir/figures``: the paper's Figs. 3-7 and the input
+    from the trajectory, and ``learning`` (:func:`learning_figure`) from its metrics."""
     out = Path(run_dir) / "figures"
     out.mkdir(parents=True, exist_ok=True)
     figs = make_figures(traj, names, units, eps)
+    learn = learning_figure(metrics) if metrics else None
+    if learn is not None:
+        figs["learning"] = learn
     for name, fig in figs.items():
         fig.savefig(out / f"{name}.png", dpi=110)
     return figs
@@ -143,10 +186,11 @@ def main(argv=None) -> None:
     data = dict(np.load(path))
     import json
 
-    eps = None
+    eps, metrics = None, None
     if (a.run_dir / "metrics.json").exists():
-        eps = json.loads((a.run_dir / "metrics.json").read_text()).get("eps")
-    figs = save_figures(a.run_dir, data, data["state_names"], data["state_units"], eps)
+        metrics = json.loads((a.run_dir / "metrics.json").read_text())
+        eps = metrics.get("eps")
+    figs = save_figures(a.run_dir, data, data["state_names"], data["state_units"], eps, metrics)
     print(f"wrote {len(figs)} figures to {a.run_dir / 'figures'}")
 
 

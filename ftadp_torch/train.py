@@ -452,7 +452,9 @@ def train(cfg: DictConfig) -> dict:
     if t_cfg.figures and rec.k > 1:
         from .plots import save_figures
 
-        figs = save_figures(run_dir, traj, plant.state_names, plant.state_units, cfg.controller.eps)
+        figs = save_figures(
+            run_dir, traj, plant.state_names, plant.state_units, cfg.controller.eps, metrics
+        )
         if logger is not None:
             for name, fig in figs.items():
                 logger.add_figure(f"figures/{name}", fig, k_done)

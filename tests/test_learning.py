@@ -133,10 +133,11 @@ def test_value_error_is_small_where_the_value_is_known(tmp_path):
         run, "experiment=lqr_check", "controller.critic_init.q_scale=1",
         "controller.actor_init.q_scale=1", "learning=false", "controller.probing.amplitude=0",
         "trainer.dt=0.005", "trainer.t_final=0.5", "trainer.value_check.horizon=20",
-        "trainer.value_check.spread=1.0", "logger=none", "trainer.figures=false",
+        "trainer.value_check.spread=1.0", "logger=none",
     )  # fmt: skip
     m = read_metrics(run)
     assert m["value_error"] < 0.01, m["value_check"]
+    assert (run / "figures" / "learning.png").read_bytes()[:4] == b"\x89PNG"
     assert m["value_check"]["samples"] == 8 and len(m["value_check"]["monte_carlo_value"]) == 8
 
 
