@@ -18,10 +18,13 @@ controller:
   window: 0.25
   delay_estimate: 0.0
   alpha_c: 500.0
-  alpha_a: 5.0
+  alpha_a: 2.0
   eta: 1.0
   actor_leak_target: critic
   probing: {amplitude: 1.5, frequencies: [0.5, 1.3, 2.9, 5.1], decay: 60.0}
+  # off-policy experience replay by least squares, the actor waiting for a spanning stack
+  replay: {size: 50, keep: largest, solver: least_squares, gain: 10.0, actor_waits: true,
+           rcond: 1.0e-10}
   critic_init: {init: uniform, low: 0.5, high: 1.5}
   actor_init: {init: uniform, low: 0.5, high: 1.5}
 trainer:
