@@ -224,7 +224,7 @@ def test_same_seed_same_metrics(tmp_path):
     ftadp_train(tmp_path / "b", *args)
     a, b = read_metrics(tmp_path / "a"), read_metrics(tmp_path / "b")
     for m in (a, b):
-        for key in ("wall_time_s", "steps_per_s", "robot_steps_per_s", "warmup_s"):
+        for key in ("wall_time_s", "steps_per_s", "robot_steps_per_s", "warmup_s", "ms_per_step"):
             m.pop(key)
     assert a == b
 
