@@ -1015,18 +1015,43 @@ def _optimum(cfg: DictConfig, ctrl: FTADPController) -> list[float] | None:
 
 
 # --------------------------------------------------------------------------- entry point
+def _in_multirun() -> bool:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        return HydraConfig.get().mode == RunMode.MULTIRUN
+    except Exception:
+        return False
+
+
 def main() -> None:
-    """``ftadp-train``: Hydra's command line over :func:`train`; a bad value exits with 2."""
+    """``ftadp-train``: Hydra's command line over :func:`train`; a bad value exits with 2,
+    a run whose every robot diverged with 3.  In a multirun (``-m``) a refused or
+    diverged job is recorded instead (its ``metrics.json`` with the status and the
+    reason) and the sweep goes on; the task returns a float always (the tail RMS, ``inf``
+    where it is undefined) for a tuning sweeper."""
     import hydra
 
+    from .io import save_json
+
     @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
-    def _main(cfg: DictConfig) -> float | None:
+    def _main(cfg: DictConfig) -> float:
+        multirun = _in_multirun()
         try:
             metrics = train(cfg)
         except ConfigError as e:
             print(str(e), file=sys.stderr)
-            raise SystemExit(2) from None
-        return metrics.get("rms_error_tail")
+            if not multirun:
+                raise SystemExit(2) from None
+            save_json(run_dir_of(cfg) / "metrics.json", {"status": "refused", "reason": str(e)})
+            return math.inf
+        except SystemExit as e:
+            if not multirun or e.code != 3:  # an interrupt stops the sweep
+                raise
+            return math.inf  # diverged: its metrics.json says so
+        value = metrics.get("rms_error_tail")
+        return math.inf if value is None else float(value)
 
     _main()
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
@@ -327,3 +328,31 @@ def test_finite_stats_equal_the_per_row_mean_and_std_of_the_finite_entries():
         want = float(v.std()) if n > 1 else 0.0
         assert abs(sd[i] - want) <= 2 * (tol_mu + n * eps * float(v.abs().max()))
     assert sd[4] == 0.0 and mu[4] == V[4, 0].item()
+
+
+def test_a_sweep_survives_a_diverged_and_a_refused_job(tmp_path):
+    """In ``-m`` a job whose robots all diverge, or whose value is refused, is recorded
+    (its metrics.json with the status and the reason) and the others complete; alone,
+    the same runs exit with 3 and 2."""
+    sweep = tmp_path / "sweep"
+    common = ["trainer.progress=false", "logger=none", "trainer.figures=false",
+              "trainer.t_final=0.1", "trainer.value_check.samples=0", PAPER]  # fmt: skip
+    cmd = EXE + ["-m", f"hydra.sweep.dir={sweep}", *common,
+                 "trainer.divergence_threshold=1e-3,1e6", "controller.b=0.3,0.75"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    status = {}
+    for f in sweep.rglob("metrics.json"):
+        ov = yaml.safe_load((f.parent / ".hydra" / "overrides.yaml").read_text())
+        key = tuple(o for pre in ("trainer.div", "controller.b") for o in ov if o.startswith(pre))
+        status[key] = json.loads(f.read_text())
+    assert len(status) == 4
+    by = status  # (threshold, b) -> metrics
+    assert by[("trainer.divergence_threshold=1000000.0", "controller.b=0.75")]["status"] == "ok"
+    assert by[("trainer.divergence_threshold=0.001", "controller.b=0.75")]["status"] == "diverged"
+    for thr in ("0.001", "1000000.0"):
+        m = by[(f"trainer.divergence_threshold={thr}", "controller.b=0.3")]
+        assert m["status"] == "refused" and "controller.b" in m["reason"]
+    alone = ftadp_train(tmp_path / "d", "trainer.divergence_threshold=1e-3", *common[:-1],
+                        check=False)  # fmt: skip
+    assert alone.returncode == 3
