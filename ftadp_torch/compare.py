@@ -65,11 +65,9 @@ def _curves(sweep: Path) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
 
 
 def plot(sweep: Path, rows, path: Path) -> None:
-    from .plots import comparison_figure, plt
+    from .plots import comparison_figure
 
-    fig = comparison_figure(_curves(sweep), rows)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    comparison_figure(_curves(sweep), rows).savefig(path, dpi=110)
 
 
 def write(sweep: Path, metrics=METRICS) -> str:

@@ -178,6 +178,7 @@ class TrainerConfig:
     divergence_threshold: float = 1e6
     tail_fraction: float = 0.5
     settle_deltas: list = field(default_factory=lambda: [0.1, 0.05, 0.02, 0.01])
+    objective: str = "cost"  # the metric a sweep's task returns (OBJECTIVES)
     value_check: ValueCheckConfig = field(default_factory=ValueCheckConfig)
     optimum: OptimumConfig = field(default_factory=OptimumConfig)
 
@@ -191,6 +192,16 @@ class LoggerConfig:
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 BACKENDS = ("auto", "eager", "fused", "compiled")
+# the metrics a tuning sweeper may minimise (trainer.objective)
+OBJECTIVES = (
+    "cost",
+    "rms_error_tail",
+    "max_error_tail",
+    "control_energy",
+    "optimality_gap",
+    "value_error",
+    "actor_critic_gap",
+)
 
 
 def _merge(schema: type, node: Any, key: str) -> DictConfig:
@@ -298,6 +309,10 @@ def validate(
     check_device("trainer.device", t.device)
     if t.backend not in BACKENDS:
         raise ConfigError("trainer.backend", t.backend, f"must be one of {', '.join(BACKENDS)}")
+    if t.objective not in OBJECTIVES:
+        raise ConfigError(
+            "trainer.objective", t.objective, f"must be one of {', '.join(OBJECTIVES)}"
+        )
     if t.compile_chunk < 1:
         raise ConfigError("trainer.compile_chunk", t.compile_chunk, "must be an integer >= 1")
     events = math.gcd(t.record_every, t.log_every, t.checkpoint_every or t.record_every)

@@ -238,8 +238,7 @@ class FTADPController(nn.Module):
         self.probing_correction = bool(probing_correction)
         if int(replay_size) < 0 or int(replay_every) < 1:
             raise ValueError(
-                f"replay_size must be >= 0 and replay_every >= 1, got {replay_size}, "
-                f"{replay_every}"
+                f"replay_size must be >= 0 and replay_every >= 1, got {replay_size}, {replay_every}"
             )
         if replay_keep not in ("recent", "largest"):
             raise ValueError(f"replay_keep must be 'recent' or 'largest', got {replay_keep!r}")
@@ -459,7 +458,7 @@ class FTADPController(nn.Module):
                     self.rp_ls, self.rp_rank = (A, c), rank
                     self.rp_spans = rank == self.critic.n_features  # [B]
                 replay = self._replay_term
-            self.critic_opt.step(delta_phi, z_B, mask, replay)
+            self.critic_opt.step(delta_phi=delta_phi, residual=z_B, mask=mask, replay=replay)
             self.last["z_B"] = z_B
         if self.learn_actor:
             z_u = u_hat - torch.tanh(A_c) * (-self.eps)
@@ -468,7 +467,7 @@ class FTADPController(nn.Module):
             a_mask = mask
             if self.replay_size and self.replay_actor_waits:  # policy evaluation first
                 a_mask = self.rp_spans if mask is None else mask & self.rp_spans
-            self.actor_opt.step(grad, a_mask, w_c if self.leak_to_critic else None)
+            self.actor_opt.step(grad=grad, mask=a_mask, target=w_c if self.leak_to_critic else None)
             self.last["z_u"] = z_u
         self.last["u"], self.last["r"], self.last["z"] = u, r, z
         self.last["value"] = (w_c * phi_c).sum(-1)
@@ -603,10 +602,12 @@ class FTADPController(nn.Module):
         return self.rp_rank.to(self.rp_phi.dtype)
 
     def diagnostics(self) -> dict[str, Tensor]:
-        """The computable parts of (69): ``L_hat_1``, ``L2`` (70), ``|w_a - w_c|^2/alpha_a``."""
-        dw = self.actor.weight - self.critic.weight
+        """The computable parts of (69): ``L_hat_1``, ``L2`` (70), ``|w_a - w_c|^2/alpha_a``
+        (the last only where actor and critic weigh the same features: with a separate
+        actor basis the difference of the weights has no meaning)."""
         out = {"L1_hat": self.last.get("value"), "L2": self.lkf()}
-        if self.alpha_a > 0:
+        if self.alpha_a > 0 and self.share_basis:
+            dw = self.actor.weight - self.critic.weight
             out["L4"] = (dw * dw).sum(-1) / self.alpha_a
         return out
 

@@ -29,9 +29,7 @@ def critic_irl_rate(delta_phi: Tensor, residual: Tensor, alpha_c: float) -> Tens
     return (-alpha_c) * delta_phi * (residual.unsqueeze(-1) / (norm * norm))
 
 
-def critic_replay_rate(
-    delta_phi: Tensor, target: Tensor, w_c: Tensor, alpha_c: float
-) -> Tensor:
+def critic_replay_rate(delta_phi: Tensor, target: Tensor, w_c: Tensor, alpha_c: float) -> Tensor:
     r"""The experience-replay term of the critic flow (concurrent learning; Modares, Lewis
     and Naghibi-Sistani, Automatica 2014): the law (52)/(65) summed over a stack of
     recorded windows ``j``, each residual taken with the *current* weights,
@@ -129,71 +127,144 @@ def _check(name: str, value: float, low: float = 0.0, strict: bool = False) -> f
     return value
 
 
+def _one_weight(name: str, params: Iterable[Tensor]) -> list[Tensor]:
+    """The single ``[B, l]`` weight tensor a law serves: the law's rate has the shape of
+    ``Delta_phi``/``grad`` (one row per robot), so it cannot be shared by several tensors."""
+    params = list(params)
+    if params and isinstance(params[0], dict):
+        raise ValueError(f"{name} takes one weight tensor, not parameter groups")
+    if len(params) != 1:
+        raise ValueError(
+            f"{name} serves exactly one weight tensor [B, l] (its rate is one row per "
+            f"robot), got {len(params)}; give each weight its own optimizer"
+        )
+    (p,) = params
+    if not isinstance(p, Tensor) or p.ndim != 2:
+        shape = list(p.shape) if isinstance(p, Tensor) else type(p).__name__
+        raise ValueError(f"{name} needs a [B, l] weight tensor, got {shape}")
+    return params
+
+
+def _closure_loss(closure: Callable[[], Tensor] | None) -> Tensor | None:
+    if closure is None:
+        return None
+    if not callable(closure):
+        raise TypeError(
+            "step's first argument is Optimizer.step's closure; give the law's data as "
+            "keywords (step(delta_phi=..., residual=...), step(grad=...))"
+        )
+    with torch.enable_grad():
+        return closure()
+
+
 class CriticIRL(Optimizer):
     r"""The critic's IRL law (52)/(65):
     ``w_c <- w_c + dt * (-lr Delta_phi z_B / (1 + Delta_phi^T Delta_phi)^2)``.
 
     ``lr`` is ``alpha_c``; ``dt`` the span the flow is integrated over per ``step``: the
-    simulation step in the sliding-window mode, the window T in the sampled mode.
-    ``step(delta_phi, residual, mask=None, replay=None)`` takes ``Delta_phi [B, l]`` (47)
-    and ``z_B [B]`` (63); ``mask [B]`` (bool) freezes the learners where it is False;
-    ``replay(w, group)`` the rate of a replay term at the weights ``w`` with the group's
-    hyperparameters (:func:`critic_replay_rate`, :func:`critic_replay_ls_rate`).
+    simulation step in the sliding-window mode, the window T in the sampled mode.  It
+    serves one weight tensor ``w_c [B, l]`` (the rate is one row per robot); another
+    parameter list is refused.
+
+    ``step(delta_phi=, residual=, mask=None, replay=None)`` takes ``Delta_phi [B, l]``
+    (47) and ``z_B [B]`` (63); ``mask [B]`` (bool) freezes the learners where it is
+    False; ``replay(w, group)`` the rate of a replay term at the weights ``w`` with the
+    group's hyperparameters (:func:`critic_replay_rate`, :func:`critic_replay_ls_rate`).
+
+    ``step(closure)`` (``torch.optim``'s form): the closure returns a loss after its
+    ``backward()`` and the law follows ``-lr * w.grad``.  (52) is the gradient flow of
+    the normalised Bellman loss ``sum_b z_B^2 / (2 (1 + |Delta_phi|^2)^2)`` with the
+    normaliser held fixed, so a closure that returns that loss gives the same step.
     """
 
     def __init__(self, params: Iterable[Tensor], lr: float, dt: float):
         defaults = dict(lr=_check("alpha_c", lr), dt=_check("dt", dt, strict=True))
-        super().__init__(params, defaults)
+        super().__init__(_one_weight("CriticIRL", params), defaults)
+
+    def add_param_group(self, param_group: dict) -> None:
+        if self.param_groups:
+            raise ValueError("CriticIRL serves exactly one weight tensor; no second group")
+        super().add_param_group(param_group)
 
     @torch.no_grad()
     def step(  # type: ignore[override]
         self,
-        delta_phi: Tensor,
-        residual: Tensor,
+        closure: Callable[[], Tensor] | None = None,
+        *,
+        delta_phi: Tensor | None = None,
+        residual: Tensor | None = None,
         mask: Tensor | None = None,
         replay: Callable[[Tensor, dict], Tensor] | None = None,
-    ):
-        for group in self.param_groups:
-            for p in group["params"]:
-                rate = critic_irl_rate(delta_phi, residual, group["lr"])
-                if replay is not None:  # the replay term's rate at these weights
-                    rate = rate + replay(p, group)
-                if mask is not None:  # where, not a product: a NaN rate must not leak in
-                    rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
-                p.add_(rate, alpha=group["dt"])
-        return None
+    ) -> Tensor | None:
+        loss = _closure_loss(closure)
+        group = self.param_groups[0]
+        (p,) = group["params"]
+        if delta_phi is not None and residual is not None:
+            if delta_phi.shape != p.shape:
+                raise ValueError(
+                    f"delta_phi is {list(delta_phi.shape)}, the weights {list(p.shape)}"
+                )
+            rate = critic_irl_rate(delta_phi, residual, group["lr"])
+        elif delta_phi is None and residual is None and p.grad is not None:
+            rate = -group["lr"] * p.grad
+        else:
+            raise ValueError(
+                "CriticIRL.step needs delta_phi= and residual=, or a closure (or a "
+                "backward()) that sets the weights' grad"
+            )
+        if replay is not None:  # the replay term's rate at these weights
+            rate = rate + replay(p, group)
+        if mask is not None:  # where, not a product: a NaN rate must not leak in
+            rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
+        p.add_(rate, alpha=group["dt"])
+        return loss
 
 
 class ActorLaw(Optimizer):
     r"""The actor's law (68): ``w_a <- w_a + dt * (-lr (grad + eta w_a))``.
 
-    ``lr`` is ``alpha_a``, ``eta >= 0`` the leakage.  ``step(grad, mask, target)``:
+    ``lr`` is ``alpha_a``, ``eta >= 0`` the leakage.  It serves one weight tensor
+    ``w_a [B, l]``; another parameter list is refused.  ``step(grad=, mask=, target=)``:
     with ``target`` (e.g. the critic's weights) the leakage pulls towards it instead of
     towards zero (an option beyond the paper: (68) only moves the directions of w_a that
     change u, and its leakage to zero biases the fixed point; leaking to the critic makes
     ``w_a = w_c`` the fixed point and settles the directions that u does not see).
-    ``grad`` is
-    ``d(Z_u/2)/d w_a`` ``[B, l]``: given explicitly (the closed form
-    :func:`actor_gradient`), or taken from ``p.grad`` after an autograd backward pass.
+    ``grad`` is ``d(Z_u/2)/d w_a`` ``[B, l]``: given explicitly (the closed form
+    :func:`actor_gradient`), or taken from ``w_a.grad`` after an autograd backward pass
+    (``step(closure)``, ``torch.optim``'s form: the closure returns ``Z_u / 2`` after its
+    ``backward()``; the loss is returned).
     """
 
     def __init__(self, params: Iterable[Tensor], lr: float, dt: float, eta: float = 0.0):
         defaults = dict(
             lr=_check("alpha_a", lr), dt=_check("dt", dt, strict=True), eta=_check("eta", eta)
         )
-        super().__init__(params, defaults)
+        super().__init__(_one_weight("ActorLaw", params), defaults)
+
+    def add_param_group(self, param_group: dict) -> None:
+        if self.param_groups:
+            raise ValueError("ActorLaw serves exactly one weight tensor; no second group")
+        super().add_param_group(param_group)
 
     @torch.no_grad()
     def step(  # type: ignore[override]
-        self, grad: Tensor | None = None, mask: Tensor | None = None, target: Tensor | None = None
-    ):
-        for group in self.param_groups:
-            for p in group["params"]:
-                g = grad if grad is not None else p.grad
-                if g is None:
-                    raise ValueError("ActorLaw.step needs grad= or p.grad set by backward()")
-                rate = actor_rate(g, p, group["lr"], group["eta"], target)
-                if mask is not None:
-                    rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
-                p.add_(rate, alpha=group["dt"])
-        return None
+        self,
+        closure: Callable[[], Tensor] | None = None,
+        *,
+        grad: Tensor | None = None,
+        mask: Tensor | None = None,
+        target: Tensor | None = None,
+    ) -> Tensor | None:
+        loss = _closure_loss(closure)
+        group = self.param_groups[0]
+        (p,) = group["params"]
+        g = grad if grad is not None else p.grad
+        if g is None:
+            raise ValueError(
+                "ActorLaw.step needs grad=, or a closure (or a backward()) that sets w_a.grad"
+            )
+        rate = actor_rate(g, p, group["lr"], group["eta"], target)
+        if mask is not None:
+            rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
+        p.add_(rate, alpha=group["dt"])
+        return loss

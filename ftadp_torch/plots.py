@@ -5,11 +5,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+
+def subplots(*args, figsize=(7, 3), **kwargs):
+    """``(Figure, axes)`` through matplotlib's object-oriented API: no pyplot, no backend
+    switch (a notebook's backend is left alone) and no figure registry to close; a
+    figure is freed when its last reference goes."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kwargs)
 
 
 def desired_path(t: np.ndarray, xd: np.ndarray, phi0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -29,7 +34,7 @@ def make_figures(traj: dict, names, units, eps: float | None = None) -> dict:
     figs = {}
     R = x.shape[1]
 
-    fig, axes = plt.subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
+    fig, axes = subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
     for i in range(n):
         ax = axes[i, 0]
         for r in range(R):
@@ -41,7 +46,7 @@ def make_figures(traj: dict, names, units, eps: float | None = None) -> dict:
     fig.suptitle("Fig. 3 - states and references")
     figs["fig3_states"] = fig
 
-    fig, ax = plt.subplots(figsize=(7, 3))
+    fig, ax = subplots(figsize=(7, 3))
     for i in range(n):
         ax.plot(t, x[:, 0, i] - xd[:, i], label=f"z_{names[i]} [{units[i]}]")
     ax.plot(t, traj["err"].mean(axis=1), "k", lw=0.8, label="|z| (batch mean)")
@@ -57,7 +62,7 @@ def make_figures(traj: dict, names, units, eps: float | None = None) -> dict:
     ):
         if key not in traj or traj[key].shape[-1] == 0:
             continue  # a controller that does not learn
-        fig, ax = plt.subplots(figsize=(7, 3))
+        fig, ax = subplots(figsize=(7, 3))
         w = traj[key][:, 0]
         ax.plot(t, w, lw=1.0)
         ax.set_xlabel("t [s]")
@@ -67,7 +72,7 @@ def make_figures(traj: dict, names, units, eps: float | None = None) -> dict:
 
     if "X" in names and "Y" in names:
         iX, iY = names.index("X"), names.index("Y")
-        fig, ax = plt.subplots(figsize=(5, 5))
+        fig, ax = subplots(figsize=(5, 5))
         Xd, Yd = desired_path(t, xd)
         ax.plot(Xd, Yd, "k--", label="desired")
         for r in range(R):
@@ -79,7 +84,7 @@ def make_figures(traj: dict, names, units, eps: float | None = None) -> dict:
         ax.set_title("Fig. 7 - position")
         figs["fig7_path"] = fig
 
-    fig, ax = plt.subplots(figsize=(7, 3))
+    fig, ax = subplots(figsize=(7, 3))
     for j in range(u.shape[2]):
         ax.plot(t, u[:, 0, j], lw=1.0, label=f"u{j + 1}")
     if eps is not None:
@@ -100,7 +105,7 @@ def comparison_figure(curves: dict, rows):
     time (mean over seeds, min-max band) and the tail RMS per controller (mean +- std).
     ``curves``: ``name -> [(t [K], |z| [K])]`` per job; ``rows``: from
     :func:`ftadp_torch.sweep.tabulate` grouped by ``controller``."""
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [2, 1]})
+    fig, (ax, bx) = subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [2, 1]})
     for name, runs in sorted(curves.items()):
         k = min(len(t) for t, _ in runs)
         t = runs[0][0][:k]
@@ -131,7 +136,7 @@ def learning_figure(metrics: dict):
     vc = metrics.get("value_check")
     if not vc:
         return None
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
+    fig, (ax, bx) = subplots(1, 2, figsize=(10, 4))
     pairs = [(a, b) for a, b in zip(vc["monte_carlo_value"], vc["critic_value"])
              if a is not None and b is not None]  # fmt: skip
     if pairs:

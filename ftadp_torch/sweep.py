@@ -61,6 +61,20 @@ def collect(sweep_dir: Path) -> list[tuple[dict, dict]]:
     return jobs
 
 
+def _natural(value: str) -> tuple:
+    """Sort key of an override's value: numbers as numbers (16 < 256 < 1024), before
+    the words, which sort as text."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return (1, 0.0, str(value))
+    return (0, number, "") if math.isfinite(number) or math.isinf(number) else (1, 0.0, value)
+
+
+def _setting_key(setting: tuple) -> tuple:
+    return tuple((k, _natural(v)) for k, v in setting)
+
+
 def _mean_std(vals: list[float]) -> tuple[float, float]:
     n = len(vals)
     mu = sum(vals) / n
@@ -107,7 +121,7 @@ def tabulate(sweep_dir: Path, metrics=None, group_by: list[str] | None = None):
     for ov, m in jobs:
         groups[tuple((k, ov.get(k, "-")) for k in group_by)].append(m)
     rows = []
-    for setting, ms in sorted(groups.items()):
+    for setting, ms in sorted(groups.items(), key=lambda kv: _setting_key(kv[0])):
         stats = {}
         for key in metrics:
             vals = [

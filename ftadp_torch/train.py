@@ -26,10 +26,10 @@ from .io import save_json, save_npz, save_torch
 from .networks import Actor, Critic
 from .samples import Recorder
 from .sim import Simulator, n_steps
+from .tblog import log_step, make_logger, write_hparams_end, write_hparams_start
 from .value_check import value_check
 
 CHECKPOINT = "checkpoint.pt"
-CONFIG_PATH = str(Path(__file__).resolve().parent.parent / "conf")
 
 
 class Interrupted(Exception):
@@ -277,7 +277,17 @@ def run_dir_of(cfg: DictConfig) -> Path:
 
 def train(cfg: DictConfig) -> dict:
     """Run one experiment from a composed config; returns the metrics (also written to
-    ``metrics.json`` in the run directory)."""
+    ``metrics.json`` in the run directory).  The torch thread count it sets for the run
+    (``trainer.num_threads``) is restored when it returns or raises, so the jobs of a
+    sweep in one process each get their own."""
+    threads = torch.get_num_threads()
+    try:
+        return _train(cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(cfg: DictConfig) -> dict:
     cfg = validate(cfg)
     run_dir = run_dir_of(cfg)
     resume = cfg.trainer.resume
@@ -286,7 +296,7 @@ def train(cfg: DictConfig) -> dict:
         ckpt_path = Path(resume) / CHECKPOINT
         if not ckpt_path.exists():
             raise ConfigError("trainer.resume", resume, f"no {CHECKPOINT} in that directory")
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         saved = OmegaConf.create(ckpt["config"])
         _check_resumable(saved, cfg)
         run_dir = Path(resume).resolve()
@@ -334,8 +344,9 @@ def train(cfg: DictConfig) -> dict:
     else:
         rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *_weights(ctrl, sim.x), n)
     fused, backend = _backend(cfg, sim)  # (a config error here: before the run starts)
-    logger = _make_logger(cfg, run_dir, start)
+    logger = make_logger(cfg, run_dir, start)
     if logger is not None and start == 0:
+        write_hparams_start(logger, cfg)
         logger.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg) + "```", 0)
 
     stop = _Stop()
@@ -390,7 +401,7 @@ def train(cfg: DictConfig) -> dict:
                 if newly and bool(torch.isfinite(diverged_at).all()):
                     status = "diverged"
                     break
-                err = _log(logger, cfg, ctrl, sim, k, B)
+                err = log_step(logger, cfg, ctrl, sim, k, B, _weights(ctrl, sim.x))
                 bar.set_postfix_str(f"|z|={err:.2e}", refresh=False)
                 bar.update(k - bar.n)
             if ck_every and k % ck_every == 0 and k < run.steps:
@@ -457,13 +468,9 @@ def train(cfg: DictConfig) -> dict:
         )
         if logger is not None:
             for name, fig in figs.items():
-                logger.add_figure(f"figures/{name}", fig, k_done)
-            import matplotlib.pyplot as plt
-
-            for fig in figs.values():
-                plt.close(fig)
+                logger.add_figure(f"figures/{name}", fig, k_done, close=False)
     if logger is not None:
-        _log_hparams(logger, cfg, metrics)
+        write_hparams_end(logger, metrics, k_done)
         logger.flush()
         logger.close()
     if status == "interrupted":
@@ -609,122 +616,6 @@ def _guard(
     return True
 
 
-def _make_logger(cfg: DictConfig, run_dir: Path, start: int):
-    if not cfg.logger.tensorboard:
-        return None
-    from torch.utils.tensorboard import SummaryWriter
-
-    return SummaryWriter(str(run_dir), purge_step=start if start else None)
-
-
-def _add_scalars(logger, scalars: list[tuple[str, float]], step: int) -> None:
-    """``logger.add_scalar(tag, value, step)`` for each pair, as one TensorBoard event that
-    holds them all (one summary of many values, read back as the same scalars): an event
-    per scalar costs ~50 us on a slow CPU, ~7 ms per log of ~130 scalars, as much as 50
-    compiled steps of 64 robots."""
-    from tensorboard.compat.proto.summary_pb2 import Summary
-
-    values = [Summary.Value(tag=t, simple_value=float(v)) for t, v in scalars]
-    logger.file_writer.add_summary(Summary(value=values), step)
-
-
-def _finite_stats(V: torch.Tensor) -> tuple[list[float], list[float]]:
-    """Mean and standard deviation (unbiased) of the finite entries of each row of
-    ``V [T, B]``, as two lists of ``T`` numbers read from the device at once; ``nan``
-    for a row with no finite entry, a standard deviation of 0 for a row with one."""
-    fin = torch.isfinite(V)
-    cnt = fin.sum(-1)
-    mean = torch.where(fin, V, 0.0).sum(-1) / cnt
-    dev = torch.where(fin, V - mean.unsqueeze(-1), 0.0)
-    std = torch.where(cnt > 1, (dev * dev).sum(-1) / (cnt - 1).clamp(min=1), 0.0).sqrt()
-    both = torch.stack((mean, torch.where(cnt > 0, std, math.nan))).tolist()
-    return both[0], both[1]
-
-
-def _log(logger, cfg: DictConfig, ctrl: FTADPController, sim: Simulator, k: int, B: int) -> float:
-    """TensorBoard scalars at step ``k``: mean (and spread over the robots) of the tracking
-    error, states, inputs, utility, weight norms, residuals and Lyapunov terms, the first
-    64 weights' means, the first robots' errors; returns the mean error norm (the progress
-    bar's).  The statistics are computed together and read from the device in one go, and
-    the scalars written as one event (:func:`_add_scalars`)."""
-    z = ctrl.last["z"]
-    enorm = z.norm(dim=-1)
-    if logger is None:
-        return _finite_stats(enorm.unsqueeze(0))[0][0]
-    names = sim.system.state_names
-    tags: list[str] = ["tracking/error_norm"]
-    rows: list[torch.Tensor] = [enorm]
-    for i in range(z.shape[1]):
-        tags += [f"tracking/z_{names[i]}", f"tracking/{names[i]}"]
-        rows += [z[:, i], sim.x[:, i]]
-    u = ctrl.last["u"]
-    for i in range(u.shape[1]):
-        tags.append(f"control/{sim.system.input_names[i]}")
-        rows.append(u[:, i])
-    tags.append("control/utility")
-    rows.append(ctrl.last["r"])
-    means: list[tuple[str, torch.Tensor]] = []  # plain means over the robots
-    for tag, w in zip(("critic", "actor"), _weights(ctrl, sim.x)):
-        if w.shape[1] == 0:
-            continue
-        tags.append(f"{tag}/norm")
-        rows.append(w.norm(dim=-1))
-        means.append((tag, w[:, :64].mean(0)))
-    if "z_B" in ctrl.last:
-        tags.append("critic/residual_abs")
-        rows.append(ctrl.last["z_B"].abs())
-    if "z_u" in ctrl.last:
-        tags.append("actor/input_error")
-        rows.append(ctrl.last["z_u"].norm(dim=-1))
-    rank = ctrl.replay_rank() if hasattr(ctrl, "replay_rank") else None
-    if rank is not None:
-        tags.append("critic/replay_rank")
-        rows.append(rank)
-    for key, v in ctrl.diagnostics().items():
-        if v is not None:
-            tags.append(f"lyapunov/{key}")
-            rows.append(v)
-    mu, sd = _finite_stats(torch.stack([r.to(enorm.dtype) for r in rows]))
-    scalars: list[tuple[str, float]] = []
-    for tag, m, s in zip(tags, mu, sd):
-        scalars.append((tag, m))
-        if B > 1:
-            scalars.append((tag + "_std", s))
-    if means:
-        values = iter(torch.cat([m for _, m in means]).tolist())
-        scalars += [(f"{tag}/w{j}", next(values)) for tag, m in means for j in range(m.numel())]
-    R = min(B, int(cfg.logger.robots_logged))
-    if B > 1:
-        scalars += [(f"robots/error_norm_{r}", e) for r, e in enumerate(enorm[:R].tolist())]
-    _add_scalars(logger, scalars, k)
-    h = int(cfg.logger.histograms_every)
-    if h and k % h == 0 and ctrl.critic is not None:
-        logger.add_histogram("critic/weights", ctrl.critic.weight, k)
-        logger.add_histogram("actor/weights", ctrl.actor.weight, k)
-    return mu[0]
-
-
-def _log_hparams(logger, cfg: DictConfig, metrics: dict) -> None:
-    c, t = cfg.controller, cfg.trainer
-    hp = {
-        "controller": c._target_.rsplit(".", 1)[-1],
-        "eps": c.eps,
-        "delay": float(cfg.system.get("delay", 0.0) or 0.0),
-        "dt": t.dt,
-        "batch_size": t.batch_size,
-        "seed": t.seed,
-    }
-    for key in ("b", "alpha_c", "alpha_a", "eta", "chi", "window"):
-        if key in c:
-            hp[key] = c[key]
-    final = {
-        f"final/{k}": float(v)
-        for k, v in metrics.items()
-        if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-    }
-    logger.add_hparams(hp, final, run_name=".")
-
-
 # --------------------------------------------------------------------------- checkpoints
 def _save_checkpoint(
     run_dir: Path,
@@ -859,9 +750,10 @@ def compute_metrics(
         if rank is not None:
             out["replay_rank"] = per(rank.cpu())
             out["n_features"] = ctrl.critic.n_features
-        gap = M.relative_gap(w_a.double(), w_c.double())
-        out["actor_critic_gap"] = mean(gap)
-        out["per_robot"]["actor_critic_gap"] = per(gap)
+        if ctrl.share_basis:  # w_a and w_c weigh the same features
+            gap = M.relative_gap(w_a.double(), w_c.double())
+            out["actor_critic_gap"] = mean(gap)
+            out["per_robot"]["actor_critic_gap"] = per(gap)
         # the drift over the last fifth, of the robots whose weights are recorded
         for name in ("w_c", "w_a"):
             w = torch.from_numpy(d[name]).to(torch.float64)
@@ -973,8 +865,14 @@ def _cached_optimum(cfg: DictConfig, run: Run) -> dict | None:
     key = {
         "system": OmegaConf.to_container(cfg.system, resolve=True),
         "reference": OmegaConf.to_container(cfg.reference, resolve=True),
-        "cost": [spec.Q1.tolist(), spec.Q2.tolist(), spec.R.tolist(), spec.eps, spec.chi,
-                 spec.delay_estimate if q2 else 0.0],  # fmt: skip
+        "cost": [
+            spec.Q1.tolist(),
+            spec.Q2.tolist(),
+            spec.R.tolist(),
+            spec.eps,
+            spec.chi,
+            spec.delay_estimate if q2 else 0.0,
+        ],  # fmt: skip
         "x0": run.x0[0].detach().cpu().to(torch.float64).tolist(),
         "horizon": float(cfg.trainer.t_final),
         "h": float(cfg.trainer.optimum.h),
@@ -1012,83 +910,3 @@ def _optimum(cfg: DictConfig, ctrl: FTADPController) -> list[float] | None:
         basis = ctrl.critic.basis
         return (ctrl.kappa * basis.matrix_to_weights(torch.tensor(P))).tolist()
     return [float(v) for v in check.optimum]
-
-
-# --------------------------------------------------------------------------- entry point
-def _in_multirun() -> bool:
-    try:
-        from hydra.core.hydra_config import HydraConfig
-        from hydra.types import RunMode
-
-        return HydraConfig.get().mode == RunMode.MULTIRUN
-    except Exception:
-        return False
-
-
-def main() -> None:
-    """``ftadp-train``: Hydra's command line over :func:`train`; a bad value exits with 2,
-    a run whose every robot diverged with 3.  In a multirun (``-m``) a refused or
-    diverged job is recorded instead (its ``metrics.json`` with the status and the
-    reason) and the sweep goes on; the task returns a float always (the tail RMS, ``inf``
-    where it is undefined) for a tuning sweeper."""
-    import hydra
-
-    from .io import save_json
-
-    @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
-    def _main(cfg: DictConfig) -> float:
-        multirun = _in_multirun()
-        try:
-            metrics = train(cfg)
-        except ConfigError as e:
-            print(str(e), file=sys.stderr)
-            if not multirun:
-                raise SystemExit(2) from None
-            save_json(run_dir_of(cfg) / "metrics.json", {"status": "refused", "reason": str(e)})
-            return math.inf
-        except SystemExit as e:
-            if not multirun or e.code != 3:  # an interrupt stops the sweep
-                raise
-            return math.inf  # diverged: its metrics.json says so
-        value = metrics.get("rms_error_tail")
-        return math.inf if value is None else float(value)
-
-    _main()
-
-
-def optimum_main() -> None:
-    """``ftadp-optimum [overrides]``: ``J*`` of the run that ``ftadp-train`` with the same
-    overrides would make (robot 0's initial state), printed and written to
-    ``optimum.json`` in the run directory; needs the extra ``[opt]`` (CasADi)."""
-    import json
-
-    import hydra
-
-    from .io import save_json
-    from .optimum import MissingExtra
-
-    @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
-    def _main(cfg: DictConfig) -> float | None:
-        try:
-            cfg = validate(cfg)
-            run = build(cfg)
-            sol = optimum_of(cfg, run.x0[0])
-        except (ConfigError, MissingExtra) as e:
-            print(str(e), file=sys.stderr)
-            raise SystemExit(2) from None
-        if sol is None:
-            print("no start of the optimum converged", file=sys.stderr)
-            raise SystemExit(3)
-        out = sol.summary()
-        run_dir = run_dir_of(cfg)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        save_json(run_dir / "optimum.json", out)
-        save_npz(run_dir / "optimum.npz", t=sol.t, x=sol.x, u=sol.u)
-        print(json.dumps(out, indent=1))
-        return sol.cost
-
-    _main()
-
-
-if __name__ == "__main__":
-    main()

@@ -30,7 +30,7 @@ def test_critic_optimizer_step_and_mask():
     w0 = w.clone()
     opt = CriticIRL([w], lr=0.5, dt=0.01)
     dphi, zb = torch.randn(3, 5), torch.randn(3)
-    opt.step(dphi, zb, mask=torch.tensor([True, False, True]))
+    opt.step(delta_phi=dphi, residual=zb, mask=torch.tensor([True, False, True]))
     expected = w0 + 0.01 * critic_irl_rate(dphi, zb, 0.5)
     assert torch.allclose(w[[0, 2]], expected[[0, 2]], rtol=1e-15)
     assert torch.equal(w[1], w0[1])
@@ -78,7 +78,7 @@ def test_actor_law_from_p_grad_equals_explicit():
     (0.5 * (z_u * z_u).sum()).backward()
     ActorLaw([w1], lr=0.12, dt=1e-3, eta=0.3).step()
     grad = actor_gradient(Jz, Xi, 1 - torch.tanh(A.detach()) ** 2, R, z_u.detach(), eps)
-    ActorLaw([w2], lr=0.12, dt=1e-3, eta=0.3).step(grad)
+    ActorLaw([w2], lr=0.12, dt=1e-3, eta=0.3).step(grad=grad)
     assert torch.allclose(w1.detach(), w2, rtol=1e-13)
     # the leakage target
     t = torch.randn(B, l)
@@ -111,3 +111,67 @@ def test_state_dict_round_trip():
     c2 = CriticIRL([torch.zeros(1, 3)], lr=1.0, dt=1.0)
     c2.load_state_dict(c.state_dict())
     assert (c2.param_groups[0]["lr"], c2.param_groups[0]["dt"]) == (0.13, 0.05)
+
+
+def test_critic_step_with_a_closure_is_the_law():
+    # (52) is the gradient flow of sum_b z_B^2 / (2 (1 + |dphi|^2)^2), the normaliser held
+    # fixed: Optimizer.step(closure) with that loss gives the explicit step to rounding
+    B, l = 4, 6
+    torch.manual_seed(1)
+    dphi, reward = torch.randn(B, l, dtype=torch.float64), torch.randn(B, dtype=torch.float64)
+    w1 = torch.randn(B, l, dtype=torch.float64, requires_grad=True)
+    w2 = w1.detach().clone()
+    opt1 = CriticIRL([w1], lr=0.7, dt=0.01)
+    norm = (1 + (dphi * dphi).sum(-1)) ** 2
+
+    def closure():
+        opt1.zero_grad()
+        z_B = (w1 * dphi).sum(-1) + reward
+        loss = (0.5 * z_B * z_B / norm).sum()
+        loss.backward()
+        return loss
+
+    loss = opt1.step(closure)
+    z_B2 = (w2 * dphi).sum(-1) + reward
+    assert torch.allclose(loss, (0.5 * z_B2 * z_B2 / norm).sum(), rtol=1e-14)
+    CriticIRL([w2], lr=0.7, dt=0.01).step(delta_phi=dphi, residual=z_B2)
+    assert torch.allclose(w1.detach(), w2, rtol=1e-13, atol=0)
+
+
+def test_actor_step_with_a_closure_returns_its_loss():
+    w = torch.randn(2, 3, dtype=torch.float64, requires_grad=True)
+    target = torch.randn(2, 3, dtype=torch.float64)
+    w0 = w.detach().clone()
+    opt = ActorLaw([w], lr=0.5, dt=0.1)
+
+    def closure():
+        opt.zero_grad()
+        loss = 0.5 * ((w - target) ** 2).sum()
+        loss.backward()
+        return loss
+
+    loss = opt.step(closure)
+    assert torch.allclose(loss, 0.5 * ((w0 - target) ** 2).sum())
+    assert torch.allclose(w.detach(), w0 - 0.1 * 0.5 * (w0 - target), rtol=1e-14)
+
+
+@pytest.mark.parametrize("law", [CriticIRL, ActorLaw])
+def test_laws_refuse_what_they_cannot_serve(law):
+    kw = dict(lr=0.1, dt=0.01)
+    with pytest.raises(ValueError, match="exactly one weight tensor"):
+        law([torch.zeros(1, 2), torch.zeros(1, 3)], **kw)
+    with pytest.raises(ValueError, match=r"\[B, l\] weight tensor, got \[3\]"):
+        law([torch.zeros(3)], **kw)
+    with pytest.raises(ValueError, match="not parameter groups"):
+        law([{"params": [torch.zeros(1, 2)]}], **kw)
+    opt = law([torch.zeros(1, 2)], **kw)
+    with pytest.raises(ValueError, match="no second group"):
+        opt.add_param_group({"params": [torch.zeros(1, 2)]})
+    with pytest.raises(TypeError, match="closure"):
+        opt.step(torch.zeros(1, 2))  # data given positionally, where the closure goes
+
+
+def test_critic_step_checks_the_shape():
+    opt = CriticIRL([torch.zeros(2, 3)], lr=0.1, dt=0.01)
+    with pytest.raises(ValueError, match=r"delta_phi is \[2, 4\], the weights \[2, 3\]"):
+        opt.step(delta_phi=torch.zeros(2, 4), residual=torch.zeros(2))

@@ -89,3 +89,12 @@ def test_comparison_tables_any_metrics_and_still_plots_the_tail_rms(tmp_path):
     assert md.splitlines()[0] == "| controller | jobs | control_energy |"
     assert "| ftadp | 2 | 20 ± 14 |" in md and "| pi | 1 | 50 ± 0 |" in md
     assert (tmp_path / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_numeric_settings_sort_as_numbers(tmp_path):
+    # as text 1024 < 16 < 256 < 2e-1 < 64; as numbers 2e-1 < 16 < 64 < 256 < 1024, then words
+    for i, b in enumerate(["1024", "16", "256", "2e-1", "64", "auto"]):
+        _job(tmp_path, str(i), [f"trainer.batch_size={b}"], {"rms_error_tail": float(i)})
+    rows = tabulate(tmp_path)
+    assert [r[0]["trainer.batch_size"] for r in rows] == ["2e-1", "16", "64", "256", "1024", "auto"]
+    assert [r[2]["rms_error_tail"][0] for r in rows] == [3.0, 1.0, 4.0, 2.0, 0.0, 5.0]

@@ -20,7 +20,7 @@ from ftadp_torch.config import validate
 from ftadp_torch.train import build
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
-EXE = [sys.executable, "-m", "ftadp_torch.train"]
+EXE = [sys.executable, "-m", "ftadp_torch.cli"]
 PAPER = "experiment=paper"
 
 
@@ -306,7 +306,7 @@ def test_all_diverged_exits_nonzero_and_keeps_the_good_checkpoint(tmp_path):
 
 
 def test_finite_stats_equal_the_per_row_mean_and_std_of_the_finite_entries():
-    from ftadp_torch.train import _finite_stats
+    from ftadp_torch.tblog import finite_stats as _finite_stats
 
     gen = torch.Generator().manual_seed(3)
     V = torch.randn(6, 9, dtype=torch.float64, generator=gen) * 3 + 1
@@ -356,3 +356,60 @@ def test_a_sweep_survives_a_diverged_and_a_refused_job(tmp_path):
     alone = ftadp_train(tmp_path / "d", "trainer.divergence_threshold=1e-3", *common[:-1],
                         check=False)  # fmt: skip
     assert alone.returncode == 3
+
+
+def test_tensorboard_hparams_at_the_start_and_the_custom_scalars(tmp_path):
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboard.plugins.custom_scalar import layout_pb2
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    run = tmp_path / "run"
+    ftadp_train(
+        run,
+        "trainer.t_final=0.2",
+        "trainer.batch_size=2",
+        "trainer.figures=false",
+        "system.delay=0.25",
+        "controller.l1=50.0",
+        "+basis@actor_basis=rbf",
+    )
+    (events,) = run.glob("events.out.tfevents.*")
+    order, start, end = [], None, False
+    for ev in EventFileLoader(str(events)).Load():
+        for v in ev.summary.value:
+            order.append(v.tag)
+            if v.tag == "_hparams_/session_start_info":
+                start = plugin_data_pb2.HParamsPluginData.FromString(
+                    v.metadata.plugin_data.content
+                ).session_start_info
+            end |= v.tag == "_hparams_/session_end_info"
+    # written before the first scalar: a killed job is in the HParams view too
+    assert order.index("_hparams_/session_start_info") < order.index("tracking/error_norm")
+    assert end and "final/cost" in order
+    hp = {
+        k: (v.number_value if v.HasField("number_value") else v.string_value)
+        for k, v in start.hparams.items()
+    }
+    # every override of the job, by its composed value, and the keys the sweeps vary
+    assert hp["system.delay"] == 0.25 and hp["controller.l1"] == 50.0
+    assert hp["basis@actor_basis"] == "rbf" and hp["actor_basis._target_"] == "RBFBasis"
+    assert hp["experiment"] == "paper" and hp["trainer.batch_size"] == 2
+    for key in ("controller.delay_estimate", "system.mass", "system.disturbance"):
+        assert key in hp, key
+    # the layout: each mean with its band, the band's edges mean -/+ the std
+    acc = tb_scalars(run)
+    (cfg_ev,) = acc.Tensors("custom_scalars__config__")
+    lay = layout_pb2.Layout.FromString(cfg_ev.tensor_proto.string_val[0])
+    charts = {c.title: c.margin.series[0] for cat in lay.category for c in cat.chart}
+    s = charts["error_norm"]
+    assert (s.value, s.lower, s.upper) == (
+        "tracking/error_norm",
+        "tracking/error_norm_lo",
+        "tracking/error_norm_hi",
+    )
+    mean, std, lo, hi = (
+        [e.value for e in acc.Scalars(f"tracking/error_norm{x}")]
+        for x in ("", "_std", "_lo", "_hi")
+    )
+    np.testing.assert_allclose(lo, np.subtract(mean, std), rtol=1e-6)
+    np.testing.assert_allclose(hi, np.add(mean, std), rtol=1e-6)

@@ -5,3 +5,4 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
+  name: train        # the job's log: train.log in the run directory

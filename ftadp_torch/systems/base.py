@@ -74,9 +74,7 @@ class DelaySystem(nn.Module):
         ``x_delayed [B, n]`` (the controlled states at ``t - delay``), ``u [B, m]``."""
         raise NotImplementedError
 
-    def f_rows(
-        self, t: float | Tensor, x: Sequence, x_delayed: Sequence, u: Sequence
-    ) -> list:
+    def f_rows(self, t: float | Tensor, x: Sequence, x_delayed: Sequence, u: Sequence) -> list:
         """:meth:`f` on rows: each state, delayed state and input one element (a tensor of
         the robots' values ``[B]``, or a CasADi symbol), the ``N`` rates back as a list in
         the order and units of :meth:`f`'s columns.  The elementwise functions come from
