@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -335,8 +336,7 @@ def test_a_sweep_survives_a_diverged_and_a_refused_job(tmp_path):
     (its metrics.json with the status and the reason) and the others complete; alone,
     the same runs exit with 3 and 2."""
     sweep = tmp_path / "sweep"
-    common = ["trainer.progress=false", "logger=none", "trainer.figures=false",
-              "trainer.t_final=0.1", "trainer.value_check.samples=0", PAPER]  # fmt: skip
+    common = SHORT
     cmd = EXE + ["-m", f"hydra.sweep.dir={sweep}", *common,
                  "trainer.divergence_threshold=1e-3,1e6", "controller.b=0.3,0.75"]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -356,6 +356,115 @@ def test_a_sweep_survives_a_diverged_and_a_refused_job(tmp_path):
     alone = ftadp_train(tmp_path / "d", "trainer.divergence_threshold=1e-3", *common[:-1],
                         check=False)  # fmt: skip
     assert alone.returncode == 3
+
+
+def _sweep_metrics(sweep: Path) -> dict:
+    out = {}
+    for f in sweep.rglob("metrics.json"):
+        ov = yaml.safe_load((f.parent / ".hydra" / "overrides.yaml").read_text())
+        out[tuple(ov)] = json.loads(f.read_text())
+    return out
+
+
+SHORT = ["trainer.progress=false", "logger=none", "trainer.figures=false",
+         "trainer.t_final=0.1", "trainer.value_check.samples=0", PAPER]  # fmt: skip
+
+
+def test_a_sweep_survives_a_failed_job(tmp_path):
+    """A job that raises (not a bad value) is recorded as failed with the error and the
+    sweep completes the others; alone, it raises (exit 1, the traceback)."""
+    sweep = tmp_path / "sweep"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent)}
+    ref = "reference._target_=ftadp_torch.systems.SinusoidReference,failing.FailingReference"
+    cmd = EXE + ["-m", f"hydra.sweep.dir={sweep}", *SHORT, ref]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr
+    jobs = _sweep_metrics(sweep)
+    assert len(jobs) == 2
+    (failed,) = [m for ov, m in jobs.items() if any("Failing" in o for o in ov)]
+    (ok,) = [m for ov, m in jobs.items() if not any("Failing" in o for o in ov)]
+    assert failed == {
+        "status": "failed",
+        "reason": "RuntimeError: the reference failed at t=0.051 s",
+    }
+    assert ok["status"] == "ok"
+    alone = ftadp_train(
+        tmp_path / "alone", "reference._target_=failing.FailingReference", *SHORT,
+        check=False, env=env,
+    )  # fmt: skip
+    assert alone.returncode == 1 and "the reference failed" in alone.stderr
+
+
+def test_threads_are_set_per_job_and_restored(tmp_path, monkeypatch):
+    """trainer.num_threads (default 1 below 256 robots) holds during the run only: the
+    next job of a sweep in the same process, or the caller, gets its own back, also when
+    the run raises."""
+    import ftadp_torch.train as T
+
+    seen, real_build = [], T.build
+
+    def spy(cfg):
+        seen.append(torch.get_num_threads())
+        return real_build(cfg)
+
+    monkeypatch.setattr(T, "build", spy)
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))  # failing.FailingReference
+    before = torch.get_num_threads()
+    fail = ["reference._target_=failing.FailingReference", "+reference.t_fail=0.0"]
+    runs = (([], 1, None), (["trainer.num_threads=2"], 2, None), (fail, 1, RuntimeError))
+    try:
+        for i, (over, threads, raises) in enumerate(runs):
+            with initialize_config_dir(str(CONF), version_base="1.3"):
+                cfg = compose("config", [*SHORT[1:], f"+run_dir={tmp_path / str(i)}", *over])
+            torch.set_num_threads(3)
+            if raises is None:
+                T.train(cfg)
+            else:
+                with pytest.raises(raises):
+                    T.train(cfg)
+            assert seen[-1] == threads  # during the run
+            assert torch.get_num_threads() == 3  # after it
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_optuna_sweeper_tunes_the_chosen_objective(tmp_path):
+    """``hydra/sweeper=tune`` (conf/hydra/sweeper/tune.yaml): three trials of Optuna over
+    b, l1 and the rates; each job returns trainer.objective and the study's best is the
+    least of the jobs' values of that metric."""
+    sweep = tmp_path / "tune"
+    tune = ["-m", "hydra/sweeper=tune", "hydra.sweeper.n_trials=3", f"hydra.sweep.dir={sweep}"]
+    cmd = EXE + [*tune, *SHORT, "trainer.objective=rms_error_tail"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    jobs = _sweep_metrics(sweep)
+    assert len(jobs) == 3
+    params = ("controller.b", "controller.l1", "controller.alpha_c", "controller.alpha_a")
+    for ov in jobs:  # each trial sets the four tuned keys
+        assert sorted(o.split("=")[0] for o in ov if o.startswith(params)) == sorted(params)
+    result = yaml.safe_load((sweep / "optimization_results.yaml").read_text())
+    values = [m["rms_error_tail"] for m in jobs.values()]
+    assert result["best_value"] == pytest.approx(min(values), rel=1e-12)
+    assert len(set(values)) == 3  # three different settings, not one run thrice
+    assert set(result["best_params"]) == set(params)
+
+
+def test_a_missing_plugin_is_one_line_naming_the_extra(monkeypatch):
+    import importlib.util
+
+    from ftadp_torch import cli
+
+    assert cli.missing_plugin(["hydra/launcher=joblib", "hydra/sweeper=tune"]) is None
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name.startswith("hydra_plugins") else real(name, *a),
+    )
+    for arg in ("hydra/launcher=joblib", "hydra/launcher=slurm", "hydra/sweeper=tune"):
+        msg = cli.missing_plugin(["trainer.seed=1", arg])
+        assert msg == f"{arg} needs a Hydra plugin: pip install 'ftadp_torch[sweeps]'"
+    assert cli.missing_plugin(["system.delay=0.5"]) is None
 
 
 def test_tensorboard_hparams_at_the_start_and_the_custom_scalars(tmp_path):
