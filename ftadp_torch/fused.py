@@ -101,6 +101,7 @@ from .sim import Simulator
 from .sim.integrators import RK4
 from .systems import SinusoidReference, WheeledMobileRobot
 from .systems.base import small_matmul
+from .toolchain import compiler_missing, warn_once
 
 #: the first torch whose compiled loop of steps (``while_loop``, the stores updated in
 #: place) was checked to equal the generic loop (``tests/test_fused.py`` on 2.13.0 and
@@ -320,6 +321,11 @@ class FusedLoop:
         self._pending: Callable | None = None  # compiled, not yet called
         self._n_host, self._n_dev = -1, torch.zeros((), dtype=torch.long, device=device)
         self.compile = bool(compile)
+        self.compile_missing = compiler_missing(device.type) if self.compile else None
+        if self.compile_missing is not None:  # no compiler here: the eager fused step
+            warn_once(self.compile_missing)
+            self.compile = False
+            layout = "batch" if layout == "rows" else layout
         if int(chunk) < 1:
             raise ValueError(f"chunk must be >= 1 steps, got {chunk}")
         self.chunk = int(chunk)

@@ -515,7 +515,7 @@ def _backend(cfg: DictConfig, sim: Simulator):
         if shards is None:
             raise
         raise ConfigError("trainer.shards", shards, str(e)) from None
-    return fused, "compiled" if compiled else "fused"
+    return fused, "compiled" if fused.compile else "fused"  # (no compiler here: fused)
 
 
 def _weights(ctrl, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

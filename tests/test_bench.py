@@ -40,6 +40,7 @@ def test_bench_writes_its_table(tmp_path, capsys):
     assert "robot-steps/s" in capsys.readouterr().out
 
 
+@pytest.mark.compiler
 def test_compiled_call_floor_is_a_positive_time():
     from ftadp_torch.bench import compiled_call_floor
 

@@ -20,7 +20,10 @@ try:  # torch's own (the library's fused.while_loop is None before fused.LOOP_SI
 except ImportError:
     while_loop = None
 
-pytestmark = pytest.mark.skipif(while_loop is None, reason="torch without while_loop")
+pytestmark = [
+    pytest.mark.skipif(while_loop is None, reason="torch without while_loop"),
+    pytest.mark.compiler,
+]
 #: the fixes' effects, where they apply (the torch of CI and later); before it they must do
 #: nothing (``test_the_fixes_leave_an_older_torch_alone``)
 applies = pytest.mark.skipif(

@@ -155,6 +155,7 @@ def test_fused_on_the_whole_gamma_and_a_frozen_robot():
     assert torch.equal(b.controller.actor.weight[1], w0)  # the frozen robot did not learn
 
 
+@pytest.mark.compiler
 def test_compiled_chunks_equal_the_generic_loop():
     """torch.compile may reorder floating-point sums: each step then differs by a few ulp,
     and the (b = 1, Lipschitz) loop amplifies a perturbation by at most exp(L t), with
@@ -198,6 +199,7 @@ ROWS_CASES = {
 }
 
 
+@pytest.mark.compiler
 @pytest.mark.parametrize("case", sorted(ROWS_CASES))
 def test_rows_layout_equals_the_generic_loop(case):
     """The compiled robots-innermost loop (77 and 123 steps, one call each) equals the
@@ -230,6 +232,7 @@ def test_rows_layout_equals_the_generic_loop(case):
     assert_same_run(a, b, 1e-10)
 
 
+@pytest.mark.compiler
 def test_rows_layout_freezes_a_diverged_robot_exactly():
     """A robot the divergence guard froze keeps its weights bit for bit in the rows step,
     even with a state that is not finite; the others equal the generic loop."""
@@ -255,6 +258,7 @@ def test_rows_layout_freezes_a_diverged_robot_exactly():
         torch.testing.assert_close(x[live], y[live], rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.compiler
 @needs_loop
 def test_rows_loop_follows_replaced_tensors_and_masks():
     """The rows layout reuses its views of the run's tensors and its mask between calls:
@@ -287,6 +291,7 @@ def test_rows_loop_follows_replaced_tensors_and_masks():
     assert_same_run(a, b, 1e-10)
 
 
+@pytest.mark.compiler
 def test_rows_loop_leaves_what_a_caller_holds():
     """The loop steps its state and writes its outputs in place, on tensors of its own
     made at each call: the state a caller held before a call, and the state, input and
@@ -306,6 +311,7 @@ def test_rows_loop_leaves_what_a_caller_holds():
     assert not torch.equal(b.x, then["x"]) and not torch.equal(b.u, then["u"])
 
 
+@pytest.mark.compiler
 def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
     """Where torch.while_loop does not compile (an older torch), the rows layout warns
     and compiles one step per call instead, with the same results; the recorder's
@@ -339,6 +345,7 @@ def two_threads():
     torch.set_num_threads(t)
 
 
+@pytest.mark.compiler
 @needs_loop
 def test_sharded_rows_loop_equals_the_generic_loop(two_threads):
     """The rows loop split into 3 shards of 2 robots on 2 workers (each shard's loop on
@@ -375,6 +382,7 @@ def test_sharded_rows_loop_equals_the_generic_loop(two_threads):
     assert torch.equal(b.controller.actor.weight[4], w0[1])
 
 
+@pytest.mark.compiler
 @needs_loop
 def test_sharded_loop_reads_weights_changed_between_calls():
     """A shard steps on its own copies of the weights and the window of rewards
@@ -408,6 +416,7 @@ def test_sharded_loop_reads_weights_changed_between_calls():
     )
 
 
+@pytest.mark.compiler
 @needs_loop
 def test_a_failing_shard_is_waited_for_and_raised(two_threads):
     """When one shard's call raises, ``advance`` returns only after every shard's call
@@ -432,6 +441,7 @@ def test_a_failing_shard_is_waited_for_and_raised(two_threads):
     assert ended == ["shard 0", "shard 1"]
 
 
+@pytest.mark.compiler
 @needs_loop
 def test_shard_choice_and_errors():
     m = FusedLoop.SHARD_MIN_ROBOTS
@@ -469,6 +479,7 @@ def test_shard_choice_and_errors():
         FusedLoop(sim, shards=2)  # eager: the batch layout
 
 
+@pytest.mark.compiler
 def test_layout_choice_and_errors(monkeypatch):
     sim = torch_loop(16, "cpu", torch.float64)
     assert FusedLoop(sim, compile=True).layout == "rows"  # auto on a CPU: the rows loop
@@ -498,6 +509,7 @@ def test_supports_names_what_it_cannot_run():
         FusedLoop(sim)
 
 
+@pytest.mark.compiler
 def test_trainer_backends_agree_and_report(tmp_path):
     from test_train import ftadp_train, read_metrics
 
@@ -533,6 +545,7 @@ def test_trainer_backends_agree_and_report(tmp_path):
         assert proc.returncode == 2 and len(lines) == 1 and key in lines[0], proc.stderr
 
 
+@pytest.mark.compiler
 @needs_loop
 def test_trainer_blocks_follow_its_calls(two_threads):
     """The trainer calls the loop once per interval between logs and checkpoints, and
@@ -550,6 +563,7 @@ def test_trainer_blocks_follow_its_calls(two_threads):
         assert backend == "compiled" and (fused.shards, fused.workers) == (shards, 2)
 
 
+@pytest.mark.compiler
 def test_trainer_compiled_rows_record_inside_the_loop(tmp_path):
     """``trainer.backend=compiled`` on 16 robots (the rows layout, its loop called once
     per log interval of 50 steps, the samples every 10 written inside it) keeps the
@@ -576,6 +590,7 @@ def test_trainer_compiled_rows_record_inside_the_loop(tmp_path):
         assert met["compiled"][key] == pytest.approx(met["eager"][key], rel=1e-9)
 
 
+@pytest.mark.compiler
 def test_a_failing_compiler_falls_back_to_the_eager_step(monkeypatch):
     """If torch.compile cannot build the graph (no C++ compiler, say), the first call
     warns and runs the same step eagerly: the run goes on with the same results."""
@@ -600,6 +615,7 @@ def test_a_failing_compiler_falls_back_to_the_eager_step(monkeypatch):
         assert_same_run(a, b, 1e-12)
 
 
+@pytest.mark.compiler
 def test_each_loop_compiles_its_own_code(monkeypatch):
     """Dynamo allows 8 graphs per code object: every FusedLoop hands torch.compile a copy
     of its step with a code object of its own, so a process may build any number."""
@@ -621,6 +637,7 @@ def test_each_loop_compiles_its_own_code(monkeypatch):
     assert own_code(lambda a, b=2: a * b)(3) == 6
 
 
+@pytest.mark.compiler
 def test_own_code_lifts_the_recompile_limit():
     """With a recompile limit of 1, a second shape fails on a shared code object and
     compiles on a copy (tiny graphs: the mechanism, not the step).  The limit is set with
@@ -644,3 +661,43 @@ def test_own_code_lifts_the_recompile_limit():
         for n, fn in zip((3, 4), own):
             assert torch.equal(fn(torch.ones(n)), torch.full((n,), 3.0))
     assert getattr(cfg, key) == before  # restored
+
+
+def test_a_machine_without_a_compiler_warns_once_and_runs_the_eager_step(monkeypatch):
+    """compiler_missing finds no C++ compiler when inductor's search list names none that
+    exists (and no Python.h where the headers are missing); FusedLoop(compile=True) then
+    warns once per process and runs the fused step eagerly, equal to the generic loop."""
+    import torch._inductor.config as inductor_config
+
+    from ftadp_torch import toolchain
+
+    assert toolchain.compiler_missing("cpu") is None  # this machine has both
+    no_headers = {"include": "/no"}
+    for patch, says in (
+        (inductor_config.patch({"cpp.cxx": ("no-such-compiler++",)}), "no C++ compiler for"),
+        (pytest.MonkeyPatch.context(), "Python's headers"),
+    ):
+        toolchain.compiler_missing.cache_clear()
+        with patch as m:
+            if m is not None:
+                m.setattr(toolchain.sysconfig, "get_paths", lambda: no_headers)
+            try:
+                reason = toolchain.compiler_missing("cpu")
+            finally:
+                toolchain.compiler_missing.cache_clear()
+        assert reason is not None and reason.startswith(says), reason
+
+    import ftadp_torch.fused as F
+
+    monkeypatch.setattr(F, "compiler_missing", lambda device: "no C++ compiler (test)")
+    monkeypatch.setattr(toolchain, "_warned", set())
+    with pytest.warns(RuntimeWarning, match="running the fused step eagerly") as caught:
+        a, b = _pair(b=1.0)
+        fused = FusedLoop(b, compile=True, layout="rows")
+        FusedLoop(_pair(b=1.0)[1], compile=True)  # a second loop: no second warning
+    assert len(caught) == 1
+    assert not fused.compile and fused.layout == "batch"
+    for _ in range(50):
+        a.step()
+    fused.advance(50)
+    assert_same_run(b, a, 1e-12)

@@ -1,7 +1,7 @@
 """Gymnasium environments (optional extra ``[rl]``): the delayed WMR for RL baselines."""
 
-from .wmr_env import DelayedWMREnv, register
+from .wmr_env import DelayedWMREnv, DelayedWMRVectorEnv, RobotBatch, register
 
-__all__ = ["DelayedWMREnv", "register"]
+__all__ = ["DelayedWMREnv", "DelayedWMRVectorEnv", "RobotBatch", "register"]
 
 register()
