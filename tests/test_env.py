@@ -80,14 +80,15 @@ def test_divergence_ends_the_episode_finite_and_clipped():
     env = DelayedWMREnv(t_final=1.0, z_limit=2.05, x0_spread=0.0, delay=0.0)
     env.reset(seed=0)
     full = np.array([-1.0, -1.0], dtype=np.float32)  # both wheels backwards: z grows
-    for k in range(1, 101):
+    for _ in range(100):
         obs, r, term, trunc, info = env.step(full)
         if term:
             break
     assert term and not trunc and info == {"diverged": True}
     assert obs in env.observation_space and np.isfinite(obs).all()
     # the cost of staying at the limit for the rest of the episode
-    assert r == pytest.approx(-(2.05**2) * (1.0 - k * 0.01), rel=1e-12)
+    assert r == pytest.approx(-(2.05**2) * (1.0 - env.steps * 0.01), rel=1e-12)
+    assert 1 < env.steps < 100
     # a state gone to NaN: terminated with a finite observation inside the space
     env.reset(seed=0)
     env.robot.sim.x[:] = math.nan
