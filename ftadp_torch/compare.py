@@ -38,7 +38,7 @@ METRICS = (
 
 
 def run_sweep(out: Path, controllers: str | None, seeds: str | None, jobs: int, extra: list[str]):
-    cmd = [sys.executable, "-m", "ftadp_torch.train", "-m", "experiment=compare"]
+    cmd = [sys.executable, "-m", "ftadp_torch.cli", "-m", "experiment=compare"]
     if controllers:
         cmd.append(f"controller={controllers}")
     if seeds:
@@ -70,8 +70,15 @@ def plot(sweep: Path, rows, path: Path) -> None:
     comparison_figure(_curves(sweep), rows).savefig(path, dpi=110)
 
 
-def write(sweep: Path, metrics=METRICS) -> str:
-    """Table (md, csv) and plot of a comparison sweep; returns the markdown."""
+def write(sweep: Path, metrics=None) -> str:
+    """Table (md, csv) and plot of a comparison sweep; returns the markdown.  ``metrics``:
+    ``metrics.json`` keys (each must be in some job); ``None``: those of :data:`METRICS`
+    the jobs have (``optimality_gap`` only where the optimum was computed)."""
+    if metrics is None:
+        from .sweep import _number_keys, collect
+
+        known = {k for _, m in collect(sweep) for k in _number_keys(m)}
+        metrics = tuple(k for k in METRICS if k in known)
     # (the plot's right panel is the tail RMS, whichever metrics the table shows)
     rows = tabulate(sweep, tuple(dict.fromkeys((*metrics, "rms_error_tail"))), ["controller"])
     md = to_markdown(rows, metrics)
@@ -94,7 +101,10 @@ def main(argv=None) -> None:
     )
     p.add_argument("--table-only", action="store_true", help="only tabulate an existing sweep")
     p.add_argument(
-        "--metrics", nargs="+", default=list(METRICS), help="metrics.json keys (dotted for nested)"
+        "--metrics",
+        nargs="+",
+        default=None,
+        help="metrics.json keys (dotted for nested); default: those of METRICS the jobs have",
     )
     a = p.parse_args(argv)
     if a.out is None:
@@ -105,7 +115,7 @@ def main(argv=None) -> None:
     if not a.table_only:
         run_sweep(out, a.controllers, a.seeds, a.jobs, a.overrides)
     try:
-        md = write(out, tuple(a.metrics))
+        md = write(out, None if a.metrics is None else tuple(a.metrics))
     except (FileNotFoundError, ValueError) as e:
         p.error(str(e))
     print(md, end="")

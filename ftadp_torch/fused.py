@@ -94,7 +94,7 @@ from .compile_fixes import (
 )
 from .controller import FTADPController, sig
 from .cost import saturation_cost
-from .metrics import add_step_cost
+from .metrics import add_step_cost, add_step_energy
 from .optim import critic_irl_rate
 from .samples import SERIES, Recorder
 from .sim import Simulator
@@ -199,13 +199,16 @@ def robots_innermost(t: Tensor, bdim: int) -> Tensor:
     return t.permute(perm).contiguous().permute(inv)
 
 
-def _accumulate(acc: Tensor, u2: Tensor, r: Tensor, t: Tensor, chi: float, dt: float) -> None:
-    """``acc [B]``: the energy; ``acc [2, B]``: the energy and the discounted cost
-    (:func:`~ftadp_torch.metrics.add_step_cost`, whose left rule the eager loop uses)."""
+def _accumulate(
+    acc: Tensor, u: Tensor, r: Tensor, t: Tensor, chi: float, dt: float, dim: int
+) -> None:
+    """``acc [B]``: the energy (:func:`~ftadp_torch.metrics.add_step_energy`, the inputs
+    along ``dim``); ``acc [2, B]``: the energy and the discounted cost
+    (:func:`~ftadp_torch.metrics.add_step_cost`); the left rules the eager loop uses."""
     if acc.ndim == 1:
-        acc.add_(u2, alpha=dt)
+        add_step_energy(acc, u, dt, dim)
         return
-    acc[0].add_(u2, alpha=dt)
+    add_step_energy(acc[0], u, dt, dim)
     add_step_cost(acc[1], r, t, chi, dt)
 
 
@@ -587,7 +590,7 @@ class FusedLoop:
         k4 = self.plant.f(t, x + dt * k3, d4, u)
         x_new = x + (dt / 6.0) * ((k2 + k3) * 2.0 + k1 + k4)
         if energy is not None:
-            _accumulate(energy, (u * u).sum(-1), r, t, ctrl.chi, dt)
+            _accumulate(energy, u, r, t, ctrl.chi, dt, -1)
             torch.maximum(max_u, u.abs().amax(-1), out=max_u)
         return x_new, u, z, r, z_B, z_u, value
 
@@ -764,7 +767,7 @@ class FusedLoop:
             [xr[i] + (dt / 6.0) * ((k2[i] + k3[i]) * 2.0 + k1[i] + k4[i]) for i in range(N)]
         )
         if energy is not None:
-            _accumulate(energy, (u * u).sum(0), r, t, ctrl.chi, dt)
+            _accumulate(energy, u, r, t, ctrl.chi, dt, 0)
             torch.maximum(max_u, u.abs().amax(0), out=max_u)
         return x_new, u, z, r, z_B, z_u, value, n + 1
 

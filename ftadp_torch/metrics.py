@@ -15,12 +15,13 @@ def settling_time(t: Tensor, err: Tensor, delta: float) -> Tensor:
     ``t [K]`` (s), ``err [K]`` or ``[K, B]`` (the norm of the tracking error). Returns
     ``[]`` or ``[B]``: the first sample time after the last violation, ``t[0]`` if the
     error never exceeds delta, and NaN if it still exceeds delta at the last sample
-    (never settled).
+    (never settled).  A sample that is not a number (a diverged robot's NaN) counts as a
+    violation: only ``|z| <= delta`` is within the band.
     """
     squeeze = err.ndim == 1
     e = err.unsqueeze(-1) if squeeze else err
     K = e.shape[0]
-    above = e > delta
+    above = ~(e <= delta)  # NaN is not within the band
     idx = torch.arange(K, device=e.device).unsqueeze(-1).expand_as(e)
     last = torch.where(above, idx, torch.full_like(idx, -1)).amax(0)  # [B]
     ts = t.to(e)[(last + 1).clamp(max=K - 1)]
@@ -40,10 +41,24 @@ def tail_max(err: Tensor, fraction: float = 0.5) -> Tensor:
     return err[k0:].amax(0)
 
 
+def energy_rate(u: Tensor, dim: int = -1) -> Tensor:
+    """``|u|^2``, the integrand of :func:`control_energy`, over the inputs' axis ``dim``
+    (``u [..., m]``, or ``[m, B]`` with ``dim=0`` in the robots-innermost layout)."""
+    return (u * u).sum(dim)
+
+
+def add_step_energy(acc: Tensor, u: Tensor, dt: float, dim: int = -1) -> None:
+    r"""One step of :func:`control_energy`, in place: ``acc += dt |u_n|^2`` (the input
+    held over the step), ``acc [B]``: the running form the trainer's loops use."""
+    acc.add_(energy_rate(u, dim), alpha=dt)
+
+
 def control_energy(t: Tensor, u: Tensor) -> Tensor:
-    r"""``int |u|^2 dt`` by the left rule (the input is held over each step), ``u [K, B, m]``."""
+    r"""``int |u|^2 dt`` by the left rule (the input is held over each step), ``u [K, B, m]``
+    sampled at ``t [K]`` (s); ``[B]``, in (input unit)^2 s.  On every step of a run it
+    equals the sum of :func:`add_step_energy`."""
     dt = (t[1:] - t[:-1]).to(u)
-    return ((u[:-1] ** 2).sum(-1) * dt.unsqueeze(-1)).sum(0)
+    return (energy_rate(u[:-1]) * dt.unsqueeze(-1)).sum(0)
 
 
 def saturation_fraction(u: Tensor, eps: float, level: float = 0.95) -> Tensor:

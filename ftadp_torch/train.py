@@ -1,6 +1,6 @@
 """The trainer: build a run from its config, run the batched closed loop, log, save.
 
-``ftadp-train [overrides]`` is a thin ``@hydra.main`` over :func:`train`.
+``ftadp-train [overrides]`` (:mod:`ftadp_torch.cli`) is a thin ``@hydra.main`` over :func:`train`.
 """
 
 from __future__ import annotations
@@ -377,7 +377,7 @@ def _train(cfg: DictConfig) -> dict:
             if fused is None:
                 t_n = sim.t
                 u = sim.step()
-                energy.add_((u * u).sum(-1), alpha=dt)
+                M.add_step_energy(energy, u, dt)
                 if spec is not None:
                     M.add_step_cost(acc[1], _utility_of(ctrl, spec), t_n, spec.chi, dt)
                 torch.maximum(max_u, u.abs().amax(-1), out=max_u)
@@ -719,6 +719,12 @@ def compute_metrics(
         "max_abs_u": mean(max_u.cpu()),
         "max_abs_u_all": _nan_to_none(float(max_u.max())),
         "u_below_eps": bool((max_u < ctrl.eps).all()),
+        # of the recorded robots (logger.robots_logged), at the recorder's samples
+        "saturation_fraction": _nan_to_none(
+            float(M.saturation_fraction(torch.from_numpy(d["u"]), ctrl.eps).mean())
+        )
+        if d["u"].size
+        else None,
         "eps": ctrl.eps,
         "kappa": ctrl.kappa,
         "b": ctrl.b,

@@ -278,3 +278,22 @@ def test_comparison_refuses_bad_jobs(capsys):
     with pytest.raises(SystemExit) as e:  # refused before any job runs
         main(["--jobs", "0", "--out", "/nonexistent/cmp"])
     assert e.value.code == 2 and "--jobs" in capsys.readouterr().err
+
+
+def test_comparison_end_to_end(tmp_path, capsys):
+    """``ftadp-compare`` runs its sweep (two controllers, one seed, short runs) and
+    writes the table, the CSV and the figure."""
+    from ftadp_torch.compare import main
+
+    out = tmp_path / "cmp"
+    main(["--out", str(out), "--controllers", "ftadp,pi", "--seeds", "0",
+          "trainer.t_final=0.2", "trainer.value_check.samples=0", "trainer.optimum.enabled=false",
+          "logger=none", "trainer.figures=false"])  # fmt: skip
+    md = (out / "comparison.md").read_text()
+    first = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("|")]
+    assert first[0] == "controller" and sorted(c for c in first[1:] if "-" not in c) == [
+        "ftadp",
+        "pi",
+    ]
+    assert (out / "comparison.csv").exists()
+    assert (out / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

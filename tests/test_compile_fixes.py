@@ -95,8 +95,14 @@ def _compiled_body(fix: bool, stack: bool = False, loop=_loop):
 
 @applies
 def test_loop_body_allocates_only_the_buffers_its_kernels_use():
-    out0, alloc0, unused0, _, _ = _compiled_body(fix=False)
-    out1, alloc1, unused1, _, _ = _compiled_body(fix=True)
+    out0, alloc0, unused0, body0, _ = _compiled_body(fix=False)
+    out1, alloc1, unused1, body1, _ = _compiled_body(fix=True)
+    # the pattern finds every allocation of the body (a pattern that matched nothing
+    # would pass the checks below on empty lists)
+    for alloc, body in ((alloc0, body0), (alloc1, body1)):
+        assert len(alloc) == body.count("aoti_torch_empty_strided(")
+    # unfixed, the body allocates buffers that nothing uses; fixed, fewer and none unused
+    assert len(unused0) >= 1 and len(alloc1) < len(alloc0)
     assert unused1 == []
     # exactly the unused ones are gone (torch 2.13 allocates 3 of 5 for nothing here)
     assert sorted(alloc1) == sorted(set(alloc0) - set(unused0))

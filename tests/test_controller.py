@@ -166,19 +166,91 @@ def test_sampled_mode_updates_once_per_window():
     assert ctrl.critic_opt.param_groups[0]["dt"] == pytest.approx(ctrl.window)
 
 
-def test_trainable_mlp_basis_learns_on_the_bellman_loss():
+def _trainable_mlp_run(batch=2, steps=60):
+    """The robot's controller with a trainable MLP critic basis; each basis step's inputs,
+    parameters before it and gradients are captured."""
     from ftadp_torch.bases import MLPBasis
 
-    plant, ctrl = wmr_controller()
+    plant, ctrl = wmr_controller(batch=batch)
     basis = MLPBasis(4, hidden=(8,), trainable=True, seed=1)
-    ctrl.critic = Critic(basis, 2, inputs=("z", "z_delayed"), seed=0)
+    ctrl.critic = Critic(basis, 2, inputs=("z", "z_delayed"), batch_size=batch, seed=0)
     ctrl.share_basis = False
     ctrl.critic_opt.param_groups[0]["params"] = [ctrl.critic.weight]
     ctrl.set_basis_optimizer(torch.optim.Adam(basis.parameters(), lr=1e-2))
-    W0 = basis.weights[0].detach().clone()
-    sim = Simulator(plant, 1e-3, history=torch.zeros(1, 2), controller=ctrl)
-    for _ in range(120):
+    captured, real = [], ctrl._train_basis
+
+    def spy(G_now, G_old, integral):
+        before = [p.detach().clone() for p in basis.parameters()]
+        w_c = ctrl.critic.weight.detach().clone()
+        real(G_now, G_old, integral)
+        grads = [p.grad.detach().clone() for p in basis.parameters()]
+        captured.append((G_now.clone(), G_old.clone(), integral.clone(), w_c, before, grads))
+
+    ctrl._train_basis = spy
+    x0 = torch.rand(batch, 2, generator=torch.Generator().manual_seed(3)) * 0.4
+    sim = Simulator(plant, 1e-3, history=x0, controller=ctrl)
+    for _ in range(steps):
         sim.step()
-    W1 = basis.weights[0].detach()
-    assert not torch.equal(W0, W1) and torch.isfinite(W1).all()
-    assert basis.weights[0].grad is not None  # gradients reached the hidden layer
+    ctrl._train_basis = real
+    return ctrl, basis, captured
+
+
+def _bellman_loss(ctrl, basis, params, G_now, G_old, integral, w_c):
+    """(51) written out: ``mean(z_B^2) / 2``, ``z_B = kappa int r + w_c' (e^{-chi T}
+    phi(now) - phi(T ago))``, the critic's weights held, at the basis parameters given."""
+    with torch.no_grad():
+        for p, v in zip(basis.parameters(), params):
+            p.copy_(v)
+        dphi = ctrl.critic.features(G_now) * math.exp(-ctrl.chi * ctrl.window)
+        dphi = dphi - ctrl.critic.features(G_old)
+        z_B = integral * ctrl.kappa + (w_c * dphi).sum(-1)
+        return float(0.5 * (z_B * z_B).mean())
+
+
+def test_trainable_mlp_basis_gradient_is_that_of_the_bellman_loss():
+    """The gradient the basis optimizer steps on equals central finite differences of the
+    Bellman loss (51), written out here: h = 1e-6 in float64 leaves a truncation error
+    ~h^2 |L'''| and a rounding error ~1e-16 |L| / h, both far below 1e-6 of the
+    gradient's largest entry, the tolerance."""
+    ctrl, basis, captured = _trainable_mlp_run()
+    M = ctrl.window_steps
+    assert len(captured) == 60 - M  # one basis step per critic step from the M-th on
+    G_now, G_old, integral, w_c, before, grads = captured[-1]
+    gen = torch.Generator().manual_seed(0)
+    h = 1e-6
+    for k, (p0, g) in enumerate(zip(before, grads)):
+        scale = float(g.abs().max())
+        assert scale > 0  # the gradient reaches every layer
+        for _ in range(4):
+            i = int(torch.randint(p0.numel(), (1,), generator=gen))
+            plus = [q.clone() for q in before]
+            minus = [q.clone() for q in before]
+            plus[k].view(-1)[i] += h
+            minus[k].view(-1)[i] -= h
+            fd = (
+                _bellman_loss(ctrl, basis, plus, G_now, G_old, integral, w_c)
+                - _bellman_loss(ctrl, basis, minus, G_now, G_old, integral, w_c)
+            ) / (2 * h)
+            assert abs(fd - float(g.view(-1)[i])) <= 1e-6 * scale, (k, i, fd, g.view(-1)[i])
+
+
+def test_trainable_mlp_basis_lowers_the_bellman_loss():
+    """A basis step descends the Bellman loss by what its gradient predicts: Adam's first
+    step is ``lr g / (|g| + eps)``, so the loss falls by ``lr sum g^2 / (|g| + eps)`` to
+    first order.  At lr = 1e-9 the second-order rest is ~lr |H| n / |g| of it and the
+    rounding of L ~ 30 (3e-15 against a fall of ~1e-8) ~3e-7: 1e-4 holds both."""
+    ctrl, basis, captured = _trainable_mlp_run(steps=55)
+    G_now, G_old, integral, w_c, _, _ = captured[-1]
+    start = [p.detach().clone() for p in basis.parameters()]
+    loss0 = _bellman_loss(ctrl, basis, start, G_now, G_old, integral, w_c)
+    lr, eps = 1e-9, 1e-12
+    ctrl.set_basis_optimizer(torch.optim.Adam(basis.parameters(), lr=lr, eps=eps))
+    with torch.no_grad():
+        ctrl.critic.weight.copy_(w_c)  # the critic's law moved it after the capture
+    ctrl._train_basis(G_now, G_old, integral)
+    grads = [p.grad.detach().clone() for p in basis.parameters()]
+    after = [p.detach().clone() for p in basis.parameters()]
+    loss1 = _bellman_loss(ctrl, basis, after, G_now, G_old, integral, w_c)
+    predicted = lr * sum(float((g * g / (g.abs() + eps)).sum()) for g in grads)
+    assert loss0 > 0 and predicted > 0
+    assert loss0 - loss1 == pytest.approx(predicted, rel=1e-4)

@@ -57,7 +57,8 @@ def test_random_invalid_values_get_a_clear_error(data):
         validate(cfg)
         build(validate(cfg))
     msg = str(e.value)
-    assert key.split(".")[0] in msg and "\n" not in msg
+    # the exact key, first on the one line
+    assert e.value.key == key and msg.startswith(f"config error: {key}=") and "\n" not in msg
 
 
 def test_unknown_key_lists_valid_ones():

@@ -151,14 +151,24 @@ def test_linear_shapes_checked():
 
 
 def test_vamvoudakis_lewis_optimal_policy_satisfies_hjb():
-    # V* = x1^2/2 + x2^2: the HJB residual x'Qx + u*^2 + dV*/dx (f + g u*) vanishes
+    """Vamvoudakis and Lewis (2010), written here from the paper, not read from the plant:
+    ``x1' = -x1 + x2``, ``x2' = -x1/2 - x2 (1 - g^2)/2 + g u`` with ``g = cos(2 x1) + 2``;
+    ``V* = x1^2/2 + x2^2`` and ``u* = -g x2`` zero the HJB residual
+    ``x'x + u*^2 + dV*/dx (f + g u*)``.  The plant's drift and input matrix must be these."""
     plant = VamvoudakisLewis2010()
-    x = torch.randn(50, 2)
-    g = plant.input_matrix(0.0, x)[:, :, 0]
-    u = -(g[:, 1] * x[:, 1]).unsqueeze(-1)
-    dx = plant.f(0.0, x, x, u)
-    dV = torch.stack((x[:, 0], 2 * x[:, 1]), dim=-1)
-    hjb = (x * x).sum(-1) + u[:, 0] ** 2 + (dV * dx).sum(-1)
+    x = torch.randn(50, 2, dtype=torch.float64) * 2
+    x1, x2 = x[:, 0], x[:, 1]
+    g = torch.cos(2 * x1) + 2
+    f = torch.stack((-x1 + x2, -0.5 * x1 - 0.5 * x2 * (1 - g * g)), dim=-1)
+    G = torch.stack((torch.zeros_like(g), g), dim=-1)  # [B, 2]: the input's column
+    assert torch.allclose(plant.input_matrix(0.0, x)[:, :, 0], G, rtol=1e-15, atol=0)
+    u = torch.randn(50, 1, dtype=torch.float64)
+    assert torch.allclose(plant.f(0.0, x, x, u), f + G * u, rtol=1e-14, atol=1e-14)
+    u_star = -(g * x2).unsqueeze(-1)
+    dx = f + G * u_star
+    dV = torch.stack((x1, 2 * x2), dim=-1)
+    hjb = (x * x).sum(-1) + u_star[:, 0] ** 2 + (dV * dx).sum(-1)
+    # each term is at most ~(4 |x|^2) ~ 1e2 here: rounding leaves a few 1e-14
     assert hjb.abs().max() < 1e-12
 
 
