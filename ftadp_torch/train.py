@@ -794,6 +794,9 @@ def _judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
         head = err[: max(1, K // 10)].amax(0)
         tail = err[K - max(1, K // 10) :].amax(0)
         fin = torch.isfinite(tail)
+        gone = metrics.get("per_robot", {}).get("diverged_at")
+        if gone is not None:  # a robot the guard stopped is diverged, not unstable
+            fin &= torch.tensor([g is None for g in gone])
         if bool((fin & (tail > 10 * head) & (tail > 1.0)).any()):
             return "unstable"
     opt = metrics.get("optimum")

@@ -231,20 +231,81 @@ def test_same_seed_same_metrics(tmp_path):
     assert a == b
 
 
+def _errors(w, w_star):
+    w, w_star = np.asarray(w, dtype=float), np.asarray(w_star, dtype=float)
+    return np.linalg.norm(w - w_star) / np.linalg.norm(w_star), np.abs(w - w_star).max()
+
+
 @pytest.mark.slow
 def test_lqr_check_through_the_command_line(tmp_path):
+    """SPEC section 9 on x' = [[0, 1], [-1, -2]] x + [0, 1]' u, Q = I, R = 1, chi = 0,
+    kappa = 1: the Riccati solution, by hand, is P11 = sqrt 2, P12 = P22 = sqrt 2 - 1,
+    so the weights of [z1^2, z1 z2, z2^2] are [sqrt 2, 2 (sqrt 2 - 1), sqrt 2 - 1].
+
+    The limit: the error is the discretisation's, second order in dt (7.53e-5 at 10 ms,
+    2.02e-5 at 5 ms: a ratio of 3.73), of the size of the trapezoid rule's on the reward's
+    fastest term over each window: the closed loop's eigenvalues are -1 and -sqrt 2, the
+    reward's fastest rate s = 2 sqrt 2 /s, and (s dt)^2 / 12 = 6.7e-5 at dt = 10 ms.
+    Twice that, 1.33e-4, holds the measured error and fails a slip of the weight order,
+    kappa or the chi/2 shift (each an O(1) change)."""
     run = tmp_path / "lqr"
     ftadp_train(run, "experiment=lqr_check", "logger=none", "trainer.figures=false")
-    opt = read_metrics(run)["optimum"]
-    assert opt["critic_rel_error"][0] < 0.02 and opt["actor_rel_error"][0] < 0.02, opt
+    m = read_metrics(run)
+    r2 = math.sqrt(2)
+    w_star = [r2, 2 * (r2 - 1), r2 - 1]
+    assert m["optimum"]["optimal_weights"] == pytest.approx(w_star, rel=1e-12)
+    limit = 2 * (2 * r2 * 0.01) ** 2 / 12
+    for name in ("critic", "actor"):
+        rel, worst = _errors(m[f"{name}_weights"][0], w_star)
+        assert m["optimum"][f"{name}_rel_error"][0] == pytest.approx(rel, rel=1e-9)
+        assert m["optimum"][f"{name}_max_abs_error"][0] == pytest.approx(worst, rel=1e-9)
+        assert rel < limit, (name, rel, limit)
+
+
+def test_the_riccati_optimum_has_the_discount_shift_and_kappa():
+    """``check.optimum: riccati`` on a scalar plant x' = a x + b u with chi > 0 and the
+    derived kappa: the discounted Riccati equation ``2 (a - chi/2) p - b^2 p^2 / r + q =
+    0`` has ``p = r (a_s + sqrt(a_s^2 + b^2 q / r)) / b^2``, ``a_s = a - chi/2``; the
+    weight of z^2 is ``kappa p`` with ``kappa = 1 - e^{-chi t0}``."""
+    from ftadp_torch.train import _optimum
+
+    a, b, q, r, chi, t0 = 0.5, 2.0, 3.0, 0.5, 0.4, 10.0
+    over = ["experiment=lqr_check", "system.A=[[0.5]]", "system.B=[[2.0]]",
+            "trainer.x0=[1.0]", "reference.value=[0.0]", f"controller.Q={q}", f"controller.R={r}",
+            f"controller.chi={chi}", "controller.kappa=null", f"controller.t0={t0}"]  # fmt: skip
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = validate(compose("config", over))
+    ctrl = build(cfg).controller
+    a_s = a - chi / 2
+    p = r * (a_s + math.sqrt(a_s * a_s + b * b * q / r)) / (b * b)
+    kappa = 1 - math.exp(-chi * t0)
+    assert _optimum(cfg, ctrl) == pytest.approx([kappa * p], rel=1e-12)
 
 
 @pytest.mark.slow
 def test_vamvoudakis2010_through_the_command_line(tmp_path):
+    """Vamvoudakis and Lewis (2010): V* = x1^2/2 + x2^2, the weights [0.5, 0, 1]; the
+    critic's value at x0 = [1, -1] against V*(x0) = 1.5 (CasADi's J* of the run's own
+    cost, eps = 100, over 20 s from x0: 1.50006, so the saturation barely moves it).
+
+    The measured error, 2.6e-3, is a bias of the probing, not of the discretisation
+    (2.56e-3 at dt = 10 ms, 2.37e-3 at 5 ms; 2.2e-4 with the probing amplitude 0.3
+    instead of 1.5; the same after 300 s, the weights settled to 9e-8): not derived, so
+    the limit, 5e-3, is twice it, a guard against a regression (a slip of the weight
+    order or of kappa moves the weights by O(1)), not a bound from the maths."""
     run = tmp_path / "vl"
     ftadp_train(run, "experiment=vamvoudakis2010", "logger=none", "trainer.figures=false")
-    opt = read_metrics(run)["optimum"]
-    assert opt["critic_max_abs_error"][0] < 0.05 and opt["actor_max_abs_error"][0] < 0.05, opt
+    m = read_metrics(run)
+    w_star = [0.5, 0.0, 1.0]
+    assert m["optimum"]["optimal_weights"] == w_star
+    for name in ("critic", "actor"):
+        w = m[f"{name}_weights"][0]
+        rel, worst = _errors(w, w_star)
+        assert m["optimum"][f"{name}_max_abs_error"][0] == pytest.approx(worst, rel=1e-9)
+        assert worst < 5e-3, (name, worst)
+    w = m["critic_weights"][0]
+    value = w[0] * 1.0 + w[1] * (1.0 * -1.0) + w[2] * 1.0  # phi(x0) = [1, -1, 1]
+    assert abs(value - 1.5) / 1.5 < 5e-3
 
 
 def test_joblib_multirun_and_table(tmp_path):
@@ -284,6 +345,75 @@ def test_joblib_multirun_and_table(tmp_path):
     mu = rows[1][2]["rms_error_tail"][0]
     assert mu == pytest.approx(np.mean(per))
     assert (sweep / "summary.csv").exists() and (sweep / "summary.md").exists()
+
+
+# an unstable scalar plant x' = 5 x + u with |u| < eps = 1: from |x0| > eps/5 = 0.2 no
+# input holds it, from |x0| well below it the LQR-initialised policy does; with seed 0
+# and x0_spread 0.3 robot 0 starts at 0.282 and robot 1 at 0.125 (learning off)
+ONE_OF_TWO = [
+    "experiment=lqr_check", "system.A=[[5.0]]", "system.B=[[1.0]]", "reference.value=[0.0]",
+    "trainer.x0=[0.0]", "trainer.x0_spread=0.3", "trainer.batch_size=2", "controller.eps=1.0",
+    "controller.probing.amplitude=0.0", "controller.replay.size=0", "learning=false",
+    "trainer.t_final=4.0", "trainer.log_every=10", "trainer.seed=0", "logger=none",
+    "trainer.figures=false",
+]  # fmt: skip
+
+
+def test_one_robot_of_two_blows_up_at_the_default_threshold(tmp_path):
+    """A real divergence at the default threshold (1e6): the run is partially_diverged,
+    the diverged robot is out of the means, and its diverged_at is where x crosses 1e6:
+    with |u| <= 1 held against it, x(t) lies between x0 e^{5t} (u = 0) and
+    0.2 + (x0 - 0.2) e^{5t} (u = -1), so the crossing is between ln(1e6/x0)/5 and
+    ln((1e6 - 0.2)/(x0 - 0.2))/5, and the guard sees it at the next check (every 0.1 s).
+    An interrupted and resumed run that crosses it keeps all of this, bit for bit."""
+    full = tmp_path / "full"
+    ftadp_train(full, *ONE_OF_TWO)
+    m = read_metrics(full)
+    assert m["status"] == "partially_diverged" and m["n_diverged"] == 1
+    x0 = float(np.load(full / "trajectory.npz")["x"][0, 0, 0])
+    assert 0.25 < x0 < 0.3  # robot 0, the one that cannot be held
+    lo, hi = math.log(1e6 / x0) / 5, math.log((1e6 - 0.2) / (x0 - 0.2)) / 5
+    t_div, ok = m["per_robot"]["diverged_at"]
+    assert ok is None and lo <= t_div <= hi + 0.1 + 1e-9, (lo, t_div, hi)
+    per = m["per_robot"]
+    assert per["rms_error_tail"][0] > 1e6 and per["rms_error_tail"][1] < 1e-5
+    for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u"):
+        assert m[key] == per[key][1], key  # the mean of the one robot left
+    # interrupted after the divergence (at t = 3.6 s: the loop asks for a signal at every
+    # step of this plant's eager loop), then resumed: the same run
+    import ftadp_torch.train as T
+
+    class StopLater:
+        reads = 0
+
+        def __call__(self, signum, frame):
+            pass
+
+        @property
+        def signal(self):
+            StopLater.reads += 1
+            return signal.SIGINT if StopLater.reads >= 360 else None
+
+    part = tmp_path / "part"
+    short = [*ONE_OF_TWO, "trainer.progress=false", "trainer.value_check.samples=0"]
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("config", [*short, f"+run_dir={part}"])
+        again = compose("config", [*short, f"+run_dir={part}", f"trainer.resume={part}"])
+    real = T._Stop
+    T._Stop = StopLater
+    try:
+        with pytest.raises(SystemExit) as e:
+            T.train(cfg)
+    finally:
+        T._Stop = real
+    assert e.value.code == 130
+    seen = read_metrics(part)
+    assert seen["status"] == "interrupted"
+    ckpt = torch.load(part / "checkpoint.pt", weights_only=True)
+    assert ckpt["step"] == 360 and float(ckpt["diverged_at"][0]) == t_div  # it holds it
+    b = T.train(again)
+    assert b["status"] == "partially_diverged"
+    assert b["per_robot"] == m["per_robot"] and b["rms_error_tail"] == m["rms_error_tail"]
 
 
 def test_all_diverged_exits_nonzero_and_keeps_the_good_checkpoint(tmp_path):
