@@ -84,8 +84,30 @@ def test_lqr_feedforward_gives_the_design_error_dynamics():
     z' = (A - BK) z exactly in continuous time; the zero-order hold of the input makes the
     sampled loop first order in dt, so the error to expm((A - BK) t) z0 halves with dt."""
     e1, e2 = _lqr_error(0.01), _lqr_error(0.005)
-    assert e1 < 1e-2
-    assert e1 / e2 == pytest.approx(2.0, rel=0.1)
+    # first order: e = c dt + O(dt^2), so the ratio is 2 + O(dt) (measured 2.003)
+    assert e1 / e2 == pytest.approx(2.0, rel=0.01)
+
+
+def test_lqr_on_the_grid_is_the_exact_zero_order_hold_loop():
+    """Sampled, the same loop is exact on the grid: ``x_{k+1} = e^{A dt} x_k +
+    A^-1 (e^{A dt} - I) B u_k`` with ``u_k = -K (x_k - x_d(t_k)) + B^-1 (x_d'(t_k) -
+    A x_d(t_k))`` held over the step.  The simulator's RK4 on the held input differs by
+    its local error ~|A dt|^5 / 120 = 1.7e-12 per step, 3.4e-10 over the 200 steps."""
+    dt, steps = 0.01, 200
+    A = np.array([[0.0, 1.0], [-1.0, -0.3]])
+    plant = LinearSystem(A.tolist(), np.eye(2).tolist())
+    ref = SinusoidReference(offset=(0.2, 0.0), amplitude=(0.5, 0.3), frequency=1.5)
+    ctrl = LQRController(plant, ref, dt=dt, eps=1e9, Q=[4.0, 1.0], R=1.0)
+    x = np.array([0.5, -0.3]) + ref(0.0)[0].numpy()
+    traj = simulate(plant, steps * dt, dt, history=torch.tensor(x).unsqueeze(0), controller=ctrl)
+    Phi = expm(A * dt)
+    Gam = np.linalg.solve(A, Phi - np.eye(2))  # B = I
+    K = ctrl.K.numpy()
+    for k in range(steps):
+        xd, rate = ref(k * dt)[0].numpy(), ref.rate(k * dt)[0].numpy()
+        u = -K @ (x - xd) + (rate - A @ xd)
+        x = Phi @ x + Gam @ u
+    assert np.abs(traj.x[-1, 0].numpy() - x).max() < 1e-9
 
 
 def _pi_error(dt, a=-0.5, r=1.0, kp=3.0, ki=4.0):
@@ -98,14 +120,30 @@ def _pi_error(dt, a=-0.5, r=1.0, kp=3.0, ki=4.0):
     return abs(float(traj.x[-1, 0, 0]) - r - exact)
 
 
+@pytest.mark.parametrize("ki", [4.0, 0.0])
+def test_pi_on_the_grid_is_the_exact_sampled_loop(ki):
+    """x' = a x + 2 u with ``u_k = (-kp z_k - ki q_k) / 2`` held, ``q_{k+1} = q_k + z_k dt``
+    (the left rule): exact on the grid ``x_{k+1} = e^{a dt} x_k + (e^{a dt} - 1)/a 2 u_k``;
+    RK4's local error |a dt|^5 / 120 is ~3e-13 per step."""
+    a, r, kp, dt, steps = -0.5, 1.0, 3.0, 0.01, 300
+    plant = LinearSystem([[a]], [[2.0]])
+    ctrl = PIController(plant, ConstantReference([r]), dt=dt, eps=1e9, kp=kp, ki=ki)
+    x0 = torch.zeros(1, 1, dtype=torch.float64)
+    traj = simulate(plant, steps * dt, dt, history=x0, controller=ctrl)
+    x, q, ea = 0.0, 0.0, math.exp(a * dt)
+    for _ in range(steps):
+        z = x - r
+        two_u = -kp * z - ki * q
+        x, q = ea * x + (ea - 1) / a * two_u, q + z * dt
+    assert abs(float(traj.x[-1, 0, 0]) - x) < 1e-10
+
+
 def test_pi_matches_its_closed_loop_and_rejects_the_drift():
     e1, e2 = _pi_error(0.01), _pi_error(0.005)
-    assert e1 < 1e-2
-    assert e1 / e2 == pytest.approx(2.0, rel=0.1)
+    # first order in dt: the ratio is 2 + O(dt) (measured 2.010)
+    assert e1 / e2 == pytest.approx(2.0, rel=0.02)
     # the constant drift a r is rejected: with ki = 0 the error settles at a r / (kp - a)
     # (= -0.143 here), with the integral it goes to zero
-    p_only = _pi_error(0.005, ki=0.0)
-    assert p_only < 1e-2  # the same closed form holds for the P law
     plant = LinearSystem([[-0.5]], [[2.0]])
     for ki, z_inf in ((0.0, -0.5 / 3.5), (4.0, 0.0)):
         ctrl = PIController(plant, ConstantReference([1.0]), dt=0.005, eps=1e9, kp=3.0, ki=ki)

@@ -27,11 +27,11 @@ def test_jacobian_matches_autograd(name, make):
         basis.n_features,
         basis.in_features,
     )
-    assert torch.allclose(phi, basis(G))
+    assert torch.allclose(phi, basis(G), rtol=1e-14, atol=1e-15)
     # gradcheck of the forward map (float64) and of the analytic Jacobian itself
     assert torch.autograd.gradcheck(basis, (G,))
     auto = torch.func.vmap(torch.func.jacrev(lambda g: basis(g.unsqueeze(0))[0]))(G.detach())
-    assert torch.allclose(J, auto, atol=1e-12)
+    assert torch.allclose(J, auto, rtol=1e-12, atol=1e-12)
     assert torch.autograd.gradcheck(lambda g: basis.features_and_jacobian(g)[1], (G,))
 
 
@@ -43,8 +43,10 @@ def test_polynomial_order_and_matrix_map():
     w = torch.randn(2, 6)
     P = basis.weights_to_matrix(w)
     xs = torch.randn(2, 3)
-    assert torch.allclose((w * basis(xs)).sum(-1), torch.einsum("bi,bij,bj->b", xs, P, xs))
-    assert torch.allclose(basis.matrix_to_weights(P), w)
+    assert torch.allclose(
+        (w * basis(xs)).sum(-1), torch.einsum("bi,bij,bj->b", xs, P, xs), rtol=1e-13, atol=1e-14
+    )
+    assert torch.allclose(basis.matrix_to_weights(P), w, rtol=1e-15, atol=0)
 
 
 def test_registry_lists_names():
@@ -62,8 +64,8 @@ def test_network_blocks_and_gradients():
     G = torch.randn(3, 4 * n, requires_grad=True)
     v = critic.value(G)
     (auto,) = torch.autograd.grad(v.sum(), G)
-    assert torch.allclose(critic.grad(G), auto)
-    assert torch.allclose(critic.grad_z(G), auto[:, :n])
+    assert torch.allclose(critic.grad(G), auto, rtol=1e-12, atol=1e-13)
+    assert torch.allclose(critic.grad_z(G), auto[:, :n], rtol=1e-12, atol=1e-13)
     # robot i's initial weights depend only on seed + i
     single = Critic(basis, n, inputs=("z", "z_delayed"), batch_size=1, seed=7)
     assert torch.equal(critic.weight[2], single.weight[0])

@@ -18,7 +18,9 @@ def test_sig_finite_at_zero():
     z = torch.tensor([-2.0, -1e-300, 0.0, 1e-300, 3.0], requires_grad=True)
     y = sig(z, 0.5)
     assert torch.equal(y[2], torch.tensor(0.0))
-    assert torch.allclose(y[[0, 4]], torch.tensor([-math.sqrt(2), math.sqrt(3)]))
+    assert torch.allclose(
+        y[[0, 4]], torch.tensor([-math.sqrt(2), math.sqrt(3)]), rtol=1e-15, atol=0
+    )
     (g,) = torch.autograd.grad(y.sum(), z)
     assert torch.isfinite(g).all() and g[2] == 0
 
@@ -33,8 +35,8 @@ def test_zero_error_and_huge_error_are_finite_and_bounded():
             assert torch.isfinite(u).all() and (u.abs() < ctrl.eps).all()
             assert torch.isfinite(ctrl.critic.weight).all()
             assert torch.isfinite(ctrl.actor.weight).all()
-        if "z_B" in ctrl.last:
-            assert torch.isfinite(ctrl.last["z_B"]).all()
+        # 60 calls > the window's 50 steps: the critic's law ran, its residual is there
+        assert ctrl.count >= ctrl.window_steps and torch.isfinite(ctrl.last["z_B"]).all()
 
 
 def test_batch_of_learners_equals_learners_one_by_one():
@@ -62,7 +64,7 @@ def test_residual_and_window_bookkeeping_by_hand():
         z = G[:, :2]
         Gs.append(G)
         rs.append((z * z).sum(-1) + saturation_cost(ctrl.last["u"], ctrl.eps, 1.0))
-        assert torch.allclose(rs[-1], ctrl.last["r"])
+        assert torch.allclose(rs[-1], ctrl.last["r"], rtol=1e-15, atol=0)
     M, dt, chi, kappa = ctrl.window_steps, ctrl.dt, ctrl.chi, ctrl.kappa
     assert M == 50
     c = dt * torch.exp(-chi * dt * torch.arange(M + 1.0))
@@ -76,7 +78,7 @@ def test_residual_and_window_bookkeeping_by_hand():
     assert torch.allclose(ctrl.last["z_B"], z_B, rtol=1e-12)
     # the delayed block is psi(t - t1hat), interpolated from the controller's own buffer
     lag = 0.013 / dt  # 13 steps exactly
-    assert torch.allclose(Gs[-1][:, 4:8], Gs[-1 - round(lag)][:, 0:4])
+    assert torch.allclose(Gs[-1][:, 4:8], Gs[-1 - round(lag)][:, 0:4], rtol=1e-15, atol=1e-15)
 
 
 def lqr_setup(
@@ -254,3 +256,21 @@ def test_trainable_mlp_basis_lowers_the_bellman_loss():
     predicted = lr * sum(float((g * g / (g.abs() + eps)).sum()) for g in grads)
     assert loss0 > 0 and predicted > 0
     assert loss0 - loss1 == pytest.approx(predicted, rel=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_inputs_stay_strictly_below_eps_in_float32_and_float64(dtype):
+    """tanh rounds to 1 beyond a few units in float32 (9.1) and float64 (19.1): the clamp
+    of the argument at max_preactivation keeps |u| < eps strictly at any error, so the
+    saturation cost atanh(u/eps) stays finite, also with probing noise on top."""
+    assert torch.tanh(torch.tensor(10.0, dtype=torch.float32)) == 1.0  # what the clamp is for
+    plant, ctrl = wmr_controller(batch=3)
+    plant.to(dtype)
+    ctrl.to(dtype)
+    ctrl.probing = ProbingNoise(amplitude=5.0, seed=1).to(dtype)
+    ctrl.reset(3, 0.0)
+    y = torch.tensor([[1e6, -1e6], [-3e4, 2e4], [50.0, -80.0]], dtype=dtype)
+    for k in range(60):
+        u = ctrl(k * 1e-3, y)
+        assert u.dtype == dtype and (u.abs() < ctrl.eps).all()
+        assert torch.isfinite(saturation_cost(u, ctrl.eps)).all()

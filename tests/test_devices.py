@@ -28,9 +28,12 @@ from ftadp_torch.sim import Simulator
 STEPS = 600
 TOL = 1e-10
 GPU = torch.cuda.is_available()
-CASES = [("cpu", "fused")]
-if GPU:
-    CASES += [("cuda", "eager"), ("cuda", "fused"), ("cuda", "compiled")]
+NO_GPU = pytest.mark.skipif(not GPU, reason="no CUDA device on this machine")
+# the GPU's cases stay in the report where there is none: -ra lists them as skipped
+CASES = [("cpu", "fused")] + [
+    pytest.param("cuda", loop, marks=NO_GPU, id=f"cuda-{loop}")
+    for loop in ("eager", "fused", "compiled")
+]
 
 
 @contextlib.contextmanager

@@ -82,7 +82,9 @@ def test_actor_law_from_p_grad_equals_explicit():
     assert torch.allclose(w1.detach(), w2, rtol=1e-13)
     # the leakage target
     t = torch.randn(B, l)
-    assert torch.allclose(actor_rate(grad, w2, 0.1, 0.5, t), -0.1 * (grad + 0.5 * (w2 - t)))
+    assert torch.allclose(
+        actor_rate(grad, w2, 0.1, 0.5, t), -0.1 * (grad + 0.5 * (w2 - t)), rtol=1e-14, atol=1e-15
+    )
 
 
 @pytest.mark.parametrize(
@@ -151,7 +153,7 @@ def test_actor_step_with_a_closure_returns_its_loss():
         return loss
 
     loss = opt.step(closure)
-    assert torch.allclose(loss, 0.5 * ((w0 - target) ** 2).sum())
+    assert torch.allclose(loss, 0.5 * ((w0 - target) ** 2).sum(), rtol=1e-14, atol=0)
     assert torch.allclose(w.detach(), w0 - 0.1 * 0.5 * (w0 - target), rtol=1e-14)
 
 

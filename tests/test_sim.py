@@ -102,7 +102,7 @@ def test_zero_delay_equals_undelayed_ode():
     assert torch.allclose(delayed.x, plain.x, rtol=0, atol=1e-14)
     exact = torch.linalg.matrix_exp((A + Ad) * 3.0) @ x0[0]
     # RK4 global error ~ C dt^4 with C ~ |A|^5 t / 120: well below 1e-8 here
-    assert torch.allclose(plain.x[-1, 0], exact, atol=1e-8)
+    assert torch.allclose(plain.x[-1, 0], exact, rtol=0, atol=1e-8)
 
 
 def test_batch_equals_single_runs():

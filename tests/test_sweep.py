@@ -98,3 +98,37 @@ def test_numeric_settings_sort_as_numbers(tmp_path):
     rows = tabulate(tmp_path)
     assert [r[0]["trainer.batch_size"] for r in rows] == ["2e-1", "16", "64", "256", "1024", "auto"]
     assert [r[2]["rms_error_tail"][0] for r in rows] == [3.0, 1.0, 4.0, 2.0, 0.0, 5.0]
+
+
+def test_a_metric_missing_in_a_whole_group_a_job_without_overrides_and_the_csv(tmp_path):
+    """``cost`` exists for the ftadp jobs only (a baseline without a cost): the pi row
+    says n/a, its CSV cells are empty numbers (nan); a job run without overrides (no
+    .hydra folder) is its own setting, "-"."""
+    import csv
+
+    from ftadp_torch.sweep import to_csv
+
+    _job(tmp_path, "0", ["controller=ftadp"], {"rms_error_tail": 1.0, "cost": 10.0})
+    _job(tmp_path, "1", ["controller=ftadp"], {"rms_error_tail": 3.0, "cost": 14.0})
+    _job(tmp_path, "2", ["controller=pi"], {"rms_error_tail": 5.0})
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "plain" / "metrics.json").write_text(json.dumps({"rms_error_tail": 7.0}))
+    rows = tabulate(tmp_path, ["rms_error_tail", "cost"])
+    by = {r[0]["controller"]: r for r in rows}
+    assert set(by) == {"-", "ftadp", "pi"}
+    assert by["-"][1] == 1 and by["-"][2]["rms_error_tail"] == (7.0, 0.0, 1)
+    assert by["ftadp"][2]["cost"] == (12.0, pytest.approx(math.sqrt(8.0)), 2)
+    mu, sd, n = by["pi"][2]["cost"]
+    assert n == 0 and math.isnan(mu) and math.isnan(sd)
+    md = to_markdown(rows, ["rms_error_tail", "cost"])
+    assert "| pi | 1 | 5 ± 0 | n/a |" in md
+    to_csv(rows, tmp_path / "t.csv", ["rms_error_tail", "cost"])
+    table = list(csv.reader((tmp_path / "t.csv").open()))
+    assert table[0] == ["controller", "jobs", "rms_error_tail_mean", "rms_error_tail_std",
+                        "cost_mean", "cost_std"]  # fmt: skip
+    cells = {row[0]: row[1:] for row in table[1:]}
+    assert cells["ftadp"][:3] == ["2", "2.0", str(math.sqrt(2.0))]
+    assert float(cells["ftadp"][3]) == 12.0 and float(cells["ftadp"][4]) == pytest.approx(
+        2.828, abs=1e-3
+    )
+    assert cells["pi"][0] == "1" and math.isnan(float(cells["pi"][3]))

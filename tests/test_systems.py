@@ -37,13 +37,13 @@ def test_kinematics_line_and_circle(v, omega):
         X, Y = v * t, torch.zeros_like(t)
     else:
         X, Y = v / omega * torch.sin(phi), v / omega * (1 - torch.cos(phi))
-    assert torch.allclose(traj["v"][:, 0], torch.full_like(t, v), atol=1e-14)
-    assert torch.allclose(traj["phi"][:, 0], phi, atol=1e-12)
-    assert torch.allclose(traj["X"][:, 0], X, atol=1e-9)
-    assert torch.allclose(traj["Y"][:, 0], Y, atol=1e-9)
+    assert torch.allclose(traj["v"][:, 0], torch.full_like(t, v), rtol=0, atol=1e-14)
+    assert torch.allclose(traj["phi"][:, 0], phi, rtol=0, atol=1e-12)
+    assert torch.allclose(traj["X"][:, 0], X, rtol=0, atol=1e-9)
+    assert torch.allclose(traj["Y"][:, 0], Y, rtol=0, atol=1e-9)
     r, d = 0.1, 0.25
-    assert torch.allclose(traj["vartheta1"][:, 0], (v - d * omega) * t / r, atol=1e-11)
-    assert torch.allclose(traj["vartheta2"][:, 0], (v + d * omega) * t / r, atol=1e-11)
+    assert torch.allclose(traj["vartheta1"][:, 0], (v - d * omega) * t / r, rtol=0, atol=1e-11)
+    assert torch.allclose(traj["vartheta2"][:, 0], (v + d * omega) * t / r, rtol=0, atol=1e-11)
 
 
 def spec_rhs(p: dict, x: np.ndarray, xdel: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -180,7 +180,8 @@ def test_references():
         assert xd[1].item() == pytest.approx(0.5 * math.cos(0.05 * t))
         eps = 1e-6
         fd = (ref(t + eps) - ref(t - eps)) / (2 * eps)
-        assert torch.allclose(ref.rate(t), fd, atol=1e-8)
+        # central difference: truncation h^2 |x'''| / 6 ~ 2e-17, rounding 1e-16 / h ~ 1e-10
+        assert torch.allclose(ref.rate(t), fd, rtol=0, atol=1e-9)
     assert torch.equal(ConstantReference([1.0, 2.0])(5.0), torch.tensor([[1.0, 2.0]]))
     f = FunctionReference(lambda t: [t, t * t], dim=2)
     assert torch.allclose(f.rate(2.0), torch.tensor([[1.0, 4.0]]), atol=1e-6)

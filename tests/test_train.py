@@ -652,3 +652,24 @@ def test_tensorboard_hparams_at_the_start_and_the_custom_scalars(tmp_path):
     )
     np.testing.assert_allclose(lo, np.subtract(mean, std), rtol=1e-6)
     np.testing.assert_allclose(hi, np.add(mean, std), rtol=1e-6)
+
+
+def test_a_float32_run_keeps_u_below_eps_and_follows_the_float64_run(tmp_path):
+    """trainer.dtype=float32 end to end (the rest of the suite runs float64): every input
+    below eps, and the realised cost within 1e-3 of the float64 run's.  The float32 sum of
+    the cost over 1000 steps carries at most N eps32 = 6e-5 of rounding; the two
+    trajectories also differ by what the sliding mode makes of rounding (measured: 1.1e-4
+    in the cost, 7.6e-6 in the critic's weights)."""
+    runs = {}
+    for dtype in ("float32", "float64"):
+        ftadp_train(tmp_path / dtype, f"trainer.dtype={dtype}", "trainer.t_final=1.0",
+                    "trainer.batch_size=2", "trainer.x0_spread=0.2", "logger=none",
+                    "trainer.figures=false")  # fmt: skip
+        runs[dtype] = read_metrics(tmp_path / dtype)
+    a, b = runs["float32"], runs["float64"]
+    assert a["status"] == "ok" and a["u_below_eps"] and a["max_abs_u_all"] < a["eps"]
+    assert a["cost"] == pytest.approx(b["cost"], rel=1e-3)
+    w32, w64 = np.array(a["critic_weights"]), np.array(b["critic_weights"])
+    assert np.abs(w32 - w64).max() < 1e-4
+    traj = np.load(tmp_path / "float32" / "trajectory.npz")
+    assert traj["x"].dtype == np.float32
