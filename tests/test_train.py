@@ -319,6 +319,8 @@ def test_joblib_multirun_and_table(tmp_path):
         "logger=none",
         "trainer.figures=false",
         "trainer.t_final=0.1",
+        "trainer.value_check.samples=0",
+        PAPER,
         "system.delay=0.0,0.5",
         "trainer.seed=0,1",
     ]
