@@ -28,18 +28,23 @@ from .networks import Actor, Critic
 from .sim import Simulator
 from .systems import SinusoidReference, WheeledMobileRobot
 
-CFG = dict(
-    dt=1e-3,
-    eps=10.0,
-    b=0.75,
-    l1=[100.0, 5.0],
-    chi=0.1,
-    t0=10.0,
-    window=0.05,
-    alpha_c=0.13,
-    alpha_a=0.12,
-    eta=0.0,
-)
+
+def _defaults() -> dict:
+    """The workload's controller settings: those of ``ftadp-train``'s controller config
+    (``conf/controller/ftadp.yaml``, shipped as ``ftadp_torch.conf``) and its step, read
+    from the configs, not restated."""
+    from importlib.resources import files
+
+    import yaml
+
+    conf = files("ftadp_torch.conf")
+    ctrl = yaml.safe_load((conf / "controller" / "ftadp.yaml").read_text())
+    trainer = yaml.safe_load((conf / "trainer" / "default.yaml").read_text())
+    keys = ("eps", "b", "l1", "chi", "t0", "window", "alpha_c", "alpha_a", "eta")
+    return {"dt": float(trainer["dt"]), **{k: ctrl[k] for k in keys}}
+
+
+CFG = _defaults()
 
 
 def torch_loop(batch: int, device: str, dtype: torch.dtype):

@@ -124,9 +124,11 @@ def optimum_main() -> None:
     ``optimum.json`` in the run directory; needs the extra ``[opt]`` (CasADi)."""
     import hydra
 
+    from .build import build
     from .config import validate
     from .optimum import MissingExtra
-    from .train import build, optimum_of, run_dir_of
+    from .run_metrics import optimum_of
+    from .train import run_dir_of
 
     @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
     def _main(cfg: DictConfig) -> float | None:

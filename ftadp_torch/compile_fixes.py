@@ -43,7 +43,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import threading
+import warnings
 from collections.abc import Iterator
 
 import torch
@@ -71,6 +73,15 @@ STACK_BYTES = 512 * 1024
 #: the first torch whose inductor wrapper these fixes are checked against (the tests of
 #: ``tests/test_compile_fixes.py`` passed on 2.13.0 and 2.14.1); before it they do nothing
 VERIFIED_SINCE = (2, 13)
+#: the first torch they were not checked against: from it on they stay off (and say so
+#: once), since they patch inductor internals that a release may change
+VERIFIED_BELOW = (2, 15)
+#: the environment variable that turns the fixes off (``0``, ``off``, ``false``, ``no``);
+#: the trainer's key is ``trainer.compile_fixes``
+ENV = "FTADP_COMPILE_FIXES"
+
+_switch: list[bool] = []  # the innermost :func:`switched` setting, if any
+_said: set[str] = set()
 
 
 def torch_at_least(release: tuple[int, int], version: str | None = None) -> bool:
@@ -84,14 +95,51 @@ def torch_at_least(release: tuple[int, int], version: str | None = None) -> bool
 
 
 def verified(version: str | None = None) -> bool:
-    """Whether the fixes apply to this torch (``version``: torch's, by default)."""
-    return torch_at_least(VERIFIED_SINCE, version)
+    """Whether this torch (``version``: torch's, by default) is in the verified range,
+    :data:`VERIFIED_SINCE` <= version < :data:`VERIFIED_BELOW`."""
+    return torch_at_least(VERIFIED_SINCE, version) and not torch_at_least(VERIFIED_BELOW, version)
+
+
+def _env_off() -> bool:
+    return os.environ.get(ENV, "1").strip().lower() in ("0", "off", "false", "no")
+
+
+@contextlib.contextmanager
+def switched(on: bool) -> Iterator[None]:
+    """While active, the fixes are on (``True``: where the torch is verified and the
+    environment variable does not turn them off) or off (``False``); the trainer runs a
+    job inside ``switched(trainer.compile_fixes)``."""
+    _switch.append(bool(on))
+    try:
+        yield
+    finally:
+        _switch.pop()
+
+
+def active(version: str | None = None) -> bool:
+    """Whether the fixes apply now: the torch in the verified range, not turned off by
+    :data:`ENV` nor by :func:`switched`.  A torch beyond the range says so once."""
+    if (_switch and not _switch[-1]) or _env_off():
+        return False
+    if verified(version):
+        return True
+    v = version or torch.__version__
+    if torch_at_least(VERIFIED_BELOW, version) and v not in _said:
+        _said.add(v)
+        warnings.warn(
+            f"torch {v} is newer than the compiler fixes were verified on "
+            f"({'.'.join(map(str, VERIFIED_SINCE))} to below "
+            f"{'.'.join(map(str, VERIFIED_BELOW))}): they stay off (ftadp_torch.compile_fixes)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return False
 
 
 def _wrapper_codegen():
     """``(PythonWrapperCodegen, EnterSubgraphLine, V)`` or ``None`` where torch lacks them
-    (or is older than :data:`VERIFIED_SINCE`)."""
-    if not verified():
+    (or is outside the verified range, or turned off: :func:`active`)."""
+    if not active():
         return None
     try:
         from torch._inductor.codegen.wrapper import EnterSubgraphLine, PythonWrapperCodegen
@@ -149,9 +197,9 @@ def loop_buffers_dropped() -> Iterator[None]:
 
 def _array_ref_codegen():
     """``(common, array_ref module, EnterSubgraphLine, V)`` or ``None`` where torch lacks
-    the internals :func:`loop_buffers_on_stack` works on (or is older than
-    :data:`VERIFIED_SINCE`)."""
-    if not verified():
+    the internals :func:`loop_buffers_on_stack` works on (or is outside the verified
+    range, or turned off: :func:`active`)."""
+    if not active():
         return None
     try:
         from torch._inductor import config

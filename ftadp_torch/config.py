@@ -172,6 +172,7 @@ class TrainerConfig:
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
     compile_chunk: int = 5  # steps per compiled graph (backend=compiled)
+    compile_fixes: bool = True  # the compiler workarounds of compile_fixes.py (verified torch)
     shards: int | None = None  # blocks of robots on the torch threads (compiled, CPU)
     progress: bool = True
     figures: bool = True

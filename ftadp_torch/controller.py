@@ -176,7 +176,7 @@ class FTADPController(nn.Module):
         Q_delay: float | Sequence = 0.0,
         R: float | Sequence = 1.0,
         chi: float = 0.1,
-        t0: float = 1.0,
+        t0: float = 10.0,
         kappa: float | None = None,
         b: float = 0.75,
         l1: float = 1.0,

@@ -51,7 +51,7 @@ def frozen_config(cfg: DictConfig, samples: int, horizon: float, spread: float) 
 def value_check(cfg: DictConfig, controller, build: Callable) -> dict:
     """``value_error`` and its parts (see the module docstring) for a finished run whose
     controller is ``controller``; ``build`` makes a run from a config
-    (:func:`ftadp_torch.train.build`).  Returns ``{}`` where the check is off
+    (:func:`ftadp_torch.build.build`).  Returns ``{}`` where the check is off
     (``trainer.value_check.samples = 0``) or the controller does not learn."""
     vc = cfg.trainer.value_check
     if int(vc.samples) == 0 or getattr(controller, "critic", None) is None:

@@ -14,6 +14,7 @@ from scipy.linalg import expm, solve_continuous_are
 from test_train import CONF, ftadp_train, read_metrics
 
 from ftadp_torch.baselines import LQRController, PIController, linearize
+from ftadp_torch.build import build
 from ftadp_torch.config import validate
 from ftadp_torch.sim import simulate
 from ftadp_torch.systems import (
@@ -23,7 +24,6 @@ from ftadp_torch.systems import (
     SinusoidReference,
     WheeledMobileRobot,
 )
-from ftadp_torch.train import build
 
 
 def test_linearize_a_linear_delay_system_is_exact():
@@ -335,3 +335,17 @@ def test_comparison_end_to_end(tmp_path, capsys):
     ]
     assert (out / "comparison.csv").exists()
     assert (out / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    "controller", ["ftadp", "asymptotic", "asymptotic_l1zero", "undelayed", "pi", "lqr", "nmpc"]
+)
+def test_every_controller_is_what_the_trainer_reads(controller):
+    """Each controller config builds a controller with every member the trainer reads
+    (ftadp_torch.protocols); the learning ones also the members of their measures."""
+    from ftadp_torch.protocols import LearningController, TrainedController
+
+    ctrl = build(validate(_compose(f"controller={controller}", "experiment=paper"))).controller
+    assert isinstance(ctrl, TrainedController), controller
+    learns = ctrl.critic is not None
+    assert isinstance(ctrl, LearningController) == learns, controller

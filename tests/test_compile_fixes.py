@@ -161,10 +161,42 @@ def test_loop_temporaries_on_the_stack():
     assert common.device_codegens["cpu"] is own
 
 
-def test_the_fixes_apply_from_the_verified_torch():
+def test_the_fixes_apply_in_the_verified_range_only():
     assert not compile_fixes.verified("2.6.0+cu124") and not compile_fixes.verified("2.12.1")
     assert compile_fixes.verified("2.13.0") and compile_fixes.verified("2.14.1+cu130")
-    assert compile_fixes.verified("3.0.0") and not compile_fixes.verified("nightly")
+    assert not compile_fixes.verified("2.15.0") and not compile_fixes.verified("3.0.0")
+    assert not compile_fixes.verified("nightly")
+
+
+def test_the_fixes_say_once_that_a_newer_torch_leaves_them_off(monkeypatch):
+    monkeypatch.setattr(compile_fixes, "_said", set())
+    with pytest.warns(RuntimeWarning, match="newer than the compiler fixes were verified") as w:
+        assert not compile_fixes.active("2.15.0")
+        assert not compile_fixes.active("2.15.0")  # said once
+    assert len(w) == 1
+    monkeypatch.setattr(torch, "__version__", "2.15.0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # already said for this version: silent now
+        assert compile_fixes._wrapper_codegen() is None and not compile_fixes.stack_supported()
+
+
+@pytest.mark.parametrize("value", ["0", "off", "false", "no"])
+def test_the_fixes_turn_off_by_the_environment_and_the_switch(monkeypatch, value):
+    from torch._inductor.codegen.wrapper import PythonWrapperCodegen
+
+    own = PythonWrapperCodegen.memory_plan_reuse
+    assert compile_fixes.active("2.13.0")
+    monkeypatch.setenv(compile_fixes.ENV, value)
+    assert not compile_fixes.active("2.13.0") and not compile_fixes.stack_supported()
+    with loop_buffers_dropped():  # changes nothing while off
+        assert PythonWrapperCodegen.memory_plan_reuse is own
+    monkeypatch.delenv(compile_fixes.ENV)
+    with compile_fixes.switched(False):
+        assert not compile_fixes.active("2.13.0")
+        with compile_fixes.switched(True):  # the innermost setting holds
+            assert compile_fixes.active("2.13.0")
+        assert compile_fixes._wrapper_codegen() is None
+    assert compile_fixes.active("2.13.0")
 
 
 def test_the_fixes_leave_an_older_torch_alone(monkeypatch):

@@ -144,21 +144,21 @@ def test_value_error_is_small_where_the_value_is_known(tmp_path):
 def test_a_growing_state_is_not_ok():
     from types import SimpleNamespace
 
-    from ftadp_torch.train import _judge
+    from ftadp_torch.run_metrics import judge
 
     t = np.linspace(0, 10, 101)
     grows = np.exp(t)[:, None]  # [K, B=1]
     settles = np.exp(-t)[:, None]
     rec = lambda e: SimpleNamespace(numpy=lambda: {"err": e})  # noqa: E731
-    assert _judge(None, {}, rec(grows), "ok") == "unstable"
-    assert _judge(None, {}, rec(settles), "ok") == "ok"
+    assert judge(None, {}, rec(grows), "ok") == "unstable"
+    assert judge(None, {}, rec(settles), "ok") == "ok"
     # a NaN (a diverged robot, out of the means already) is not judged here
-    assert _judge(None, {}, rec(np.full((101, 1), np.nan)), "ok") == "ok"
+    assert judge(None, {}, rec(np.full((101, 1), np.nan)), "ok") == "ok"
     # a SPEC section 9 check whose learned value is indefinite
     bad = {"optimum": {"critic_min_eigenvalue": [0.3, -0.1]}}
-    assert _judge(None, bad, rec(settles), "ok") == "critic_indefinite"
+    assert judge(None, bad, rec(settles), "ok") == "critic_indefinite"
     good = {"optimum": {"critic_min_eigenvalue": [0.3, 0.1]}}
-    assert _judge(None, good, rec(settles), "ok") == "ok"
+    assert judge(None, good, rec(settles), "ok") == "ok"
 
 
 def test_the_fused_loop_refuses_what_it_does_not_implement():

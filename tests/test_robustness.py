@@ -11,8 +11,9 @@ from hypothesis import strategies as st
 from omegaconf import OmegaConf
 
 from ftadp_torch import io
+from ftadp_torch.build import build
 from ftadp_torch.config import ConfigError, validate
-from ftadp_torch.train import _guard, build
+from ftadp_torch.train import _guard
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 

@@ -17,8 +17,8 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
+from ftadp_torch.build import build
 from ftadp_torch.config import validate
-from ftadp_torch.train import build
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 EXE = [sys.executable, "-m", "ftadp_torch.cli"]
@@ -256,7 +256,7 @@ def test_lqr_check_through_the_command_line(tmp_path):
     assert m["optimum"]["optimal_weights"] == pytest.approx(w_star, rel=1e-12)
     limit = 2 * (2 * r2 * 0.01) ** 2 / 12
     for name in ("critic", "actor"):
-        rel, worst = _errors(m[f"{name}_weights"][0], w_star)
+        rel, worst = _errors(m[f"{name}weights_of"][0], w_star)
         assert m["optimum"][f"{name}_rel_error"][0] == pytest.approx(rel, rel=1e-9)
         assert m["optimum"][f"{name}_max_abs_error"][0] == pytest.approx(worst, rel=1e-9)
         assert rel < limit, (name, rel, limit)
@@ -267,7 +267,7 @@ def test_the_riccati_optimum_has_the_discount_shift_and_kappa():
     derived kappa: the discounted Riccati equation ``2 (a - chi/2) p - b^2 p^2 / r + q =
     0`` has ``p = r (a_s + sqrt(a_s^2 + b^2 q / r)) / b^2``, ``a_s = a - chi/2``; the
     weight of z^2 is ``kappa p`` with ``kappa = 1 - e^{-chi t0}``."""
-    from ftadp_torch.train import _optimum
+    from ftadp_torch.run_metrics import known_optimum
 
     a, b, q, r, chi, t0 = 0.5, 2.0, 3.0, 0.5, 0.4, 10.0
     over = ["experiment=lqr_check", "system.A=[[0.5]]", "system.B=[[2.0]]",
@@ -279,7 +279,7 @@ def test_the_riccati_optimum_has_the_discount_shift_and_kappa():
     a_s = a - chi / 2
     p = r * (a_s + math.sqrt(a_s * a_s + b * b * q / r)) / (b * b)
     kappa = 1 - math.exp(-chi * t0)
-    assert _optimum(cfg, ctrl) == pytest.approx([kappa * p], rel=1e-12)
+    assert known_optimum(cfg, ctrl) == pytest.approx([kappa * p], rel=1e-12)
 
 
 @pytest.mark.slow
@@ -299,7 +299,7 @@ def test_vamvoudakis2010_through_the_command_line(tmp_path):
     w_star = [0.5, 0.0, 1.0]
     assert m["optimum"]["optimal_weights"] == w_star
     for name in ("critic", "actor"):
-        w = m[f"{name}_weights"][0]
+        w = m[f"{name}weights_of"][0]
         rel, worst = _errors(w, w_star)
         assert m["optimum"][f"{name}_max_abs_error"][0] == pytest.approx(worst, rel=1e-9)
         assert worst < 5e-3, (name, worst)

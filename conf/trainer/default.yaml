@@ -13,6 +13,7 @@ x0: null             # initial controlled state, null = zeros (units of the plan
 x0_spread: 0.0       # each robot adds U(-s, s) per state
 num_threads: null     # torch threads; null = 1 below 256 robots
 backend: auto         # auto (fused where supported) | eager | fused | compiled
+compile_fixes: true   # the workarounds of ftadp_torch/compile_fixes.py (on a verified torch; also FTADP_COMPILE_FIXES=0)
 compile_chunk: 5      # steps per torch.compile graph of the batch layout (backend=compiled on a GPU, under 16 robots; cached)
 shards: null          # blocks of robots (compiled, cpu), run by the torch threads at a time; null = a worker per thread from 64 robots each, blocks of <= 256
 progress: true

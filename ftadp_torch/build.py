@@ -1,0 +1,238 @@
+"""Build a run from its composed config: the plant, the reference, the bases, the critic
+and actor, the laws and the controller (:func:`build`), the initial weights of ``init: lqr``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from .bases import Basis
+from .config import DTYPES, ConfigError, check_device, is_adp, validate
+from .controller import FTADPController, ProbingNoise
+from .networks import Actor, Critic
+from .sim import Simulator, n_steps
+
+
+def plain(node: Any) -> Any:
+    return OmegaConf.to_object(node) if OmegaConf.is_config(node) else node
+
+
+def instantiate_node(node: Any, key: str, **kwargs) -> Any:
+    """``hydra.utils.instantiate`` with a constructor's ``ValueError`` turned into a
+    :class:`ConfigError` naming the key (the message's first word when it is one)."""
+    from hydra.errors import InstantiationException
+
+    try:
+        return instantiate(node, **kwargs)
+    except InstantiationException as e:
+        cause = e.__cause__ if e.__cause__ is not None else e
+        msg = str(cause).splitlines()[0] if str(cause) else repr(cause)
+        first = msg.split(" ", 1)[0]
+        keys = node.keys() if hasattr(node, "keys") else ()
+        full = f"{key}.{first}" if first in keys else key
+        value = node.get(first) if first in keys else None
+        raise ConfigError(full, plain(value), msg) from None
+
+
+def build_basis(cfg: DictConfig, n: int, key: str) -> tuple[Basis, tuple[str, ...]]:
+    """A basis from its config node (``_target_`` + kwargs + ``inputs``: the Gamma blocks)."""
+    node = OmegaConf.to_container(cfg, resolve=True)
+    inputs = tuple(node.pop("inputs", ("z", "xd", "z_delayed", "xd_delayed")))
+    from .networks import GAMMA_BLOCKS
+
+    bad = [b for b in inputs if b not in GAMMA_BLOCKS]
+    if bad or "z" not in inputs or len(set(inputs)) != len(inputs):
+        raise ConfigError(
+            f"{key}.inputs",
+            list(inputs),
+            f"must be distinct blocks among {', '.join(GAMMA_BLOCKS)}, with z",
+        )
+    return instantiate_node(OmegaConf.create(node), key, in_features=n * len(inputs)), inputs
+
+
+@dataclass
+class Run:
+    plant: Any
+    controller: Any  # FTADPController or a baseline (see ftadp_torch.baselines)
+    sim: Simulator
+    steps: int
+    x0: torch.Tensor
+
+
+def build(cfg: DictConfig) -> Run:
+    """Plant, reference, bases, critic, actor, laws and controller from a validated config."""
+    t, c = cfg.trainer, cfg.controller
+    dtype, device = DTYPES[t.dtype], check_device("trainer.device", t.device)
+    plant = instantiate_node(cfg.system, "system")
+    nominal_cfg = OmegaConf.merge(cfg.system, c.nominal)
+    if "disturbance" in nominal_cfg and "disturbance" not in c.nominal:
+        nominal_cfg.disturbance = None  # the controller's model knows no disturbance
+    nominal = instantiate_node(nominal_cfg, "controller.nominal")
+    reference = instantiate_node(cfg.reference, "reference")
+    n, B = plant.state_dim, int(t.batch_size)
+    if reference.dim != n:
+        raise ConfigError(
+            "reference",
+            OmegaConf.to_container(cfg.reference),
+            f"must have {n} states to match the plant",
+        )
+    validate(cfg, n, plant.input_dim)  # the shape-dependent checks (Q, R, l1, x0)
+    if is_adp(cfg):
+        ctrl = _build_adp(cfg, nominal, reference, n, B)
+    else:
+        node = OmegaConf.to_container(c, resolve=True)
+        node.pop("nominal", None)
+        ctrl = instantiate_node(
+            OmegaConf.create(node), "controller", nominal=nominal, reference=reference, dt=t.dt
+        )
+    plant.to(device=device, dtype=dtype)
+    ctrl.to(device=device, dtype=dtype)
+    gen = torch.Generator().manual_seed(int(t.seed))
+    base = (
+        torch.zeros(n, dtype=torch.float64)
+        if t.x0 is None
+        else torch.tensor(list(t.x0), dtype=torch.float64)
+    )
+    spread = (2 * torch.rand(B, n, generator=gen, dtype=torch.float64) - 1) * t.x0_spread
+    x0 = (base + spread).to(device=device, dtype=dtype)
+    sim = Simulator(plant, t.dt, method=t.method, history=x0, controller=ctrl)
+    return Run(plant, ctrl, sim, n_steps(t.t_final, t.dt), x0)
+
+
+def _lqr_weights(
+    cfg: DictConfig,
+    nominal,
+    reference,
+    basis: Basis,
+    inputs: tuple,
+    n: int,
+    key: str,
+    q_scale: float = 1.0,
+) -> list[float]:
+    r"""Initial weights that make the ADP's first policy the LQR of its own cost, ``Q1``
+    scaled by ``q_scale`` (a stabilising initial policy; with ``q_scale != 1`` one that
+    is not the optimum): ``L = kappa z^T P z`` with ``P`` the discounted Riccati
+    solution of the nominal model linearised without its delay at ``x_d(0)``
+    (``(A - chi/2 I)^T P + P (A - chi/2 I) - P B R^-1 B^T P + Q1 = 0``), so that
+    ``u = -eps tanh(R^-1 G^T P z / eps) ~ -R^-1 G^T P z`` for small errors.  Needs a
+    quadratic polynomial basis (the features are the entries of ``P``)."""
+    from scipy.linalg import solve_continuous_are
+
+    from .baselines import linearize
+    from .cost import resolve_kappa
+    from .systems.base import as_matrix
+
+    c = cfg.controller
+    mono = getattr(basis, "monomials", None)
+    if mono is None or any(len(mn) != 2 for mn in mono):
+        raise ConfigError(f"{key}.init", "lqr", "needs a polynomial basis of degree 2 only")
+    _, A, Bm = linearize(nominal, reference(0.0).detach().to(torch.float64).reshape(-1))
+    Q = as_matrix(plain(c.Q), n, n, "Q").numpy() * float(q_scale)
+    R = as_matrix(plain(c.R), nominal.input_dim, nominal.input_dim, "R").numpy()
+    P = solve_continuous_are(A.numpy() - c.chi / 2 * np.eye(n), Bm.numpy(), Q, R)
+    d = n * len(inputs)
+    P_full = torch.zeros(d, d, dtype=torch.float64)
+    i = inputs.index("z") * n
+    P_full[i : i + n, i : i + n] = torch.from_numpy(P)
+    kappa = resolve_kappa(float(c.chi), float(c.t0), c.kappa)
+    return (kappa * basis.matrix_to_weights(P_full)).tolist()
+
+
+def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPController:
+    """Bases, critic, actor, laws and the :class:`FTADPController` of an ADP config."""
+    t, c = cfg.trainer, cfg.controller
+    critic_basis, c_inputs = build_basis(cfg.critic_basis, n, "critic_basis")
+    if cfg.get("actor_basis") is None:
+        actor_basis, a_inputs = critic_basis, c_inputs
+    else:
+        actor_basis, a_inputs = build_basis(cfg.actor_basis, n, "actor_basis")
+    lqr: dict = {}  # one Riccati solution per (basis, inputs, scale): shared ones solve once
+
+    def init_of(node, basis: Basis, inputs: tuple, key: str):
+        if node.init != "lqr":
+            return plain(node.init)
+        k = (id(basis), inputs, float(node.q_scale))
+        if k not in lqr:
+            lqr[k] = _lqr_weights(cfg, nominal, reference, basis, inputs, n, key, node.q_scale)
+        return lqr[k]
+
+    critic, actor = (
+        cls(
+            basis,
+            n,
+            inputs=inputs,
+            batch_size=B,
+            init=init_of(init, basis, inputs, key),
+            init_low=init.low,
+            init_high=init.high,
+            seed=seed,
+        )
+        for cls, basis, inputs, init, seed, key in (
+            (Critic, critic_basis, c_inputs, c.critic_init, t.seed, "controller.critic_init"),
+            (
+                Actor,
+                actor_basis,
+                a_inputs,
+                c.actor_init,
+                t.seed + 1_000_003,
+                "controller.actor_init",
+            ),
+        )
+    )
+    probing = None
+    if c.probing.amplitude > 0:
+        probing = ProbingNoise(
+            amplitude=c.probing.amplitude,
+            frequencies=list(c.probing.frequencies),
+            t_off=c.probing.t_off,
+            decay=c.probing.decay,
+            seed=c.probing.seed + t.seed,
+        )
+    ctrl = FTADPController(
+        nominal,
+        reference,
+        critic,
+        actor,
+        dt=t.dt,
+        eps=c.eps,
+        Q=plain(c.Q),
+        Q_delay=plain(c.Q_delay),
+        R=plain(c.R),
+        chi=c.chi,
+        t0=c.t0,
+        kappa=c.kappa,
+        b=c.b,
+        l1=plain(c.l1),
+        window=c.window,
+        delay_estimate=c.delay_estimate,
+        alpha_c=c.alpha_c,
+        alpha_a=c.alpha_a,
+        eta=c.eta,
+        mode=c.mode,
+        probing=probing,
+        n_lkf=c.n_lkf,
+        Q3=c.Q3,
+        learn_critic=c.learn_critic,
+        learn_actor=c.learn_actor,
+        actor_leak_target=c.actor_leak_target,
+        probing_correction=c.probing_correction,
+        replay_size=c.replay.size,
+        replay_every=c.replay.every,
+        replay_keep=c.replay.keep,
+        replay_solver=c.replay.solver,
+        replay_gain=c.replay.gain,
+        replay_actor_waits=c.replay.actor_waits,
+        replay_rcond=c.replay.rcond,
+    )
+    if critic_basis.trainable:
+        ctrl.set_basis_optimizer(
+            torch.optim.Adam(
+                [p for p in critic_basis.parameters() if p.requires_grad], lr=c.basis_lr
+            )
+        )
+    return ctrl

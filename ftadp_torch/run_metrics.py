@@ -1,0 +1,334 @@
+"""The outcome of a run: its metrics (SPEC section 7 and the measures of learning), its
+status, the cost it is measured by, and the optima it is compared with (J*, the
+known optimal weights of the SPEC section 9 checks)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from . import metrics as M
+from .build import Run, instantiate_node, plain
+from .config import ConfigError, is_adp
+from .controller import FTADPController
+from .io import save_json
+from .samples import Recorder
+
+
+def weights_of(ctrl, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(w_c, w_a)`` ``[B, l]`` of a learning controller; ``[B, 0]`` for a baseline."""
+    if ctrl.critic is None:
+        empty = like.new_empty(like.shape[0], 0)
+        return empty, empty
+    return ctrl.critic.weight, ctrl.actor.weight
+
+
+@dataclass
+class CostSpec:
+    """The cost (8)-(9) a run is measured by: ``Q1, Q2 [n, n]``, diagonal ``R [m, m]``,
+    ``eps``, the discount ``chi`` (1/s) and the delay estimate of the ``Q2`` term (s)."""
+
+    Q1: torch.Tensor
+    Q2: torch.Tensor
+    R: torch.Tensor
+    eps: float
+    chi: float
+    delay_estimate: float
+
+
+def cost_spec(cfg: DictConfig, n: int, m: int, delay: float) -> CostSpec | None:
+    """The learning controller's own cost, or for a baseline the root ``cost`` node
+    (``Q``, ``R``, ``chi``; no delayed term), or None (a baseline with no ``cost``: it
+    reports no realised cost and no optimum)."""
+    from .systems.base import as_matrix
+
+    c = cfg.controller
+    if is_adp(cfg):
+        t1 = delay if c.get("delay_estimate") is None else float(c.delay_estimate)
+        q, q2, r, chi = c.Q, c.Q_delay, c.R, c.chi
+    elif cfg.get("cost") is not None:
+        t1, q, q2, r, chi = 0.0, cfg.cost.Q, 0.0, cfg.cost.R, cfg.cost.chi
+    else:
+        return None
+    return CostSpec(
+        as_matrix(plain(q), n, n, "Q"),
+        as_matrix(plain(q2), n, n, "Q_delay"),
+        as_matrix(plain(r), m, m, "R"),
+        float(c.eps),
+        float(chi),
+        float(t1),
+    )
+
+
+def utility_of(ctrl, spec: CostSpec) -> torch.Tensor:
+    """The utility of (8) at the step just taken: the learning controller's own of the
+    applied input (``r_applied``); for a baseline ``z^T Q1 z + U(u)`` of its ``z`` and
+    ``u`` with the spec's weights (:func:`~ftadp_torch.cost.quadratic`,
+    :func:`~ftadp_torch.cost.saturation_cost`, the functions the controller uses)."""
+    last = ctrl.last
+    if "r_applied" in last:
+        return last["r_applied"]
+    from .cost import quadratic, saturation_cost
+
+    z, u = last["z"], last["u"]
+    return quadratic(z, spec.Q1.to(z)) + saturation_cost(u, spec.eps, spec.R.to(u))
+
+
+def nan_to_none(v: float) -> float | None:
+    return None if not math.isfinite(v) else float(v)
+
+
+def compute_metrics(
+    cfg: DictConfig,
+    run: Run,
+    rec: Recorder,
+    acc: torch.Tensor,
+    max_u: torch.Tensor,
+    diverged_at: torch.Tensor,
+    status: str,
+    wall: float,
+    steps_per_s: float,
+) -> dict:
+    """The figures of SPEC section 7 (means over the batch, ``per_robot`` beside them)."""
+    d = rec.numpy()
+    t = torch.from_numpy(d["t"])
+    err = torch.from_numpy(d["err"]).to(torch.float64)  # [K, B]
+    frac = float(cfg.trainer.tail_fraction)
+    rms = M.tail_rms(err, frac)
+    mx = M.tail_max(err, frac)
+    ok = ~torch.isfinite(diverged_at)
+    ctrl = run.controller
+    B = err.shape[1]
+    energy = acc[0]
+
+    def mean(v: torch.Tensor) -> float | None:
+        v = v.to(torch.float64)[ok]
+        return nan_to_none(float(v.mean())) if v.numel() else None
+
+    def per(v: torch.Tensor) -> list:
+        return [nan_to_none(float(x)) for x in v.to(torch.float64)]
+
+    settle: dict[str, Any] = {}
+    settle_per: dict[str, list] = {}
+    for delta in cfg.trainer.settle_deltas:
+        ts = M.settling_time(t, err, float(delta))
+        key = f"{float(delta):g}"
+        settle_per[key] = per(ts)
+        vals = ts[ok]
+        settle[key] = (
+            None if vals.numel() == 0 or bool(torch.isnan(vals).any()) else float(vals.mean())
+        )
+    out: dict[str, Any] = {
+        "status": status,
+        "t_final": float(t[-1]) if t.numel() else 0.0,
+        "rms_error_tail": mean(rms),
+        "max_error_tail": mean(mx),
+        "settling_time": settle,
+        "control_energy": mean(energy.cpu()),
+        "max_abs_u": mean(max_u.cpu()),
+        "max_abs_u_all": nan_to_none(float(max_u.max())),
+        "u_below_eps": bool((max_u < ctrl.eps).all()),
+        # of the recorded robots (logger.robots_logged), at the recorder's samples
+        "saturation_fraction": nan_to_none(
+            float(M.saturation_fraction(torch.from_numpy(d["u"]), ctrl.eps).mean())
+        )
+        if d["u"].size
+        else None,
+        "eps": ctrl.eps,
+        "kappa": ctrl.kappa,
+        "b": ctrl.b,
+        "batch_size": B,
+        "n_diverged": int((~ok).sum()),
+        "wall_time_s": wall,
+        "steps_per_s": steps_per_s,
+        "robot_steps_per_s": steps_per_s * B,
+        # the closed loop's wall time per step (controller, plant, logging), ms
+        "ms_per_step": 1e3 / steps_per_s if steps_per_s else None,
+        "controller": type(ctrl).__name__,
+        "per_robot": {
+            "rms_error_tail": per(rms),
+            "max_error_tail": per(mx),
+            "settling_time": settle_per,
+            "control_energy": per(energy.cpu()),
+            "max_abs_u": per(max_u.cpu()),
+            "diverged_at": per(diverged_at),
+        },
+    }
+    if cost_spec(cfg, ctrl.n, ctrl.m, run.plant.delay) is not None:
+        out["cost"] = mean(acc[1].cpu())
+        out["per_robot"]["cost"] = per(acc[1].cpu())
+    if ctrl.critic is not None:
+        w_c, w_a = ctrl.critic.weight.detach().cpu(), ctrl.actor.weight.detach().cpu()
+        out["critic_weights"] = w_c.tolist()
+        out["actor_weights"] = w_a.tolist()
+        rank = ctrl.replay_rank()
+        if rank is not None:
+            out["replay_rank"] = per(rank.cpu())
+            out["n_features"] = ctrl.critic.n_features
+        if ctrl.share_basis:  # w_a and w_c weigh the same features
+            gap = M.relative_gap(w_a.double(), w_c.double())
+            out["actor_critic_gap"] = mean(gap)
+            out["per_robot"]["actor_critic_gap"] = per(gap)
+        # the drift over the last fifth, of the robots whose weights are recorded
+        for name in ("w_c", "w_a"):
+            w = torch.from_numpy(d[name]).to(torch.float64)
+            w = w[torch.isfinite(w).all(-1).all(-1)]
+            key = "critic_drift" if name == "w_c" else "actor_drift"
+            out[key] = nan_to_none(float(M.drift(w).mean())) if w.shape[0] > 1 else None
+    optimum = known_optimum(cfg, ctrl)
+    if optimum is not None:
+        w_star = torch.tensor(optimum, dtype=torch.float64)
+        res = {"optimal_weights": optimum}
+        for name, w in (("critic", ctrl.critic.weight), ("actor", ctrl.actor.weight)):
+            w = w.detach().cpu().to(torch.float64)
+            res[f"{name}_rel_error"] = per((w - w_star).norm(dim=-1) / w_star.norm())
+            res[f"{name}_max_abs_error"] = per((w - w_star).abs().amax(-1))
+        basis = ctrl.critic.basis
+        if getattr(basis, "degree", None) == getattr(basis, "min_degree", None) == 2:
+            # the optimum's value is positive definite: the learned one must be too
+            P = basis.weights_to_matrix(ctrl.critic.weight.detach().cpu().to(torch.float64))
+            res["critic_min_eigenvalue"] = per(torch.linalg.eigvalsh(P)[..., 0])
+        out["optimum"] = res
+    return out
+
+
+def judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
+    """The run's status after its figures: ``unstable`` where the error of a robot that
+    did not diverge grew (its maximum over the last tenth of the run above ten times that
+    over the first tenth and above 1), ``critic_indefinite`` where a check of SPEC section
+    9 learned a value that is not positive definite (the optimum's is)."""
+    err = torch.from_numpy(rec.numpy()["err"]).to(torch.float64)
+    K = err.shape[0]
+    if K >= 10:
+        head = err[: max(1, K // 10)].amax(0)
+        tail = err[K - max(1, K // 10) :].amax(0)
+        fin = torch.isfinite(tail)
+        gone = metrics.get("per_robot", {}).get("diverged_at")
+        if gone is not None:  # a robot the guard stopped is diverged, not unstable
+            fin &= torch.tensor([g is None for g in gone])
+        if bool((fin & (tail > 10 * head) & (tail > 1.0)).any()):
+            return "unstable"
+    opt = metrics.get("optimum")
+    if opt is not None and opt.get("critic_min_eigenvalue") is not None:
+        if min(opt["critic_min_eigenvalue"]) <= 0:
+            return "critic_indefinite"
+    return status
+
+
+def optimum_of(cfg: DictConfig, x0: torch.Tensor):
+    """``J*`` (:func:`ftadp_torch.optimum.solve`) of a run's config from the controlled
+    initial state ``x0 [n]``: the true plant, the controller's cost (Q1, Q2, R, eps, chi,
+    the delay estimate), the run's horizon; the best of ``trainer.optimum.starts``."""
+    from .optimum import solve
+
+    t = cfg.trainer
+    plant = instantiate_node(cfg.system, "system")
+    reference = instantiate_node(cfg.reference, "reference")
+    spec = cost_spec(cfg, plant.state_dim, plant.input_dim, plant.delay)
+    if spec is None:
+        raise ConfigError("cost", None, "a baseline needs the root cost node for J*")
+    best = None
+    for gain in t.optimum.starts:
+        sol = solve(
+            plant,
+            reference,
+            x0=x0.detach().cpu().to(torch.float64),
+            horizon=float(t.t_final),
+            eps=spec.eps,
+            Q1=spec.Q1,
+            Q2=spec.Q2,
+            R=spec.R,
+            chi=spec.chi,
+            delay_estimate=spec.delay_estimate,
+            h=float(t.optimum.h),
+            tail_fraction=float(t.tail_fraction),
+            guess_gain=float(gain),
+        )
+        if sol.success and (best is None or sol.cost < best.cost):
+            best = sol
+    return best
+
+
+def optimum_metrics(cfg: DictConfig, run: Run, metrics: dict) -> dict:
+    """``optimal_cost`` (J* for robot 0's initial state) and ``optimality_gap``
+    ``(cost - J*) / J*`` of robot 0, where ``trainer.optimum.enabled``."""
+    if not cfg.trainer.optimum.enabled or metrics.get("cost") is None:
+        return {}
+    summary = cached_optimum(cfg, run)
+    if summary is None:
+        return {"optimal_cost": None, "optimum_solution": "no start converged"}
+    j_star = summary["optimal_cost"]
+    cost0 = metrics["per_robot"]["cost"][0]
+    return {
+        "optimal_cost": j_star,
+        "optimality_gap": None if cost0 is None else (cost0 - j_star) / j_star,
+        "optimum_solution": summary,
+    }
+
+
+def cached_optimum(cfg: DictConfig, run: Run) -> dict | None:
+    """:func:`optimum_of`'s summary, kept on disk under the problem's hash (the plant,
+    reference and cost configs, ``x0``, horizon, interval and starts): the jobs of a
+    comparison that share an initial state solve it once.  The folder is
+    ``$FTADP_CACHE`` or ``$XDG_CACHE_HOME/ftadp_torch`` (``~/.cache/ftadp_torch``)."""
+    import hashlib
+    import json
+    import os
+
+    p = run.plant
+    spec = cost_spec(cfg, p.state_dim, p.input_dim, p.delay)
+    q2 = bool(spec.Q2.any())
+    key = {
+        "system": OmegaConf.to_container(cfg.system, resolve=True),
+        "reference": OmegaConf.to_container(cfg.reference, resolve=True),
+        "cost": [
+            spec.Q1.tolist(),
+            spec.Q2.tolist(),
+            spec.R.tolist(),
+            spec.eps,
+            spec.chi,
+            spec.delay_estimate if q2 else 0.0,
+        ],  # fmt: skip
+        "x0": run.x0[0].detach().cpu().to(torch.float64).tolist(),
+        "horizon": float(cfg.trainer.t_final),
+        "h": float(cfg.trainer.optimum.h),
+        "starts": [float(g) for g in cfg.trainer.optimum.starts],
+        "tail_fraction": float(cfg.trainer.tail_fraction),
+    }
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:24]
+    root = os.environ.get("FTADP_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "ftadp_torch"
+    )
+    path = Path(root) / "optimum" / f"{digest}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    sol = optimum_of(cfg, run.x0[0])
+    if sol is None:
+        return None
+    summary = sol.summary()
+    save_json(path, summary)
+    return summary
+
+
+def known_optimum(cfg: DictConfig, ctrl: FTADPController) -> list[float] | None:
+    """The known optimal weights of the SPEC section 9 checks (``check.optimum``)."""
+    check = cfg.get("check")
+    if check is None or ctrl.critic is None:
+        return None
+    if check.optimum == "riccati":
+        from scipy.linalg import solve_continuous_are
+
+        A = np.array(plain(cfg.system.A), dtype=float)
+        Bm = np.array(plain(cfg.system.B), dtype=float).reshape(A.shape[0], -1)
+        Q = ctrl.Q1.cpu().numpy()
+        R = ctrl.R.cpu().numpy()
+        P = solve_continuous_are(A - ctrl.chi / 2 * np.eye(A.shape[0]), Bm, Q, R)
+        basis = ctrl.critic.basis
+        return (ctrl.kappa * basis.matrix_to_weights(torch.tensor(P))).tolist()
+    return [float(v) for v in check.optimum]
