@@ -212,6 +212,20 @@ def _accumulate(
     add_step_cost(acc[1], r, t, chi, dt)
 
 
+def _sync_rates(loop) -> None:
+    """Copy the optimizers' ``lr``/``eta`` into ``loop.hyper`` where they changed (a copy
+    to the device only then)."""
+    ctrl = loop.ctrl
+    now = (
+        float(ctrl.critic_opt.param_groups[0]["lr"]),
+        float(ctrl.actor_opt.param_groups[0]["lr"]),
+        float(ctrl.actor_opt.param_groups[0]["eta"]),
+    )
+    if now != loop._hyper_host:
+        loop.hyper.copy_(torch.tensor(now, dtype=loop.hyper.dtype))
+        loop._hyper_host = now
+
+
 def _steps_of(delay: float, dt: float) -> int | None:
     k = round(delay / dt)
     return k if abs(k * dt - delay) <= 1e-9 * max(1.0, delay) else None
@@ -323,6 +337,12 @@ class FusedLoop:
         self._compiled: dict[int, Callable] = {}
         self._pending: Callable | None = None  # compiled, not yet called
         self._n_host, self._n_dev = -1, torch.zeros((), dtype=torch.long, device=device)
+        #: the laws' rates and leakage ``[alpha_c, alpha_a, eta]`` as a tensor the steps
+        #: read (a graph input, not a constant; the rows layout's as an operand): a
+        #: scheduler or a caller that changes the optimizers' param_groups between calls
+        #: changes them without a recompilation (:func:`_sync_rates` at each call)
+        self.hyper = torch.zeros(3, dtype=dtype, device=device)
+        self._hyper_host: tuple[float, ...] | None = None
         self.compile = bool(compile)
         self.compile_missing = compiler_missing(device.type) if self.compile else None
         if self.compile_missing is not None:  # no compiler here: the eager fused step
@@ -555,7 +575,7 @@ class FusedLoop:
                 G_old, self.cb, self.Eb
             )
             z_B = integral * ctrl.kappa + (w_c * dphi).sum(-1)
-            rate = critic_irl_rate(dphi, z_B, ctrl.critic_opt.param_groups[0]["lr"])
+            rate = critic_irl_rate(dphi, z_B, self.hyper[0])
             w_c.add_(torch.where(active.unsqueeze(-1), rate, self.zero), alpha=dt)
         else:
             z_B = None
@@ -564,11 +584,10 @@ class FusedLoop:
             v = (1 - tanh_a * tanh_a) * mm(z_u, self.RT)
             xtv = mm(v, self.Xi)  # [B, n]
             g_w = (Pa * mm(xtv, self.SaT) + Pb * mm(xtv, self.SbT)) * (-ctrl.eps)
-            grp = ctrl.actor_opt.param_groups[0]
-            rate_a = g_w
-            if grp["eta"]:
-                rate_a = g_w + grp["eta"] * (w_a - w_c if ctrl.leak_to_critic else w_a)
-            rate_a = rate_a * (-grp["lr"])
+            # (68); the leakage always in the sum (eta = 0 adds exact zeros): a change of
+            # eta must not change the graph
+            rate_a = g_w + self.hyper[2] * (w_a - w_c if ctrl.leak_to_critic else w_a)
+            rate_a = rate_a * (-self.hyper[1])
             w_a.add_(torch.where(mask.unsqueeze(-1), rate_a, self.zero), alpha=dt)
         value = (w_c * phi).sum(-1)
         # ---- the plant over [t_n, t_n + dt] (Simulator.step with RK4)
@@ -646,7 +665,7 @@ class FusedLoop:
         return self._rows_bufs
 
     def _step_rows(
-        self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0
+        self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, hyp
     ):
         """:meth:`_step` on robots-innermost tensors (``x [N, B]``, ``hx [cap, n, B]``,
         ``w_c [l, B]``, ...), written for the compiler: every per-monomial quantity is a
@@ -719,8 +738,7 @@ class FusedLoop:
             dphi = dphi_t.unbind(0)
             z_B = integral * ctrl.kappa + _rowsum([wc[j] * dphi[j] for j in range(L)])
             norm = 1.0 + _rowsum([d * d for d in dphi])
-            lr = ctrl.critic_opt.param_groups[0]["lr"]
-            coef = torch.where(active, z_B / (norm * norm) * (-lr * dt), 0.0)
+            coef = torch.where(active, z_B / (norm * norm) * (hyp[0] * (-dt)), 0.0)
             # the update as one [l, B] expression (the rows only feed the sums above); a
             # frozen robot keeps its weights exactly, even when its state is not finite
             w_c.add_(torch.where(active, dphi_t * coef, 0.0))
@@ -738,10 +756,8 @@ class FusedLoop:
             mm = small_matmul
             g_w = Pa_t * mm(xtv, self.SaT, 0) + Pb_t * mm(xtv, self.SbT, 0)  # (67), [l, B]
             rate_a = g_w * (-ctrl.eps)
-            grp = ctrl.actor_opt.param_groups[0]
-            if grp["eta"]:
-                rate_a = rate_a + grp["eta"] * (w_a - w_c if ctrl.leak_to_critic else w_a)
-            rate_a = rate_a * (-grp["lr"])
+            rate_a = rate_a + hyp[2] * (w_a - w_c if ctrl.leak_to_critic else w_a)
+            rate_a = rate_a * (-hyp[1])
             w_a.add_(torch.where(learns, rate_a, 0.0), alpha=dt)
         # ---- the plant over [t_n, t_n + dt] (RK4 on (104), the delayed state from history)
         pre = n < K
@@ -772,7 +788,7 @@ class FusedLoop:
         return x_new, u, z, r, z_B, z_u, value, n + 1
 
     def _loop_rows(
-        self, n, stop, flat, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, smp
+        self, n, stop, flat, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, hyp, smp
     ):
         """:meth:`_step_rows` from step ``n`` to ``stop`` (0-d int64 tensors) as one
         ``torch.while_loop``, the buffers and weights updated in place: one compiled call
@@ -794,7 +810,7 @@ class FusedLoop:
 
         def body(i):
             x1, u, z, r, z_B, z_u, value, i1 = self._step_rows(
-                i, flat[:N], hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0
+                i, flat[:N], hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, hyp
             )
             if smp is not None:
                 self._sample_rows(i1, x1, u, w_c, w_a, *smp)
@@ -917,10 +933,10 @@ class FusedLoop:
                         # a new tensor at every call: what a caller holds is kept
                         flat = self._flat_of(x.shape[1])
                         flat[: x.shape[0]].copy_(x)  # (stepped in place)
-                        stop = fn(n, n + k, flat, *bufs, live, energy, max_u, h0, smp)
+                        stop = fn(n, n + k, flat, *bufs, live, energy, max_u, h0, self.hyper, smp)
                         out = (stop, *self._outs_of(flat))
                     else:
-                        out = fn(n, x, *bufs, live, energy, max_u, h0)
+                        out = fn(n, x, *bufs, live, energy, max_u, h0, self.hyper)
             except Exception as e:  # a compiler error is raised before the graph runs
                 if not first:
                     raise
@@ -945,7 +961,7 @@ class FusedLoop:
             c = sim.n + 1  # the step count after the step just run
             for j in range(k):
                 if j:
-                    out = fn(out[-1], out[0], *bufs, live, energy, max_u, h0)
+                    out = fn(out[-1], out[0], *bufs, live, energy, max_u, h0, self.hyper)
                 if rec is not None and (c + j) % rec.every == 0:
                     self._write_sample(rec, c + j, out[0].T, out[1].T)
             x, u, z, r, z_B, z_u, value, n = out
@@ -1045,6 +1061,7 @@ class FusedLoop:
                     None if energy is None else _own_copy(energy[..., s], own),
                     None if max_u is None else _own_copy(max_u[s], own),
                     h0[:, s] if h0.shape[1] == B else h0,
+                    self.hyper,
                     None
                     if smp is None
                     else (smp[0][:, s], *(t if i == 0 else torch.empty_like(t) for t in smp[1:])),
@@ -1080,6 +1097,7 @@ class FusedLoop:
         if k < 1:
             raise ValueError(f"k must be >= 1 steps, got {k}")
         n0 = sim.n
+        _sync_rates(self)
         if rec is not None:
             self._check_rec(rec, k)
             if not self._samples_in_loop(rec):

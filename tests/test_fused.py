@@ -200,6 +200,7 @@ ROWS_CASES = {
 
 
 @pytest.mark.compiler
+@pytest.mark.filterwarnings("error:the compiled loop of steps failed")  # not the fallback
 @pytest.mark.parametrize("case", sorted(ROWS_CASES))
 def test_rows_layout_equals_the_generic_loop(case):
     """The compiled robots-innermost loop (77 and 123 steps, one call each) equals the
@@ -701,3 +702,35 @@ def test_a_machine_without_a_compiler_warns_once_and_runs_the_eager_step(monkeyp
         a.step()
     fused.advance(50)
     assert_same_run(b, a, 1e-12)
+
+
+def _set_rates(sim, alpha_c, alpha_a, eta):
+    ctrl = sim.controller
+    ctrl.critic_opt.param_groups[0]["lr"] = alpha_c
+    ctrl.actor_opt.param_groups[0]["lr"] = alpha_a
+    ctrl.actor_opt.param_groups[0]["eta"] = eta
+
+
+@pytest.mark.compiler
+@pytest.mark.filterwarnings("error:the compiled loop of steps failed")
+@pytest.mark.parametrize("layout", ["rows", "batch"])
+def test_changed_rates_need_no_recompilation(layout):
+    """A schedule of the laws' rates and leakage (what a scheduler does to param_groups
+    between calls) runs on the compiled graphs of the first call: the steps read the
+    rates as a tensor.  The run equals the generic loop under the same schedule
+    (tolerance as in test_rows_layout_equals_the_generic_loop)."""
+    a, b = _pair(batch=3, b=1.0)
+    fused = FusedLoop(b, compile=True, layout=layout, chunk=5)
+    schedule = [(0.13, 0.12, 0.0), (1.3, 0.5, 0.2), (0.02, 2.0, 1.0), (0.5, 0.0, 0.0)]
+    for i, rates in enumerate(schedule):
+        _set_rates(a, *rates)
+        _set_rates(b, *rates)
+        for _ in range(50):
+            a.step()
+        if i == 0:
+            fused.advance(50)  # compiles
+            continue
+        with torch._dynamo.config.patch(error_on_recompile=True):
+            fused.advance(50)
+    assert torch.equal(fused.hyper, torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64))
+    assert_same_run(a, b, 1e-10)

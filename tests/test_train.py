@@ -256,7 +256,7 @@ def test_lqr_check_through_the_command_line(tmp_path):
     assert m["optimum"]["optimal_weights"] == pytest.approx(w_star, rel=1e-12)
     limit = 2 * (2 * r2 * 0.01) ** 2 / 12
     for name in ("critic", "actor"):
-        rel, worst = _errors(m[f"{name}weights_of"][0], w_star)
+        rel, worst = _errors(m[f"{name}_weights"][0], w_star)
         assert m["optimum"][f"{name}_rel_error"][0] == pytest.approx(rel, rel=1e-9)
         assert m["optimum"][f"{name}_max_abs_error"][0] == pytest.approx(worst, rel=1e-9)
         assert rel < limit, (name, rel, limit)
@@ -299,7 +299,7 @@ def test_vamvoudakis2010_through_the_command_line(tmp_path):
     w_star = [0.5, 0.0, 1.0]
     assert m["optimum"]["optimal_weights"] == w_star
     for name in ("critic", "actor"):
-        w = m[f"{name}weights_of"][0]
+        w = m[f"{name}_weights"][0]
         rel, worst = _errors(w, w_star)
         assert m["optimum"][f"{name}_max_abs_error"][0] == pytest.approx(worst, rel=1e-9)
         assert worst < 5e-3, (name, worst)
