@@ -8,12 +8,22 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+
+from .schemas import (
+    BACKENDS,
+    CONTROLLER_SCHEMAS,
+    DTYPES,
+    OBJECTIVES,
+    ControllerConfig,
+    CostConfig,
+    LoggerConfig,
+    TrainerConfig,
+)
 
 
 class ConfigError(ValueError):
@@ -24,185 +34,9 @@ class ConfigError(ValueError):
         super().__init__(f"config error: {key}={value!r}: {allowed}")
 
 
-@dataclass
-class ProbingConfig:
-    amplitude: float = 0.0  # input units (N m for the robot)
-    frequencies: list = field(default_factory=lambda: [1.0, 3.7, 7.3, 11.1])  # rad/s
-    t_off: float = math.inf  # s
-    decay: float | None = None  # s
-    seed: int = 0
-
-
-@dataclass
-class ReplayConfig:
-    size: int = 0  # slots of the critic's replay stack, 0 = off
-    every: int = 10  # critic steps between recordings
-    keep: str = "recent"  # recent (a ring) | largest (the windows of largest |Delta_phi|)
-    solver: str = "gradient"  # gradient (the law (65) on the stack) | least_squares
-    gain: float = 10.0  # 1/s, the least-squares form's rate (gain * dt < 2)
-    actor_waits: bool = False  # the actor learns only once the stack spans the features
-    rcond: float = 1e-6  # excited directions: Gram eigenvalues above rcond * the largest
-
-
-@dataclass
-class InitConfig:
-    init: Any = "uniform"  # "uniform" | "zeros" | "lqr" | list of l values
-    low: float = 0.0
-    high: float = 1.0
-    q_scale: float = 1.0  # init lqr: the LQR of Q1 * q_scale (1: of the ADP's own cost)
-
-
-@dataclass
-class ControllerConfig:
-    _target_: str = "ftadp_torch.controller.FTADPController"
-    b: float = 0.75
-    l1: Any = 1.0
-    eps: float = 10.0
-    Q: Any = 1.0
-    Q_delay: Any = 0.0
-    R: Any = 1.0
-    chi: float = 0.1
-    t0: float = 10.0
-    kappa: float | None = None
-    window: float = 0.05
-    delay_estimate: float | None = None
-    alpha_c: float = 0.13
-    alpha_a: float = 0.12
-    eta: float = 0.0
-    mode: str = "sliding"
-    actor_leak_target: str = "zero"
-    probing_correction: bool = True
-    n_lkf: int = 10
-    Q3: float = 1.0
-    learn_critic: bool = True
-    learn_actor: bool = True
-    probing: ProbingConfig = field(default_factory=ProbingConfig)
-    replay: ReplayConfig = field(default_factory=lambda: ReplayConfig())
-    critic_init: InitConfig = field(default_factory=InitConfig)
-    actor_init: InitConfig = field(default_factory=InitConfig)
-    nominal: dict = field(default_factory=dict)
-    basis_lr: float = 1e-3
-
-
-@dataclass
-class PIControllerConfig:
-    _target_: str = "ftadp_torch.baselines.PIController"
-    eps: float = 10.0  # input bound, input units
-    kp: Any = 20.0  # 1/s, scalar or per state
-    ki: Any = 100.0  # 1/s^2, scalar or per state
-    Q: Any = 1.0  # weights of the logged utility
-    R: Any = 1.0
-    nominal: dict = field(default_factory=dict)
-
-
-@dataclass
-class LQRControllerConfig:
-    _target_: str = "ftadp_torch.baselines.LQRController"
-    eps: float = 10.0
-    Q: Any = 100.0
-    R: Any = 1.0
-    operating_point: list | None = None  # units of the controlled states; None = x_d(0)
-    feedforward: bool = True
-    nominal: dict = field(default_factory=dict)
-
-
-@dataclass
-class NMPCControllerConfig:
-    _target_: str = "ftadp_torch.nmpc.NMPCController"
-    eps: float = 10.0  # input bound, input units
-    Q: Any = 1.0  # the cost (8): state weight
-    R: Any = 1.0  # input weight of U(u) (9), diagonal
-    horizon: float = 1.0  # s, the prediction horizon
-    interval: float = 0.05  # s, the input's interval and the solve period
-    delay_estimate: float | None = None  # s; None = the nominal model's delay
-    max_iter: int = 100  # IPOPT iterations per solve
-    nominal: dict = field(default_factory=dict)
-
-
-#: the schema of each controller ``_target_`` (the FTADP one is the default)
-CONTROLLER_SCHEMAS = {
-    "ftadp_torch.controller.FTADPController": ControllerConfig,
-    "ftadp_torch.baselines.PIController": PIControllerConfig,
-    "ftadp_torch.baselines.LQRController": LQRControllerConfig,
-    "ftadp_torch.nmpc.NMPCController": NMPCControllerConfig,
-}
-
-
 def is_adp(cfg: DictConfig) -> bool:
     """Whether the config's controller is the learning one (:class:`FTADPController`)."""
     return cfg.controller.get("_target_", ControllerConfig._target_) == ControllerConfig._target_
-
-
-@dataclass
-class CostConfig:
-    Q: Any = 1.0  # Q1 on z
-    R: Any = 1.0  # diagonal input weight of U(u) (9)
-    chi: float = 0.1  # discount, 1/s
-
-
-@dataclass
-class ValueCheckConfig:
-    samples: int = 8  # initial states of the Monte Carlo check of the critic, 0 = off
-    horizon: float = 30.0  # s, the rollouts' length (e^{-chi H} the tail left to the critic)
-    spread: float = 0.2  # half-width of U(-s, s) about the run's x0 (units of the states)
-
-
-@dataclass
-class OptimumConfig:
-    enabled: bool = False  # compute J* (CasADi, extra [opt]) for the run's x0 and horizon
-    h: float = 0.01  # s, the optimum's interval
-    starts: list = field(default_factory=lambda: [0.0, 5.0, 50.0])  # initial-guess gains
-
-
-@dataclass
-class TrainerConfig:
-    t_final: float = 15.0  # s
-    dt: float = 1e-3  # s
-    method: str = "rk4"
-    batch_size: int = 1
-    seed: int = 0
-    device: str = "cpu"
-    dtype: str = "float64"
-    log_every: int = 100  # steps
-    record_every: int = 10  # steps
-    checkpoint_every: int = 0  # steps, 0 = only at the end
-    resume: str | None = None
-    x0: list | None = None  # initial controlled state, None = zeros
-    x0_spread: float = 0.0  # half-width of U(-s, s) added per robot
-    num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
-    backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
-    compile_chunk: int = 5  # steps per compiled graph (backend=compiled)
-    compile_fixes: bool = True  # the compiler workarounds of compile_fixes.py (verified torch)
-    shards: int | None = None  # blocks of robots on the torch threads (compiled, CPU)
-    progress: bool = True
-    figures: bool = True
-    divergence_threshold: float = 1e6
-    tail_fraction: float = 0.5
-    settle_deltas: list = field(default_factory=lambda: [0.1, 0.05, 0.02, 0.01])
-    objective: str = "cost"  # the metric a sweep's task returns (OBJECTIVES)
-    value_check: ValueCheckConfig = field(default_factory=ValueCheckConfig)
-    optimum: OptimumConfig = field(default_factory=OptimumConfig)
-
-
-@dataclass
-class LoggerConfig:
-    tensorboard: bool = True
-    histograms_every: int = 1000  # steps, 0 = none
-    robots_logged: int = 4  # per-robot scalars for the first robots
-
-
-DTYPES = {"float64": torch.float64, "float32": torch.float32}
-BACKENDS = ("auto", "eager", "fused", "compiled")
-# the metrics a tuning sweeper may minimise (trainer.objective)
-OBJECTIVES = (
-    "cost",
-    "rms_error_tail",
-    "max_error_tail",
-    "control_energy",
-    "optimality_gap",
-    "value_error",
-    "actor_critic_gap",
-)
 
 
 def _merge(schema: type, node: Any, key: str) -> DictConfig:

@@ -10,15 +10,15 @@ import torch
 from torch import Tensor, nn
 
 from .cost import quadratic, resolve_kappa, saturation_cost, window_weights
+from .excitation import ProbingNoise
 from .networks import Actor, Critic
 from .optim import (
     ActorLaw,
     CriticIRL,
     actor_gradient,
-    critic_replay_ls_rate,
-    critic_replay_rate,
     replay_least_squares,
 )
+from .replay import ReplayMixin
 from .sim.history import HistoryBuffer
 from .systems.base import DelaySystem, as_matrix
 from .systems.references import Reference
@@ -44,54 +44,7 @@ def max_preactivation(dtype: torch.dtype) -> float:
     return math.atanh(1.0 - 4.0 * torch.finfo(dtype).eps)
 
 
-class ProbingNoise(nn.Module):
-    r"""Excitation for the IRL regression: ``e(t) = amplitude * sum_k sin(w_k t + phi_{b,i,k})
-    / sqrt(K)``, in input units, on for ``t < t_off`` and faded by ``exp(-t/decay)`` if
-    ``decay`` is set.  Each robot has its own phases (seed + robot index), so runs resume
-    exactly and a batch equals its robots run one by one.  The noise enters inside the
-    saturation (``u = -eps tanh(A - e/eps)``), so ``|u| < eps`` holds with it.
-    """
-
-    def __init__(
-        self,
-        amplitude: float = 0.0,
-        frequencies: Sequence[float] = (1.0, 3.7, 7.3, 11.1),
-        t_off: float = math.inf,
-        decay: float | None = None,
-        seed: int = 0,
-    ):
-        super().__init__()
-        if amplitude < 0:
-            raise ValueError(f"probing amplitude must be >= 0, got {amplitude}")
-        self.amplitude, self.t_off, self.decay, self.seed = (
-            float(amplitude),
-            float(t_off),
-            decay,
-            seed,
-        )
-        self.register_buffer("freqs", torch.as_tensor(frequencies, dtype=torch.float64))
-        self.register_buffer("phases", torch.zeros(1, 1, len(frequencies), dtype=torch.float64))
-
-    def reset(self, batch: int, m: int) -> None:
-        rows = []
-        for i in range(batch):
-            gen = torch.Generator().manual_seed(int(self.seed) + 7919 * i + 1)
-            rows.append(
-                2 * math.pi * torch.rand(m, self.freqs.numel(), generator=gen, dtype=torch.float64)
-            )
-        self.phases = torch.stack(rows).to(self.freqs)
-
-    def active(self, t: float) -> bool:
-        return self.amplitude > 0 and t < self.t_off
-
-    def forward(self, t: float) -> Tensor:
-        amp = self.amplitude / math.sqrt(self.freqs.numel())
-        if self.decay:
-            amp *= math.exp(-t / self.decay)
-        return amp * torch.sin(self.phases + self.freqs * t).sum(-1)
-
-
-class FTADPController(nn.Module):
+class FTADPController(ReplayMixin, nn.Module):
     r"""The adaptive finite-time neural optimal tracking controller.
 
     At each grid time ``t_n`` (``__call__(t, y)``, ``y = x [B, n]`` measured):
@@ -496,40 +449,6 @@ class FTADPController(nn.Module):
         pts = [self.psi_buf(t - k * step) for k in range(self.n_lkf + 1)]
         return sum(((pts[k] - pts[k + 1]) ** 2).sum(-1) for k in range(self.n_lkf)) * self.Q3
 
-    def _replay_term(self, w: Tensor, group: dict) -> Tensor:
-        """The replay term's rate at the critic's weights ``w [B, l]`` (for
-        :meth:`CriticIRL.step`): the gradient form with the law's ``alpha_c``, or the
-        least-squares form with ``replay_gain``."""
-        if self.replay_solver == "least_squares":
-            return critic_replay_ls_rate(*self.rp_ls, w, self.replay_gain)
-        return critic_replay_rate(self.rp_phi, self.rp_target, w, group["lr"])
-
-    def _window(self, buf: HistoryBuffer) -> Tensor:
-        """The ring ``buf`` of ``M + 1`` points, oldest first, ``[M + 1, B, dim]``."""
-        return torch.roll(buf.values, shifts=-(buf.count % buf.capacity), dims=0)
-
-    def _record(self, delta_phi: Tensor, mask: Tensor | None) -> None:
-        """Put the window just closed (Gamma and the applied inputs) into the stack: into
-        the oldest slot (``replay_keep="recent"``), or, once the stack is full, into the
-        slot whose window had the smallest ``|Delta_phi|`` where this one's is larger
-        (``"largest"``: the stack keeps the most exciting windows, also after the
-        excitation has gone).  A frozen (diverged) robot records nothing."""
-        P, B = self.replay_size, self.batch
-        norm = (delta_phi * delta_phi).sum(-1)  # [B]
-        if self.replay_keep == "recent" or self.rp_count < P:
-            pick = torch.zeros(P, B, dtype=torch.bool, device=norm.device)
-            pick[self.rp_count % P] = True
-        else:
-            low, k = self.rp_norm.min(0)  # [B]
-            pick = torch.nn.functional.one_hot(k, P).T.bool() & (norm > low)
-        if mask is not None:
-            pick = pick & mask
-        self.rp_count += 1
-        g, u = self._window(self.gamma_buf), self._window(self.u_buf)
-        self.rp_gamma = torch.where(pick[:, None, :, None], g[None], self.rp_gamma)
-        self.rp_u = torch.where(pick[:, None, :, None], u[None], self.rp_u)
-        self.rp_norm = torch.where(pick, norm, self.rp_norm)
-
     def actor_input(self, G: Tensor, w_a: Tensor) -> Tensor:
         """The actor's input (62) ``mu = -eps tanh(A(w_a))`` at Gamma points ``G [K, 4n]``
         with one weight row per point ``w_a [K, l]``; ``[K, m]``.  The same
@@ -543,63 +462,6 @@ class FTADPController(nn.Module):
         grad = torch.bmm(w_a.unsqueeze(1), Jz).squeeze(1)
         A = self.preactivation(Xi, grad, sig(z, 2 * self.b - 1) * self.l1)
         return torch.tanh(A) * (-self.eps)
-
-    def replay_equations(self) -> tuple[Tensor, Tensor]:
-        r"""The IRL equations (63) of the recorded windows for the current actor ``mu``
-        (:meth:`actor_input`): along any trajectory, the value ``L`` of ``mu`` obeys
-        ``e^{-chi T} L(t) - L(t - T) = int e^{-chi(tau - t + T)} (-kappa r(Gamma, mu)
-        + (dL/dz) G_hat (u - mu)) dtau``, ``u`` the input that was applied, so
-        ``kappa I_j + w^T Delta_phi_j = 0`` for the weights ``w`` of ``mu``'s value with
-        ``kappa I_j = kappa sum_k c_k r(Gamma_{j,k}, mu_{j,k})`` (``c`` the window's
-        trapezoid weights) and ``Delta_phi_j = e^{-chi T} phi_c(Gamma_{j,M}) -
-        phi_c(Gamma_{j,0}) - Q_j``, ``Q_j`` the input term integrated with the input
-        held over each step as it was applied: on ``[t_k, t_{k+1}]`` the trapezoid of
-        ``(dphi_c/dz) G_hat (u_k - mu)`` at both ends with ``u_k`` (a trapezoid of the
-        point values would charge the step with ``u_{k+1}``, an ``O(dt)`` bias where the
-        applied input is not the actor's).  ``([P, B, l], [P, B])``, zeros for empty
-        slots."""
-        P, M, B, n = self.replay_size, self.window_steps, self.batch, self.n
-        K = P * (M + 1)
-        G = self.rp_gamma.reshape(K * B, 4 * n)
-        w_a = self.actor.weight.repeat(K, 1)
-        mu = self.actor_input(G, w_a)
-        z = G[:, :n]
-        r = quadratic(z, self.Q1) + saturation_cost(mu, self.eps, self.R)
-        if self.has_q2:
-            r = r + quadratic(G[:, 2 * n : 3 * n], self.Q2)
-        phi, J = self.critic.features_and_jacobian(G)
-        Jz = self.critic.z_jacobian(J)  # [KB, l, n]
-        if self.G_const is not None:
-            JG = torch.matmul(Jz, self.G_const)  # [KB, l, m]
-        else:
-            Gh = self.nominal.input_matrix(self.psi_buf.t_newest, z + G[:, n : 2 * n])
-            JG = torch.bmm(Jz, Gh)
-        lc, m = phi.shape[-1], self.m
-        phi, r = phi.reshape(P, M + 1, B, lc), r.reshape(P, M + 1, B)
-        JG, mu = JG.reshape(P, M + 1, B, lc, m), mu.reshape(P, M + 1, B, m)
-        u = self.rp_u[:, :M]  # [P, M, B, m]: held over each step
-        ends = torch.stack(
-            (
-                (JG[:, :M] @ (u - mu[:, :M]).unsqueeze(-1)).squeeze(-1),
-                (JG[:, 1:] @ (u - mu[:, 1:]).unsqueeze(-1)).squeeze(-1),
-            )
-        )  # [2, P, M, B, l]: at the step's start and end, with its input
-        disc = torch.exp(-self.chi * self.dt * torch.arange(M + 1, dtype=r.dtype, device=r.device))
-        q = 0.5 * self.dt * (torch.einsum("k,pkbl->pbl", disc[:M], ends[0])
-                             + torch.einsum("k,pkbl->pbl", disc[1:], ends[1]))  # fmt: skip
-        target = torch.einsum("k,pkb->pb", self.window_c.to(r), r) * self.kappa
-        dphi = phi[:, M] * self.discount_T - phi[:, 0] - q
-        filled = (self.rp_norm > 0).to(r.dtype)  # [P, B]
-        return dphi * filled.unsqueeze(-1), target * filled
-
-    def replay_rank(self) -> Tensor | None:
-        """How many directions of the critic's weights the replay stack excites, per robot
-        (``[B]``, float; None without replay): the eigenvalues of its Gram matrix above
-        ``replay_rcond`` times the largest (:func:`~ftadp_torch.optim.replay_least_squares`).  The
-        weights are identified where it equals the number of features."""
-        if not self.replay_size:
-            return None
-        return self.rp_rank.to(self.rp_phi.dtype)
 
     def diagnostics(self) -> dict[str, Tensor]:
         """The computable parts of (69): ``L_hat_1``, ``L2`` (70), ``|w_a - w_c|^2/alpha_a``

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from ftadp_torch.bench import NumpyLoop, main, torch_loop
+from ftadp_torch.bench import main, torch_loop
+from ftadp_torch.bench_numpy import NumpyLoop
 
 
 def test_numpy_baseline_is_the_same_workload():

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from ftadp_torch.config import CONTROLLER_SCHEMAS, LoggerConfig, TrainerConfig
+from ftadp_torch.schemas import CONTROLLER_SCHEMAS, LoggerConfig, TrainerConfig
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 

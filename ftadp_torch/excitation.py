@@ -1,0 +1,56 @@
+"""Excitation for the IRL regression: the probing noise added inside the saturation."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+
+class ProbingNoise(nn.Module):
+    r"""Excitation for the IRL regression: ``e(t) = amplitude * sum_k sin(w_k t + phi_{b,i,k})
+    / sqrt(K)``, in input units, on for ``t < t_off`` and faded by ``exp(-t/decay)`` if
+    ``decay`` is set.  Each robot has its own phases (seed + robot index), so runs resume
+    exactly and a batch equals its robots run one by one.  The noise enters inside the
+    saturation (``u = -eps tanh(A - e/eps)``), so ``|u| < eps`` holds with it.
+    """
+
+    def __init__(
+        self,
+        amplitude: float = 0.0,
+        frequencies: Sequence[float] = (1.0, 3.7, 7.3, 11.1),
+        t_off: float = math.inf,
+        decay: float | None = None,
+        seed: int = 0,
+    ):
+        super().__init__()
+        if amplitude < 0:
+            raise ValueError(f"probing amplitude must be >= 0, got {amplitude}")
+        self.amplitude, self.t_off, self.decay, self.seed = (
+            float(amplitude),
+            float(t_off),
+            decay,
+            seed,
+        )
+        self.register_buffer("freqs", torch.as_tensor(frequencies, dtype=torch.float64))
+        self.register_buffer("phases", torch.zeros(1, 1, len(frequencies), dtype=torch.float64))
+
+    def reset(self, batch: int, m: int) -> None:
+        rows = []
+        for i in range(batch):
+            gen = torch.Generator().manual_seed(int(self.seed) + 7919 * i + 1)
+            rows.append(
+                2 * math.pi * torch.rand(m, self.freqs.numel(), generator=gen, dtype=torch.float64)
+            )
+        self.phases = torch.stack(rows).to(self.freqs)
+
+    def active(self, t: float) -> bool:
+        return self.amplitude > 0 and t < self.t_off
+
+    def forward(self, t: float) -> Tensor:
+        amp = self.amplitude / math.sqrt(self.freqs.numel())
+        if self.decay:
+            amp *= math.exp(-t / self.decay)
+        return amp * torch.sin(self.phases + self.freqs * t).sum(-1)

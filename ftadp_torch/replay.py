@@ -1,0 +1,110 @@
+"""The critic's experience replay (concurrent learning, beyond the paper): a stack of
+recorded windows (Gamma and the applied inputs) kept by :class:`ReplayMixin` for
+:class:`~ftadp_torch.controller.FTADPController`, re-evaluated as off-policy IRL equations
+for the current actor (:meth:`ReplayMixin.replay_equations`), and the replay term of the
+critic's law (the gradient form or the least-squares form of :mod:`ftadp_torch.optim`)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .cost import quadratic, saturation_cost
+from .optim import critic_replay_ls_rate, critic_replay_rate
+from .sim.history import HistoryBuffer
+
+
+class ReplayMixin:
+    """The replay stack's methods; the state (``rp_*``, ``replay_*``) is set up by
+    :meth:`FTADPController.reset` and read here."""
+
+    def _replay_term(self, w: Tensor, group: dict) -> Tensor:
+        """The replay term's rate at the critic's weights ``w [B, l]`` (for
+        :meth:`CriticIRL.step`): the gradient form with the law's ``alpha_c``, or the
+        least-squares form with ``replay_gain``."""
+        if self.replay_solver == "least_squares":
+            return critic_replay_ls_rate(*self.rp_ls, w, self.replay_gain)
+        return critic_replay_rate(self.rp_phi, self.rp_target, w, group["lr"])
+
+    def _window(self, buf: HistoryBuffer) -> Tensor:
+        """The ring ``buf`` of ``M + 1`` points, oldest first, ``[M + 1, B, dim]``."""
+        return torch.roll(buf.values, shifts=-(buf.count % buf.capacity), dims=0)
+
+    def _record(self, delta_phi: Tensor, mask: Tensor | None) -> None:
+        """Put the window just closed (Gamma and the applied inputs) into the stack: into
+        the oldest slot (``replay_keep="recent"``), or, once the stack is full, into the
+        slot whose window had the smallest ``|Delta_phi|`` where this one's is larger
+        (``"largest"``: the stack keeps the most exciting windows, also after the
+        excitation has gone).  A frozen (diverged) robot records nothing."""
+        P, B = self.replay_size, self.batch
+        norm = (delta_phi * delta_phi).sum(-1)  # [B]
+        if self.replay_keep == "recent" or self.rp_count < P:
+            pick = torch.zeros(P, B, dtype=torch.bool, device=norm.device)
+            pick[self.rp_count % P] = True
+        else:
+            low, k = self.rp_norm.min(0)  # [B]
+            pick = torch.nn.functional.one_hot(k, P).T.bool() & (norm > low)
+        if mask is not None:
+            pick = pick & mask
+        self.rp_count += 1
+        g, u = self._window(self.gamma_buf), self._window(self.u_buf)
+        self.rp_gamma = torch.where(pick[:, None, :, None], g[None], self.rp_gamma)
+        self.rp_u = torch.where(pick[:, None, :, None], u[None], self.rp_u)
+        self.rp_norm = torch.where(pick, norm, self.rp_norm)
+
+    def replay_equations(self) -> tuple[Tensor, Tensor]:
+        r"""The IRL equations (63) of the recorded windows for the current actor ``mu``
+        (:meth:`actor_input`): along any trajectory, the value ``L`` of ``mu`` obeys
+        ``e^{-chi T} L(t) - L(t - T) = int e^{-chi(tau - t + T)} (-kappa r(Gamma, mu)
+        + (dL/dz) G_hat (u - mu)) dtau``, ``u`` the input that was applied, so
+        ``kappa I_j + w^T Delta_phi_j = 0`` for the weights ``w`` of ``mu``'s value with
+        ``kappa I_j = kappa sum_k c_k r(Gamma_{j,k}, mu_{j,k})`` (``c`` the window's
+        trapezoid weights) and ``Delta_phi_j = e^{-chi T} phi_c(Gamma_{j,M}) -
+        phi_c(Gamma_{j,0}) - Q_j``, ``Q_j`` the input term integrated with the input
+        held over each step as it was applied: on ``[t_k, t_{k+1}]`` the trapezoid of
+        ``(dphi_c/dz) G_hat (u_k - mu)`` at both ends with ``u_k`` (a trapezoid of the
+        point values would charge the step with ``u_{k+1}``, an ``O(dt)`` bias where the
+        applied input is not the actor's).  ``([P, B, l], [P, B])``, zeros for empty
+        slots."""
+        P, M, B, n = self.replay_size, self.window_steps, self.batch, self.n
+        K = P * (M + 1)
+        G = self.rp_gamma.reshape(K * B, 4 * n)
+        w_a = self.actor.weight.repeat(K, 1)
+        mu = self.actor_input(G, w_a)
+        z = G[:, :n]
+        r = quadratic(z, self.Q1) + saturation_cost(mu, self.eps, self.R)
+        if self.has_q2:
+            r = r + quadratic(G[:, 2 * n : 3 * n], self.Q2)
+        phi, J = self.critic.features_and_jacobian(G)
+        Jz = self.critic.z_jacobian(J)  # [KB, l, n]
+        if self.G_const is not None:
+            JG = torch.matmul(Jz, self.G_const)  # [KB, l, m]
+        else:
+            Gh = self.nominal.input_matrix(self.psi_buf.t_newest, z + G[:, n : 2 * n])
+            JG = torch.bmm(Jz, Gh)
+        lc, m = phi.shape[-1], self.m
+        phi, r = phi.reshape(P, M + 1, B, lc), r.reshape(P, M + 1, B)
+        JG, mu = JG.reshape(P, M + 1, B, lc, m), mu.reshape(P, M + 1, B, m)
+        u = self.rp_u[:, :M]  # [P, M, B, m]: held over each step
+        ends = torch.stack(
+            (
+                (JG[:, :M] @ (u - mu[:, :M]).unsqueeze(-1)).squeeze(-1),
+                (JG[:, 1:] @ (u - mu[:, 1:]).unsqueeze(-1)).squeeze(-1),
+            )
+        )  # [2, P, M, B, l]: at the step's start and end, with its input
+        disc = torch.exp(-self.chi * self.dt * torch.arange(M + 1, dtype=r.dtype, device=r.device))
+        q = 0.5 * self.dt * (torch.einsum("k,pkbl->pbl", disc[:M], ends[0])
+                             + torch.einsum("k,pkbl->pbl", disc[1:], ends[1]))  # fmt: skip
+        target = torch.einsum("k,pkb->pb", self.window_c.to(r), r) * self.kappa
+        dphi = phi[:, M] * self.discount_T - phi[:, 0] - q
+        filled = (self.rp_norm > 0).to(r.dtype)  # [P, B]
+        return dphi * filled.unsqueeze(-1), target * filled
+
+    def replay_rank(self) -> Tensor | None:
+        """How many directions of the critic's weights the replay stack excites, per robot
+        (``[B]``, float; None without replay): the eigenvalues of its Gram matrix above
+        ``replay_rcond`` times the largest (:func:`~ftadp_torch.optim.replay_least_squares`).  The
+        weights are identified where it equals the number of features."""
+        if not self.replay_size:
+            return None
+        return self.rp_rank.to(self.rp_phi.dtype)
