@@ -157,7 +157,22 @@ def _closure_loss(closure: Callable[[], Tensor] | None) -> Tensor | None:
         return closure()
 
 
-class CriticIRL(Optimizer):
+class _OneWeightLaw(Optimizer):
+    """A law on one ``[B, l]`` weight tensor: its parameter list is checked
+    (:func:`_one_weight`) and no second group can be added."""
+
+    def __init__(self, params: Iterable[Tensor], defaults: dict):
+        super().__init__(_one_weight(type(self).__name__, params), defaults)
+
+    def add_param_group(self, param_group: dict) -> None:
+        if self.param_groups:
+            raise ValueError(
+                f"{type(self).__name__} serves exactly one weight tensor; no second group"
+            )
+        super().add_param_group(param_group)
+
+
+class CriticIRL(_OneWeightLaw):
     r"""The critic's IRL law (52)/(65):
     ``w_c <- w_c + dt * (-lr Delta_phi z_B / (1 + Delta_phi^T Delta_phi)^2)``.
 
@@ -179,12 +194,7 @@ class CriticIRL(Optimizer):
 
     def __init__(self, params: Iterable[Tensor], lr: float, dt: float):
         defaults = dict(lr=_check("alpha_c", lr), dt=_check("dt", dt, strict=True))
-        super().__init__(_one_weight("CriticIRL", params), defaults)
-
-    def add_param_group(self, param_group: dict) -> None:
-        if self.param_groups:
-            raise ValueError("CriticIRL serves exactly one weight tensor; no second group")
-        super().add_param_group(param_group)
+        super().__init__(params, defaults)
 
     @torch.no_grad()
     def step(  # type: ignore[override]
@@ -220,7 +230,7 @@ class CriticIRL(Optimizer):
         return loss
 
 
-class ActorLaw(Optimizer):
+class ActorLaw(_OneWeightLaw):
     r"""The actor's law (68): ``w_a <- w_a + dt * (-lr (grad + eta w_a))``.
 
     ``lr`` is ``alpha_a``, ``eta >= 0`` the leakage.  It serves one weight tensor
@@ -239,12 +249,7 @@ class ActorLaw(Optimizer):
         defaults = dict(
             lr=_check("alpha_a", lr), dt=_check("dt", dt, strict=True), eta=_check("eta", eta)
         )
-        super().__init__(_one_weight("ActorLaw", params), defaults)
-
-    def add_param_group(self, param_group: dict) -> None:
-        if self.param_groups:
-            raise ValueError("ActorLaw serves exactly one weight tensor; no second group")
-        super().add_param_group(param_group)
+        super().__init__(params, defaults)
 
     @torch.no_grad()
     def step(  # type: ignore[override]
