@@ -64,6 +64,19 @@ class Run:
     x0: torch.Tensor
 
 
+def initial_states(t: DictConfig, n: int, batch: int, spread: float) -> torch.Tensor:
+    """The initial (constant-history) states of ``batch`` robots ``[batch, n]`` (float64):
+    ``trainer.x0`` (zeros if null) plus ``U(-spread, spread)`` per state, drawn from a
+    generator seeded with ``trainer.seed`` (``t``: the trainer's config)."""
+    gen = torch.Generator().manual_seed(int(t.seed))
+    base = (
+        torch.zeros(n, dtype=torch.float64)
+        if t.x0 is None
+        else torch.tensor(list(t.x0), dtype=torch.float64)
+    )
+    return base + (2 * torch.rand(batch, n, generator=gen, dtype=torch.float64) - 1) * spread
+
+
 def build(cfg: DictConfig) -> Run:
     """Plant, reference, bases, critic, actor, laws and controller from a validated config."""
     t, c = cfg.trainer, cfg.controller
@@ -92,14 +105,7 @@ def build(cfg: DictConfig) -> Run:
         )
     plant.to(device=device, dtype=dtype)
     ctrl.to(device=device, dtype=dtype)
-    gen = torch.Generator().manual_seed(int(t.seed))
-    base = (
-        torch.zeros(n, dtype=torch.float64)
-        if t.x0 is None
-        else torch.tensor(list(t.x0), dtype=torch.float64)
-    )
-    spread = (2 * torch.rand(B, n, generator=gen, dtype=torch.float64) - 1) * t.x0_spread
-    x0 = (base + spread).to(device=device, dtype=dtype)
+    x0 = initial_states(t, n, B, float(t.x0_spread)).to(device=device, dtype=dtype)
     sim = Simulator(plant, t.dt, method=t.method, history=x0, controller=ctrl)
     return Run(plant, ctrl, sim, n_steps(t.t_final, t.dt), x0)
 

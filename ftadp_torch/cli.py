@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import os
 import sys
 import traceback
 
@@ -116,6 +117,22 @@ def main() -> None:
         return objective_value(metrics, objective)
 
     _main()
+    if not any(a in ("-m", "--multirun") for a in sys.argv[1:]):
+        _exit_now()
+
+
+def _exit_now() -> None:
+    """End a finished single run's process at once: its files are closed (every output
+    is written, fsynced and closed by the run itself), the logs flushed here; the
+    interpreter's teardown of torch's compiler state after a compiled run costs about
+    1.3 s on a 2-core CPU and saves nothing.  Not in a multirun, whose launcher may
+    still have workers to stop."""
+    import logging
+
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def optimum_main() -> None:

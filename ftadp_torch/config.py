@@ -148,6 +148,12 @@ def validate(
         raise ConfigError(
             "trainer.objective", t.objective, f"must be one of {', '.join(OBJECTIVES)}"
         )
+    if isinstance(t.compile_min_steps, bool) or not isinstance(t.compile_min_steps, int) or (
+        t.compile_min_steps < 0
+    ):
+        raise ConfigError(
+            "trainer.compile_min_steps", t.compile_min_steps, "must be an integer >= 0 (steps)"
+        )
     if t.compile_chunk < 1:
         raise ConfigError("trainer.compile_chunk", t.compile_chunk, "must be an integer >= 1")
     events = math.gcd(t.record_every, t.log_every, t.checkpoint_every or t.record_every)

@@ -85,6 +85,7 @@ import torch
 from torch import Tensor
 
 from .bases import PolynomialBasis
+from .compile_cache import warm_start
 from .compile_fixes import (
     STACK_OPTIONS,
     loop_buffers_dropped,
@@ -129,9 +130,10 @@ def _compiling(loop: bool = False):
     (:func:`~ftadp_torch.compile_fixes.loop_buffers_dropped`); for the CPU loop of steps
     (``loop``, compiled with :data:`~ftadp_torch.compile_fixes.STACK_OPTIONS`) its
     temporaries go in stack arrays
-    (:func:`~ftadp_torch.compile_fixes.loop_buffers_on_stack`)."""
+    (:func:`~ftadp_torch.compile_fixes.loop_buffers_on_stack`); a warm cache loads without
+    the per-process probes and re-tracing (:func:`~ftadp_torch.compile_cache.warm_start`)."""
     stack = loop_buffers_on_stack() if loop else contextlib.nullcontext()
-    with warnings.catch_warnings(), loop_buffers_dropped(), stack:
+    with warnings.catch_warnings(), loop_buffers_dropped(), stack, warm_start():
         warnings.filterwarnings("ignore", message=".*_prims_common.check", category=FutureWarning)
         yield
 
@@ -838,7 +840,8 @@ class FusedLoop:
         t = c.to(x.dtype) * self.dt + self.t_start
         xd = [off[i] + amp[i] * torch.sin(ph[i] + fr * t) for i in range(nz)]  # 0-d each
         err = torch.sqrt(_rowsum([(x[i] - xd[i]) * (x[i] - xd[i]) for i in range(nz)]))
-        s = torch.where(c % every == 0, c // every, err_s.shape[0] - 1).reshape(1)
+        K = err_s.shape[0] - 1  # (the slots of a run's recorder never wrap: see _check_rec)
+        s = torch.where(c % every == 0, (c // every) % K, K).reshape(1)
         R = x_s.shape[1]
         for buf, v in (
             (err_s, err),
@@ -1126,13 +1129,40 @@ class FusedLoop:
         if ctrl.learn_actor:
             last["z_u"] = z_u
         ctrl.last.update(last)
-        if rec is not None:  # the samples' times (host) and the recorder's count
+        if rec is not None and not rec.wraps:  # the samples' times (host), the count
             times = [sim.t_start + (j * rec.every) * sim.dt for j in rec.slots(n0, sim.n)]
             if times:
                 s0 = n0 // rec.every + 1
                 rec.data["t"][s0 : s0 + len(times)] = torch.tensor(times, dtype=torch.float64)
             rec.k = sim.n // rec.every + 1
         return u
+
+    @torch.no_grad()
+    def restart(self, x0: Tensor) -> None:
+        """Start the run again at ``t_start`` from the constant history ``x0 [B, n]`` (the
+        controlled states; the plant's initial auxiliary states and a zero input), the
+        weights and the learning mask as they are: the simulator and controller are then
+        what a new run of the same configuration would be, in the same tensors, so the
+        compiled graphs go on without a recompilation.  The rings are zeroed in place, as
+        a new run's are."""
+        sim, ctrl = self.sim, self.ctrl
+        x, n = sim.x, ctrl.n
+        if tuple(x0.shape) != (x.shape[0], n):
+            raise ValueError(f"x0 must be [{x.shape[0]}, {n}], got {list(x0.shape)}")
+        x0 = x0.to(dtype=x.dtype, device=x.device)
+        aux = sim.system.initial_aux(x.shape[0], x.dtype, x.device)
+        sim.x = torch.cat((x0, aux), dim=-1)
+        sim.u = sim.system.zero_input(x.shape[0], x.dtype, x.device)
+        for buf in (sim.buffer, ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf):
+            buf.count = 0
+            for ring in (buf.values, buf.rates):
+                if ring is not None:
+                    ring.zero_()
+        sim.n = ctrl.count = 0
+        self.hist0.copy_(x0)  # (the simulator's constant history: the same tensor)
+        self.hist0_rows.copy_(x0.reshape(self.hist0_rows.shape[::-1]).T)
+        ctrl.last.clear()
+        self._n_host = -1
 
     # ----------------------------------------------------------------- samples
     def _check_rec(self, rec: Recorder, k: int) -> None:
@@ -1142,6 +1172,8 @@ class FusedLoop:
                 f"the recorder holds {rec.B} robots of {rec.dtype} on {rec.device}; "
                 f"this run has {B} of {self.sim.x.dtype} on {self.sim.x.device}"
             )
+        if rec.wraps:  # a scratch recorder: any step count
+            return
         if rec.k != n // rec.every + 1:
             raise ValueError(
                 f"the recorder has {rec.k} samples; after {n} steps, every {rec.every}, "
@@ -1165,7 +1197,8 @@ class FusedLoop:
         sim, ctrl = self.sim, self.ctrl
         t = sim.t_start + c * sim.dt
         w = (ctrl.critic.weight, ctrl.actor.weight)
-        rec.write(c // rec.every, t, x, ctrl.reference(t), u, *w, ctrl.n)
+        slot = c // rec.every
+        rec.write(slot % rec.K if rec.wraps else slot, t, x, ctrl.reference(t), u, *w, ctrl.n)
 
     def _advance_in_pieces(self, k: int, energy, max_u, rec: Recorder):
         """``k`` steps in pieces that end on the recorder's samples, each recorded after
@@ -1177,7 +1210,7 @@ class FusedLoop:
             u = self.advance(c - sim.n, energy, max_u)
             if c % e == 0:
                 self._write_sample(rec, c, sim.x, u)
-                rec.k = c // e + 1
+                rec.k = rec.k if rec.wraps else c // e + 1
         return u
 
     def _advance_batch(self, k: int, mask: Tensor, energy, max_u) -> tuple:

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 
@@ -14,7 +15,18 @@ def subplots(*args, figsize=(7, 3), **kwargs):
     switch (a notebook's backend is left alone) and no figure registry to close; a
     figure is freed when its last reference goes."""
     fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)  # (its renderer keeps the last drawing: figure_image)
     return fig, fig.subplots(*args, **kwargs)
+
+
+def figure_image(fig: Figure) -> np.ndarray:
+    """The figure's pixels as last drawn (by ``savefig``; drawn now if never), ``[H, W, 3]``
+    uint8: what TensorBoard's ``add_figure`` would draw again."""
+    canvas = fig.canvas
+    if not isinstance(canvas, FigureCanvasAgg) or getattr(canvas, "renderer", None) is None:
+        canvas = FigureCanvasAgg(fig)
+        canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 def desired_path(t: np.ndarray, xd: np.ndarray, phi0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

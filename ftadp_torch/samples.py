@@ -28,7 +28,13 @@ class Recorder:
     """Decimated samples (every ``every`` steps) kept on the run's device: the tracking
     error norm of every robot and the full detail of the first ``R`` robots.  ``k`` is
     the number of slots written (the next slot); slot ``k`` holds step ``k * every``;
-    ``data`` holds the series, ``K + 1`` rows each (the last: scratch)."""
+    ``data`` holds the series, ``K + 1`` rows each (the last: scratch).
+
+    ``wraps``: a scratch recorder of the same shapes as a run's (:meth:`scratch_like`),
+    whose slots wrap around (step count ``c`` to slot ``(c // every) % K``) and whose
+    times and count are not kept: it lets a caller run the compiled loop graph that a run
+    compiled with its recorder past that recorder's last slot (the value check does), its
+    samples never read."""
 
     every: int
     K: int
@@ -43,6 +49,7 @@ class Recorder:
     device: torch.device
     k: int = 0
     data: dict = field(default_factory=dict)
+    wraps: bool = False
 
     def __post_init__(self) -> None:
         # one row more than the slots: row K is scratch, which the compiled loop writes
@@ -87,6 +94,13 @@ class Recorder:
         d["u"][k] = u[:R]
         d["w_c"][k] = w_c[:R]
         d["w_a"][k] = w_a[:R]
+
+    def scratch_like(self) -> Recorder:
+        """A recorder of the same shapes, dtype and device whose slots wrap (``wraps``)."""
+        return Recorder(
+            self.every, self.K, self.B, self.R, self.N, self.n, self.m, self.lc, self.la,
+            self.dtype, self.device, wraps=True,
+        )  # fmt: skip
 
     def slots(self, steps_before: int, steps_after: int) -> range:
         """The slots whose step counts lie in ``(steps_before, steps_after]``."""

@@ -153,6 +153,7 @@ class TrainerConfig:
     x0_spread: float = 0.0  # half-width of U(-s, s) added per robot
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
+    compile_min_steps: int = 30000  # auto compiles from this many steps (run + value check)
     compile_chunk: int = 5  # steps per compiled graph (backend=compiled)
     compile_fixes: bool = True  # the compiler workarounds of compile_fixes.py (verified torch)
     shards: int | None = None  # blocks of robots on the torch threads (compiled, CPU)

@@ -30,7 +30,7 @@ from .run_metrics import (
     weights_of,
 )
 from .samples import Recorder
-from .sim import Simulator
+from .sim import Simulator, n_steps
 from .tblog import log_step, make_logger, write_hparams_end, write_hparams_start
 from .value_check import value_check
 
@@ -128,7 +128,7 @@ def _train(cfg: DictConfig) -> dict:
             ctrl.diverged_mask = ~torch.isfinite(diverged_at).to(device)
     else:
         rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
-    fused, backend = _backend(cfg, sim)  # (a config error here: before the run starts)
+    fused, backend = _backend(cfg, sim, run.steps - start)  # (a config error: before the run)
     logger = make_logger(cfg, run_dir, start)
     if logger is not None and start == 0:
         write_hparams_start(logger, cfg)
@@ -147,6 +147,8 @@ def _train(cfg: DictConfig) -> dict:
         dynamic_ncols=True,
         mininterval=0.5,
         file=sys.stderr,
+        # what the loop is doing: the compiled one says so while its first call compiles
+        desc="compiling" if backend == "compiled" else backend,
     )
     dt, log_every, rec_every = t_cfg.dt, t_cfg.log_every, t_cfg.record_every
     ck_every = t_cfg.checkpoint_every
@@ -170,9 +172,13 @@ def _train(cfg: DictConfig) -> dict:
             else:
                 c = min(chunk - step % chunk, run.steps - step)
                 t_c = time.perf_counter()
+                if loop_t0 is None and backend == "compiled":
+                    bar.refresh()  # "compiling", shown before the call that compiles
                 u = fused.advance(c, acc, max_u, rec)
                 if loop_t0 is None:
                     compile_s = time.perf_counter() - t_c
+                    if backend == "compiled":
+                        bar.set_description_str(f"compiled ({compile_s:.1f} s to compile)")
                 k = step + c
             if loop_t0 is None:
                 loop_t0 = time.perf_counter()  # the first step/chunk (warm-up) is not timed
@@ -236,7 +242,7 @@ def _train(cfg: DictConfig) -> dict:
         state_units=np.array(plant.state_units),
     )
     if status in ("ok", "partially_diverged"):
-        metrics.update(value_check(cfg, ctrl, build))
+        metrics.update(value_check(cfg, ctrl, build, fused, rec))
         metrics.update(optimum_metrics(cfg, run, metrics))
         metrics["status"] = status = judge(cfg, metrics, rec, status)
     metrics["backend"] = backend
@@ -246,14 +252,14 @@ def _train(cfg: DictConfig) -> dict:
     metrics["warmup_s"] = compile_s  # the first chunk (the compilation with backend=compiled)
     save_json(run_dir / "metrics.json", metrics)
     if t_cfg.figures and rec.k > 1:
-        from .plots import save_figures
+        from .plots import figure_image, save_figures
 
         figs = save_figures(
             run_dir, traj, plant.state_names, plant.state_units, cfg.controller.eps, metrics
         )
-        if logger is not None:
+        if logger is not None:  # the pixels the PNG was drawn from (not drawn again)
             for name, fig in figs.items():
-                logger.add_figure(f"figures/{name}", fig, k_done, close=False)
+                logger.add_image(f"figures/{name}", figure_image(fig), k_done, dataformats="HWC")
     if logger is not None:
         write_hparams_end(logger, metrics, k_done)
         logger.flush()
@@ -270,10 +276,11 @@ def _train(cfg: DictConfig) -> dict:
     return metrics
 
 
-def _backend(cfg: DictConfig, sim: Simulator):
+def _backend(cfg: DictConfig, sim: Simulator, steps: int):
     """``(FusedLoop or None, the backend used)`` for ``trainer.backend``: ``auto`` takes the
-    fused loop where it supports the run (:meth:`FusedLoop.supports`), else the eager one;
-    ``fused``/``compiled`` on a run it does not support is a config error with the reason."""
+    fused loop where it supports the run (:meth:`FusedLoop.supports`), compiled where that
+    pays (:func:`_compile_pays`), else the eager one; ``fused``/``compiled`` on a run it
+    does not support is a config error with the reason."""
     from .fused import FusedLoop
 
     want = cfg.trainer.backend
@@ -284,7 +291,7 @@ def _backend(cfg: DictConfig, sim: Simulator):
         if want == "auto":
             return None, "eager"
         raise ConfigError("trainer.backend", want, f"not for this run: {why}; use eager or auto")
-    compiled = want == "compiled"
+    compiled = want == "compiled" or (want == "auto" and _compile_pays(cfg, sim, steps))
     shards = cfg.trainer.get("shards")
     t = cfg.trainer
     try:
@@ -301,6 +308,26 @@ def _backend(cfg: DictConfig, sim: Simulator):
             raise
         raise ConfigError("trainer.shards", shards, str(e)) from None
     return fused, "compiled" if fused.compile else "fused"  # (no compiler here: fused)
+
+
+def _compile_pays(cfg: DictConfig, sim: Simulator, steps: int) -> bool:
+    """Whether ``backend=auto`` compiles: on a CPU with a C++ compiler, where the steps
+    that would run eagerly (the run's ``steps`` and, where it runs, the value check's
+    horizon, which then runs on the run's compiled graph) reach
+    ``trainer.compile_min_steps``.  The default, 30000 steps (about 25 s of the eager
+    fused step of one robot on a 2-core CPU, as long as a compilation on a cold cache
+    there), compiles the default run (15000 + 30000), whose first run on a cold cache
+    then costs what the eager one does and later runs a fraction of it."""
+    from .toolchain import compiler_missing
+
+    t = cfg.trainer
+    if sim.x.device.type != "cpu" or compiler_missing("cpu") is not None:
+        return False
+    vc = t.value_check
+    check = 0
+    if int(vc.samples) > 0 and getattr(sim.controller, "critic", None) is not None:
+        check = n_steps(float(vc.horizon), float(t.dt))
+    return steps + check >= int(t.compile_min_steps)
 
 
 def _elapsed(t0: float | None) -> float:

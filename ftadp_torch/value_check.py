@@ -17,6 +17,14 @@ error there enters the Monte Carlo value at a twentieth).  Then
 
 ``value_error = |V_hat - V_mc| / |V_mc|`` over the ``M`` samples (Euclidean norms),
 ``V_hat = L_hat(Gamma(0)) / kappa``.
+
+Where the run stepped on the compiled loop, the check runs on that loop itself
+(:meth:`~ftadp_torch.fused.FusedLoop.restart` from each batch of initial states, every
+weight set to robot 0's and the learning masked off, a scratch recorder of the run's
+shapes): the graph the run compiled, no second compilation, the same equations; the run's
+tensors are the check's afterwards (the run has been saved and measured before).
+Elsewhere it builds a run of ``M`` robots with learning off and steps it on the fused
+loop's eager step (or the generic one).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .metrics import add_step_cost
+from .samples import Recorder
 from .sim import n_steps
 
 
@@ -48,14 +57,23 @@ def frozen_config(cfg: DictConfig, samples: int, horizon: float, spread: float) 
     return c
 
 
-def value_check(cfg: DictConfig, controller, build: Callable) -> dict:
+def value_check(
+    cfg: DictConfig, controller, build: Callable, loop=None, rec: Recorder | None = None
+) -> dict:
     """``value_error`` and its parts (see the module docstring) for a finished run whose
     controller is ``controller``; ``build`` makes a run from a config
-    (:func:`ftadp_torch.build.build`).  Returns ``{}`` where the check is off
-    (``trainer.value_check.samples = 0``) or the controller does not learn."""
+    (:func:`ftadp_torch.build.build`); ``loop`` and ``rec``: the run's
+    :class:`~ftadp_torch.fused.FusedLoop` and recorder, if it had them (a compiled loop is
+    reused).  Returns ``{}`` where the check is off (``trainer.value_check.samples = 0``)
+    or the controller does not learn."""
     vc = cfg.trainer.value_check
     if int(vc.samples) == 0 or getattr(controller, "critic", None) is None:
         return {}
+    steps = n_steps(float(vc.horizon), float(cfg.trainer.dt))
+    if steps < 2:
+        return {}
+    if loop is not None and loop.compile and loop.ctrl is controller:
+        return _report(vc, *_on_the_run_loop(cfg, loop, rec, steps), "compiled")
     from .fused import FusedLoop
 
     c = frozen_config(cfg, int(vc.samples), float(vc.horizon), float(vc.spread))
@@ -65,9 +83,6 @@ def value_check(cfg: DictConfig, controller, build: Callable) -> dict:
         for mine, theirs in ((ctrl.critic, controller.critic), (ctrl.actor, controller.actor)):
             mine.weight.copy_(theirs.weight[:1].expand_as(mine.weight))
             mine.basis.load_state_dict(theirs.basis.state_dict())
-    steps = n_steps(float(vc.horizon), float(cfg.trainer.dt))
-    if steps < 2:
-        return {}
     dt, chi, kappa = sim.dt, float(ctrl.chi), float(ctrl.kappa)
     acc = torch.zeros(2, sim.batch, dtype=sim.x.dtype, device=sim.x.device)
     fused = None if FusedLoop.supports(sim) else FusedLoop(sim)
@@ -91,6 +106,48 @@ def value_check(cfg: DictConfig, controller, build: Callable) -> dict:
         tail = math.exp(-chi * t_end) * ctrl.last["value"] / kappa
     v_mc = (acc[1] + tail).double().cpu()
     v_hat = (v0 / kappa).double().cpu()
+    return _report(vc, v_hat, v_mc, tail.double().cpu(), "fused" if fused is not None else "eager")
+
+
+def _on_the_run_loop(cfg: DictConfig, loop, rec: Recorder | None, steps: int) -> tuple:
+    """``(V_hat, V_mc, tail)`` of the ``M`` samples (``[M]`` each, float64) on the run's
+    own compiled loop (see the module docstring): ``ceil(M / B)`` restarts of its ``B``
+    robots, the last one's spare robots on copies of the last sample."""
+    from .build import initial_states
+
+    vc, ctrl, sim = cfg.trainer.value_check, loop.ctrl, loop.sim
+    M, B, x = int(vc.samples), sim.batch, sim.x
+    x0s = initial_states(cfg.trainer, ctrl.n, M, float(vc.spread))
+    dt, chi, kappa = sim.dt, float(ctrl.chi), float(ctrl.kappa)
+    acc = torch.zeros(2, B, dtype=x.dtype, device=x.device)
+    max_u = torch.zeros(B, dtype=x.dtype, device=x.device)
+    scratch = None if rec is None else rec.scratch_like()
+    t_end = (steps - 1) * dt
+    with torch.no_grad():
+        for w in (ctrl.critic.weight, ctrl.actor.weight):
+            w.copy_(w[:1].expand_as(w).clone())
+        ctrl.diverged_mask = torch.zeros(B, dtype=torch.bool, device=x.device)
+        out: list[list[torch.Tensor]] = [[], [], []]
+        for i in range(0, M, B):
+            part = x0s[i : i + B]
+            part = torch.cat((part, part[-1:].expand(B - part.shape[0], -1)))
+            loop.restart(part)
+            acc.zero_()
+            # the same calls as the run's (accumulators and recorder given: one graph)
+            loop.advance(1, acc, max_u, scratch)
+            v0 = ctrl.last["value"].clone()
+            loop.advance(steps - 2, acc, max_u, scratch)
+            cost = acc[1].clone()  # the integral stops at t_{N-1}
+            loop.advance(1, acc, max_u, scratch)
+            tail = math.exp(-chi * t_end) * ctrl.last["value"] / kappa
+            take = min(B, M - i)
+            for o, v in zip(out, (v0 / kappa, cost + tail, tail)):
+                o.append(v[:take].double().cpu())
+    v_hat, v_mc, tail = (torch.cat(o) for o in out)
+    return v_hat, v_mc, tail
+
+
+def _report(vc, v_hat: torch.Tensor, v_mc: torch.Tensor, tail: torch.Tensor, backend: str) -> dict:
     finite = bool(torch.isfinite(v_mc).all() and torch.isfinite(v_hat).all())
     err = float((v_hat - v_mc).norm() / v_mc.norm()) if finite else None
     return {
@@ -101,8 +158,8 @@ def value_check(cfg: DictConfig, controller, build: Callable) -> dict:
             "spread": float(vc.spread),
             "critic_value": _finite_or_none(v_hat),
             "monte_carlo_value": _finite_or_none(v_mc),
-            "tail_fraction": float((tail.double().cpu() / v_mc).abs().mean()) if finite else None,
-            "backend": "fused" if fused is not None else "eager",
+            "tail_fraction": float((tail / v_mc).abs().mean()) if finite else None,
+            "backend": backend,
         },
     }
 

@@ -560,7 +560,7 @@ def test_trainer_blocks_follow_its_calls(two_threads):
     for ck, shards in ((0, 4), (30, 2)):
         t = {"backend": "compiled", "compile_chunk": 5, "shards": None, "log_every": 100}
         cfg = OmegaConf.create({"trainer": {**t, "checkpoint_every": ck}})
-        fused, backend = _backend(cfg, sim)
+        fused, backend = _backend(cfg, sim, 100)
         assert backend == "compiled" and (fused.shards, fused.workers) == (shards, 2)
 
 
@@ -734,3 +734,87 @@ def test_changed_rates_need_no_recompilation(layout):
             fused.advance(50)
     assert torch.equal(fused.hyper, torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64))
     assert_same_run(a, b, 1e-10)
+
+
+def test_restart_is_a_new_run():
+    """``FusedLoop.restart(x0)`` after 700 steps (past the delay and the critic's window:
+    every ring full of the first run) leaves a run that steps as a new one from ``x0``
+    with the weights it has: the next 600 steps equal a new run's (built with those
+    weights) bit for bit, state, weights, accumulators and outputs."""
+    a, _ = _pair(batch=2)
+    fa = FusedLoop(a)
+    fa.advance(700)
+    x1 = torch.rand(2, 2, generator=torch.Generator().manual_seed(3)) * 0.4
+    plant, ctrl = wmr_controller(batch=2, delay=0.5)
+    b = Simulator(plant, 1e-3, history=x1.clone(), controller=ctrl)
+    with torch.no_grad():
+        for mine, theirs in ((ctrl.critic, a.controller.critic), (ctrl.actor, a.controller.actor)):
+            mine.weight.copy_(theirs.weight)
+    fa.restart(x1)
+    assert a.n == a.controller.count == 0 and torch.equal(a.x, b.x)
+    fb = FusedLoop(b)
+    accs = [torch.zeros(2, 2, dtype=torch.float64) for _ in range(2)]
+    for f, acc in zip((fa, fb), accs):
+        f.advance(600, acc, torch.zeros(2, dtype=torch.float64))
+    assert torch.equal(a.x, b.x) and torch.equal(accs[0], accs[1])
+    for w, v in ((a.controller.critic, ctrl.critic), (a.controller.actor, ctrl.actor)):
+        assert torch.equal(w.weight, v.weight)
+    for key in ("u", "z", "r", "z_B", "z_u", "value"):
+        assert torch.equal(a.controller.last[key], ctrl.last[key]), key
+    with pytest.raises(ValueError, match=r"x0 must be \[2, 2\]"):
+        fa.restart(torch.zeros(3, 2))
+
+
+def _trainer_run(overrides: list[str]):
+    """A run built as ``ftadp-train`` builds it, its recorder and accumulators."""
+    from hydra import compose, initialize_config_module
+
+    from ftadp_torch.build import build
+    from ftadp_torch.config import validate
+    from ftadp_torch.train import weights_of
+
+    with initialize_config_module("ftadp_torch.conf", version_base=None):
+        cfg = validate(compose("config", overrides=overrides))
+    run = build(cfg)
+    sim, c = run.sim, run.controller
+    B, (N, n, m) = sim.batch, (sim.x.shape[1], c.n, c.m)
+    rec = Recorder(10, run.steps // 10 + 1, B, 1, N, n, m,
+                   *(w.shape[1] for w in weights_of(c, sim.x)), sim.x.dtype, sim.x.device)  # fmt: skip
+    rec.record(sim.t, sim.x, c.reference(sim.t), sim.u, *weights_of(c, sim.x), n)
+    return cfg, run, rec
+
+
+@pytest.mark.compiler
+@needs_loop
+@pytest.mark.filterwarnings("error:the compiled loop of steps failed")
+def test_value_check_runs_on_the_runs_compiled_graph():
+    """On a compiled run the value check steps the run's own graph: 3 samples on 2
+    robots (two restarts, one robot spare), a horizon of 500 steps past the run's 200
+    (the scratch recorder's slots wrap), and no graph compiled for it; its values equal
+    those of the eager check of 3 robots (b = 1: no chattering band) to 1e-9."""
+    from torch._dynamo.utils import counters
+
+    from ftadp_torch.build import build
+    from ftadp_torch.value_check import value_check
+
+    overrides = ["trainer.t_final=0.2", "trainer.batch_size=2", "trainer.x0_spread=0.1",
+                 "controller.b=1.0", "trainer.value_check.samples=3",
+                 "trainer.value_check.horizon=0.5"]  # fmt: skip
+    cfg, run, rec = _trainer_run(overrides)
+    loop = FusedLoop(run.sim, compile=True)
+    acc, max_u = torch.zeros(2, 2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+    for _ in range(2):
+        loop.advance(100, acc, max_u, rec)
+    w0 = [w.weight[:1].clone() for w in (run.controller.critic, run.controller.actor)]
+    graphs = counters["stats"]["unique_graphs"]
+    got = value_check(cfg, run.controller, build, loop, rec)
+    assert counters["stats"]["unique_graphs"] == graphs  # no compilation for the check
+    assert got["value_check"]["backend"] == "compiled"
+    for w, w_0 in zip((run.controller.critic, run.controller.actor), w0):  # robot 0's, frozen
+        assert torch.equal(w.weight, w_0.expand_as(w.weight))
+    ref = value_check(cfg, run.controller, build)  # a new run of 3 robots, eager steps
+    assert ref["value_check"]["backend"] == "fused"
+    for key in ("critic_value", "monte_carlo_value"):
+        a, b = got["value_check"][key], ref["value_check"][key]
+        assert len(a) == 3 and a == pytest.approx(b, rel=1e-9), key
+    assert got["value_error"] == pytest.approx(ref["value_error"], rel=1e-9)

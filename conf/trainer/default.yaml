@@ -12,7 +12,8 @@ resume: null         # a run directory to continue
 x0: null             # initial controlled state, null = zeros (units of the plant)
 x0_spread: 0.0       # each robot adds U(-s, s) per state
 num_threads: null     # torch threads; null = 1 below 256 robots
-backend: auto         # auto (fused where supported) | eager | fused | compiled
+backend: auto         # auto (compiled where it pays, else fused where supported, else eager) | eager | fused | compiled
+compile_min_steps: 30000  # auto compiles (cpu, a C++ compiler) from this many steps of the run and its value check (~a cold compilation's time in eager steps)
 compile_fixes: true   # the workarounds of ftadp_torch/compile_fixes.py (on a verified torch; also FTADP_COMPILE_FIXES=0)
 compile_chunk: 5      # steps per torch.compile graph of the batch layout (backend=compiled on a GPU, under 16 robots; cached)
 shards: null          # blocks of robots (compiled, cpu), run by the torch threads at a time; null = a worker per thread from 64 robots each, blocks of <= 256
