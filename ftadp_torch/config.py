@@ -148,8 +148,10 @@ def validate(
         raise ConfigError(
             "trainer.objective", t.objective, f"must be one of {', '.join(OBJECTIVES)}"
         )
-    if isinstance(t.compile_min_steps, bool) or not isinstance(t.compile_min_steps, int) or (
-        t.compile_min_steps < 0
+    if (
+        isinstance(t.compile_min_steps, bool)
+        or not isinstance(t.compile_min_steps, int)
+        or (t.compile_min_steps < 0)
     ):
         raise ConfigError(
             "trainer.compile_min_steps", t.compile_min_steps, "must be an integer >= 0 (steps)"

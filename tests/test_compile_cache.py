@@ -119,4 +119,5 @@ def test_a_new_process_loads_the_loop_graph_without_retracing(tmp_path):
     for i in range(20):
         x.mul_(0.5).add_(torch.sin(x) + i)
     for got in (first, second, plain):
-        torch.testing.assert_close(torch.tensor(got["x"], dtype=torch.float64), x, rtol=1e-14, atol=0)
+        got_x = torch.tensor(got["x"], dtype=torch.float64)
+        torch.testing.assert_close(got_x, x, rtol=1e-14, atol=0)

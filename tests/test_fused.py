@@ -576,12 +576,18 @@ def test_trainer_compiled_rows_record_inside_the_loop(tmp_path):
     common = ["trainer.t_final=0.1", "trainer.batch_size=16", "logger=none", "trainer.log_every=50"]
     common += ["trainer.figures=false", "trainer.x0_spread=0.1", "controller.b=1.0"]
     common += ["trainer.num_threads=1"]
-    traj, met = {}, {}
+    traj, met, bar = {}, {}, {}
     for backend in ("eager", "compiled"):
-        ftadp_train(tmp_path / backend, f"trainer.backend={backend}", *common)
+        proc = ftadp_train(
+            tmp_path / backend, f"trainer.backend={backend}", *common, "trainer.progress=true"
+        )
         traj[backend] = np.load(tmp_path / backend / "trajectory.npz")
         met[backend] = read_metrics(tmp_path / backend)
+        bar[backend] = proc.stderr
     assert met["compiled"]["layout"] == "rows" and met["compiled"]["shards"] == 1
+    # the progress bar says what the loop does: compiling, then compiled; or eager
+    assert "compiling:" in bar["compiled"] and "compiled (" in bar["compiled"]
+    assert "eager:" in bar["eager"] and "compil" not in bar["eager"]
     a, b = traj["eager"], traj["compiled"]
     assert a["t"].shape == b["t"].shape == (11,) and np.array_equal(a["t"], b["t"])
     for key in ("err", "x", "xd", "u", "w_c", "w_a"):
@@ -778,8 +784,8 @@ def _trainer_run(overrides: list[str]):
     run = build(cfg)
     sim, c = run.sim, run.controller
     B, (N, n, m) = sim.batch, (sim.x.shape[1], c.n, c.m)
-    rec = Recorder(10, run.steps // 10 + 1, B, 1, N, n, m,
-                   *(w.shape[1] for w in weights_of(c, sim.x)), sim.x.dtype, sim.x.device)  # fmt: skip
+    ls = [w.shape[1] for w in weights_of(c, sim.x)]
+    rec = Recorder(10, run.steps // 10 + 1, B, 1, N, n, m, *ls, sim.x.dtype, sim.x.device)
     rec.record(sim.t, sim.x, c.reference(sim.t), sim.u, *weights_of(c, sim.x), n)
     return cfg, run, rec
 

@@ -151,6 +151,7 @@ def test_slurm_launcher_config_composes():
         ("trainer.device=cuda:7", "trainer.device"),
         ("controller.R=[[1,0.5],[0.5,1]]", "controller.R"),
         ("+controller.bogus=1", "controller"),
+        ("trainer.compile_min_steps=-1", "trainer.compile_min_steps"),
     ],
 )
 def test_bad_value_is_one_line_exit_2(tmp_path, override, key):
@@ -675,3 +676,52 @@ def test_a_float32_run_keeps_u_below_eps_and_follows_the_float64_run(tmp_path):
     assert np.abs(w32 - w64).max() < 1e-4
     traj = np.load(tmp_path / "float32" / "trajectory.npz")
     assert traj["x"].dtype == np.float32
+
+
+def test_auto_compiles_where_the_steps_pay_for_it():
+    """``backend=auto`` compiles (on a CPU with a compiler) where the run's steps and its
+    value check's reach ``trainer.compile_min_steps``: the default run (15000 + 30000
+    steps) does, the same run without its value check (15000) does not, and neither does
+    a run the fused loop cannot take."""
+    from ftadp_torch.toolchain import compiler_missing
+    from ftadp_torch.train import _backend, _compile_pays
+
+    have = compiler_missing("cpu") is None
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = validate(compose("config"))
+    run = build(cfg)
+    assert _compile_pays(cfg, run.sim, run.steps) is have
+    assert _compile_pays(cfg, run.sim, 30000 - 30000) is have  # the check alone: 30000
+    cfg.trainer.value_check.samples = 0
+    assert _compile_pays(cfg, run.sim, run.steps) is False
+    cfg.trainer.compile_min_steps = 15000
+    assert _compile_pays(cfg, run.sim, run.steps) is have
+    assert _compile_pays(cfg, run.sim, run.steps - 1) is False
+    cfg.controller.probing.amplitude = 0.5  # not for the fused loop: eager, whatever the steps
+    probing = build(validate(cfg))
+    assert _backend(cfg, probing.sim, probing.steps) == (None, "eager")
+
+
+def test_figure_image_is_the_saved_drawing(tmp_path):
+    """The pixels TensorBoard gets are those of the saved PNG's drawing (not drawn again),
+    equal to a new drawing at the same resolution; a figure never drawn is drawn."""
+    import numpy as np
+
+    from ftadp_torch.plots import figure_image, subplots
+
+    def figure():
+        fig, ax = subplots(figsize=(3, 2))
+        ax.plot([0, 1, 2], [0, 1, 4], label="x")
+        ax.legend()
+        return fig
+
+    fig = figure()
+    fig.savefig(tmp_path / "a.png", dpi=110)
+    img = figure_image(fig)
+    assert img.shape == (220, 330, 3) and img.dtype == np.uint8
+    other = figure()
+    other.set_dpi(110)
+    other.canvas.draw()
+    assert np.array_equal(img, np.asarray(other.canvas.buffer_rgba())[..., :3])
+    fresh = figure_image(figure())  # never drawn: drawn at the figure's dpi (100)
+    assert fresh.shape == (200, 300, 3) and fresh.std() > 0
