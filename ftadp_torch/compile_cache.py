@@ -1,8 +1,8 @@
 """A warm start of the compiled loop: what a process spends before it runs a cached graph.
 
 With a warm on-disk cache, the compiled loop of steps (:class:`ftadp_torch.fused.FusedLoop`,
-robots-innermost layout on a CPU) still cost a new process 6.5 s before its first step
-(torch 2.13, a 2-core AMD EPYC, the default run; ``torch._dynamo.utils.compile_times``):
+robots-innermost layout on a CPU) still cost a new process 6.4 s before its first step
+(torch 2.13, a 2-core Intel Xeon, the default run; ``torch._dynamo.utils.compile_times``):
 1.8 s tracing the Python step (Dynamo), 4.5 s in AOTAutograd and inductor, of which
 
 * 1.7 s checking which vector instruction sets the C++ compiler and the CPU support: at
@@ -18,9 +18,10 @@ robots-innermost layout on a CPU) still cost a new process 6.5 s before its firs
 loaded once is remembered beside its library (a file named for the library and the CPU's
 flags, so a cache shared by machines of other CPUs probes again), and ``while_loop`` is
 marked cacheable (``torch._inductor.config.unsafe_marked_cacheable_functions``, keyed by the
-torch version).  Measured the same way: 3.1 s instead of 6.5 s from process start to the
-first step on a warm cache (``ftadp-train``: 13.8 s to 10.4 s, value check off).  The
-marker changes the compiler's settings, so a graph cached before it compiles once more.
+torch version).  Measured the same way (a 2-core Intel Xeon): 3.6 s instead of 6.4 s in
+Dynamo's ``_compile.compile_inner`` (1.8-2.5 s of it the tracing that remains); the
+trainer's ``warmup_s`` 3.2 s instead of 7.0 s.  The marker changes the compiler's
+settings, so a graph cached before it compiles once more.
 
 The same scope as :mod:`ftadp_torch.compile_fixes`: only in its verified torch range and
 not turned off (:func:`ftadp_torch.compile_fixes.active`); elsewhere it changes nothing.
