@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -34,6 +34,31 @@ class Basis(nn.Module):
     @property
     def trainable(self) -> bool:
         return any(p.requires_grad for p in self.parameters())
+
+    # ------------------------------------------------ the products the step needs
+    # The control (62), the actor's gradient (67) and the probing correction read the
+    # z-block ``J_z = d phi / d z`` ``[B, l, n]`` of the Jacobian only through two
+    # products, ``J_z^T w`` (``grad_z (w^T phi)``) and ``J_z v``; a basis gives them in
+    # closed form, without the ``[B, l, d]`` Jacobian.  ``zpos``: where z sits among the
+    # basis inputs.  A plan holds the constant tensors, made once per run.
+    def plan(self, zpos: Sequence[int], dtype: torch.dtype, device) -> tuple:
+        """The constants of :meth:`products` for the z positions ``zpos`` (made once)."""
+        return (torch.tensor(list(zpos), dtype=torch.long, device=device),)
+
+    def products(self, g: Tensor, plan: tuple) -> tuple[Tensor, Callable, Callable]:
+        """``(phi [..., l], vjp, jvp)`` at the inputs ``g [..., d]``: ``vjp(w [..., l]) =
+        J_z^T w [..., n]`` and ``jvp(v [..., n]) = J_z v [..., l]`` (``w`` and ``v`` may
+        carry more leading axes: the critic's and actor's weights stacked, say).  This
+        default forms the Jacobian (:meth:`features_and_jacobian`); the bases below
+        override it with their closed forms."""
+        (zidx,) = plan
+        phi, J = self.features_and_jacobian(g)
+        Jz = J.index_select(-1, zidx)  # [..., l, n]
+        return (
+            phi,
+            lambda w: (w.unsqueeze(-2) @ Jz).squeeze(-2),
+            lambda v: (Jz @ v.unsqueeze(-1)).squeeze(-1),
+        )
 
 
 @BASES.register("polynomial")
@@ -96,6 +121,31 @@ class PolynomialBasis(Basis):
                 block.scatter_add_(2, idx[:, p].expand(B, -1).unsqueeze(-1), others.unsqueeze(-1))
         phi = feats[0] if len(feats) == 1 else torch.cat(feats, dim=-1)
         return phi, J
+
+    def plan(self, zpos: Sequence[int], dtype: torch.dtype, device) -> tuple:
+        if not self.degree == self.min_degree == 2:
+            return super().plan(zpos, dtype, device)
+        a, b = self.idx2[:, 0].to(device), self.idx2[:, 1].to(device)
+        z = torch.tensor(list(zpos), device=device)
+        Sa = (a.unsqueeze(1) == z).to(dtype)  # [l, n]: the first factor of phi_j is z_i
+        Sb = (b.unsqueeze(1) == z).to(dtype)
+        return (a, b, Sa, Sb, Sa.T.contiguous(), Sb.T.contiguous())
+
+    def products(self, g: Tensor, plan: tuple) -> tuple[Tensor, Callable, Callable]:
+        """The quadratic basis's closed forms from the two factors of each monomial,
+        ``phi_j = g_{a_j} g_{b_j}`` (48): with ``Pa_j = g_{b_j}`` (``d phi_j / d g_{a_j}``)
+        and ``Pb_j = g_{a_j}``, ``J_z^T w = (w Pa) S_a + (w Pb) S_b`` and ``J_z v = Pa
+        (S_a v) + Pb (S_b v)`` (``S_a [l, n]``: one where ``a_j`` is ``z_i``).  Other
+        degrees: the Jacobian."""
+        if not self.degree == self.min_degree == 2:
+            return super().products(g, plan)
+        a, b, Sa, Sb, SaT, SbT = plan
+        Pa, Pb = g.index_select(-1, b), g.index_select(-1, a)
+        return (
+            Pb * Pa,
+            lambda w: (w * Pa) @ Sa + (w * Pb) @ Sb,
+            lambda v: Pa * (v @ SaT) + Pb * (v @ SbT),
+        )
 
     def weights_to_matrix(self, w: Tensor) -> Tensor:
         """``[..., l] -> [..., d, d]`` symmetric P with ``w^T phi(x) = x^T P x`` (degree 2 only)."""
@@ -176,6 +226,24 @@ class RBFBasis(Basis):
         J = -(phi * self.inv_var).unsqueeze(-1) * diff
         return phi, J
 
+    def plan(self, zpos: Sequence[int], dtype: torch.dtype, device) -> tuple:
+        z = torch.tensor(list(zpos), dtype=torch.long, device=device)
+        return (z, self.centers.index_select(-1, z).to(dtype), self.centers.T[z].to(dtype))
+
+    def products(self, g: Tensor, plan: tuple) -> tuple[Tensor, Callable, Callable]:
+        """Closed forms: ``J_z = -(phi inv_var) (g_z - c_z)`` per centre, so with ``a =
+        phi inv_var``, ``J_z^T w = -(g_z sum_j w_j a_j - (w a) c_z)`` and ``J_z v =
+        -a (g_z . v - c_z v)`` (``c_z [l, n]``: the centres' z coordinates)."""
+        z, cz, czT = plan
+        phi = self(g)
+        a = phi * self.inv_var
+        gz = g.index_select(-1, z)
+        return (
+            phi,
+            lambda w: (w * a) @ cz - gz * (w * a).sum(-1, keepdim=True),
+            lambda v: a * (v @ czT - (gz * v).sum(-1, keepdim=True)),
+        )
+
 
 _ACTIVATIONS = {
     # name: (f, f' written in terms of x and y = f(x))
@@ -240,6 +308,38 @@ class MLPBasis(Basis):
             local = self.dact(pre, y).unsqueeze(-1) * W  # [B, h, fan_in]
             J = local if J is None else local @ J
         return y, J
+
+    def plan(self, zpos: Sequence[int], dtype: torch.dtype, device) -> tuple:
+        z = torch.tensor(list(zpos), dtype=torch.long, device=device)
+        return (z,)
+
+    def products(self, g: Tensor, plan: tuple) -> tuple[Tensor, Callable, Callable]:
+        """Closed forms by the chain rule through the layers: with ``D_k`` the
+        activation's derivative at layer ``k`` and ``W_1z`` the first layer's z columns,
+        ``J_z v = D_K W_K ... D_1 W_1z v`` (forward) and ``J_z^T w = W_1z^T D_1 W_2^T ...
+        D_K w`` (backward)."""
+        (z,) = plan
+        Ws = list(self.weights)
+        y, ds = g, []
+        for W, b in zip(Ws, self.biases):
+            pre = y @ W.T + b
+            y = self.act(pre)
+            ds.append(self.dact(pre, y))
+        W1z = Ws[0].index_select(-1, z)  # [h_1, n]
+
+        def jvp(v: Tensor) -> Tensor:
+            t = ds[0] * (v @ W1z.T)
+            for W, d in zip(Ws[1:], ds[1:]):
+                t = d * (t @ W.T)
+            return t
+
+        def vjp(w: Tensor) -> Tensor:
+            delta = w * ds[-1]
+            for W, d in zip(reversed(Ws[1:]), reversed(ds[:-1])):
+                delta = (delta @ W) * d
+            return delta @ W1z
+
+        return y, vjp, jvp
 
 
 def make_basis(name: str, in_features: int, **kwargs) -> Basis:

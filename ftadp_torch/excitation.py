@@ -49,8 +49,18 @@ class ProbingNoise(nn.Module):
     def active(self, t: float) -> bool:
         return self.amplitude > 0 and t < self.t_off
 
-    def forward(self, t: float) -> Tensor:
+    def forward(self, t: float | Tensor) -> Tensor:
+        """The noise ``[B, m]`` at ``t`` (s; a float, or a 0-d tensor in a compiled step)."""
         amp = self.amplitude / math.sqrt(self.freqs.numel())
         if self.decay:
-            amp *= math.exp(-t / self.decay)
+            fade = torch.exp if isinstance(t, Tensor) else math.exp
+            amp = amp * fade(-t / self.decay)
         return amp * torch.sin(self.phases + self.freqs * t).sum(-1)
+
+    def at(self, t: Tensor) -> Tensor:
+        """:meth:`forward` where the noise is :meth:`active`, zeros elsewhere, at a 0-d
+        tensor time ``t`` (no host read: the fused step's form)."""
+        e = self.forward(t)
+        if not self.amplitude > 0:
+            return torch.zeros_like(e)
+        return torch.where(t < self.t_off, e, torch.zeros_like(e))

@@ -96,10 +96,10 @@ from .compile_fixes import (
 from .controller import FTADPController, sig
 from .cost import saturation_cost
 from .metrics import add_step_cost, add_step_energy
-from .optim import critic_irl_rate
 from .samples import SERIES, Recorder
 from .sim import Simulator
 from .sim.integrators import RK4
+from .step import Step, refusal, steps_of
 from .systems import SinusoidReference, WheeledMobileRobot
 from .systems.base import small_matmul
 from .toolchain import compiler_missing, warn_once
@@ -228,11 +228,6 @@ def _sync_rates(loop) -> None:
         loop._hyper_host = now
 
 
-def _steps_of(delay: float, dt: float) -> int | None:
-    k = round(delay / dt)
-    return k if abs(k * dt - delay) <= 1e-9 * max(1.0, delay) else None
-
-
 class FusedLoop:
     """Advance a (simulator, FT-ADP controller) pair ``k`` steps at a time, in place.
 
@@ -300,38 +295,17 @@ class FusedLoop:
         if why:
             raise ValueError(f"the fused loop does not support this run: {why}")
         ctrl: FTADPController = sim.controller  # type: ignore[assignment]
-        plant: WheeledMobileRobot = sim.system  # type: ignore[assignment]
         self.sim, self.ctrl = sim, ctrl
         x = sim.x
         dtype, device = x.dtype, x.device
         self.dt = sim.dt
-        self.K = _steps_of(sim.delay, sim.dt)
-        self.Kc = _steps_of(ctrl.delay_estimate, sim.dt)
-        self.M = ctrl.window_steps
-        basis: PolynomialBasis = ctrl.critic.basis  # type: ignore[assignment]
-        ia = torch.tensor([a for a, _ in basis.monomials], device=device)
-        ib = torch.tensor([b for _, b in basis.monomials], device=device)
-        zpos = ctrl.critic.zpos.tolist()
-        Sa = (ia.unsqueeze(1) == torch.tensor(zpos, device=device)).to(dtype)  # [l, n]
-        Sb = (ib.unsqueeze(1) == torch.tensor(zpos, device=device)).to(dtype)
-        self.ia, self.ib, self.Sa, self.Sb = ia, ib, Sa, Sb
-        # column gathers Gamma[:, cols[a_j]] as products with one-hot [4n, l] matrices
-        # (exact; a gather across the columns of a [B, d] tensor is slow for large B)
-        cols = ctrl.critic.cols.to(device)
-        width = 4 * ctrl.n
-        self.ca, self.cb = cols[ia], cols[ib]
-        self.Ea = torch.nn.functional.one_hot(self.ca, width).T.to(dtype).contiguous()
-        self.Eb = torch.nn.functional.one_hot(self.cb, width).T.to(dtype).contiguous()
-        # for each z_i, the monomials whose first (second) factor is z_i
-        self.ja = [torch.nonzero(Sa[:, i]).flatten() for i in range(ctrl.n)]
-        self.jb = [torch.nonzero(Sb[:, i]).flatten() for i in range(ctrl.n)]
-        self.SaT, self.SbT = Sa.T.contiguous(), Sb.T.contiguous()
-        self.XiT = ctrl.Xi_const[0].T.contiguous()  # [n, m]
-        self.Xi = ctrl.Xi_const[0]  # [m, n]
-        self.RT = ctrl.R.T.contiguous()
-        self.has_q2 = bool(ctrl.Q2.any())
-        self.plant = plant
-        self.ref = ctrl.reference
+        #: the step of the batch layout, eager and compiled (:class:`~ftadp_torch.step.Step`)
+        self.step = Step(sim)
+        self.K, self.Kc, self.M = self.step.K, self.step.Kc, ctrl.window_steps
+        #: why the robots-innermost step cannot take this run ("" if it can)
+        self.rows_refusal = self.rows_supports(sim)
+        if not self.rows_refusal:
+            self._rows_constants()
         self.hist0 = sim.buffer.history  # the constant history [B, n] (= x0)
         self.t_start = sim.t_start
         self.mask_ones = torch.ones(x.shape[0], dtype=torch.bool, device=device)
@@ -364,12 +338,11 @@ class FusedLoop:
         self._rows_loop = while_loop is not None and device.type == "cpu"
         if layout == "auto":
             big = x.shape[0] >= self.ROWS_MIN_BATCH
-            layout = "rows" if self.compile and (big or self._rows_loop) else "batch"
+            rows = self.compile and (big or self._rows_loop) and not self.rows_refusal
+            layout = "rows" if rows else "batch"
+        if layout == "rows" and self.rows_refusal:
+            raise ValueError(f"layout='rows' does not take this run: {self.rows_refusal}")
         self.layout = layout
-        # the robots-innermost step's constants: Python indices (static rows of the graph)
-        self.ca_l, self.cb_l = self.ca.tolist(), self.cb.tolist()
-        self.ja_l = [g.tolist() for g in self.ja]
-        self.jb_l = [g.tolist() for g in self.jb]
         self.hist0_rows = (
             self.hist0.T.contiguous() if self.hist0.ndim == 2 else self.hist0.reshape(-1, 1)
         )
@@ -380,24 +353,8 @@ class FusedLoop:
         # (the learning mask, its version, the mask as numbers): the mask is held, so a
         # new one is never taken for it
         self._live: tuple[Tensor, int, Tensor] | None = None
-        # the controller's constants as numbers, for the robots-innermost step
-        sref = ctrl.reference
-        self._c = {
-            "ref": (
-                sref.offset[0].tolist(),
-                sref.amplitude[0].tolist(),
-                sref.phase[0].tolist(),
-                float(sref.frequency),
-            ),
-            "Xi": self.Xi.tolist(),
-            "l1": ctrl.l1.tolist(),
-            "Q1": ctrl.Q1.tolist(),
-            "Q2": ctrl.Q2.tolist(),
-            "R": torch.diagonal(ctrl.R).tolist(),
-            "RT": self.RT.tolist(),
-        }
         # the rows of the state and the step's outputs in the loop's tensor (_outs_of)
-        N, m, nz = x.shape[1], len(self._c["Xi"]), ctrl.n
+        N, m, nz = x.shape[1], ctrl.m, ctrl.n
         self._out_rows = (N, m, nz, 1, 1, m, 1)
         if layout == "rows":
             self._relayout()
@@ -458,10 +415,10 @@ class FusedLoop:
         return shards
 
     # ----------------------------------------------------------------- support
-    #: the allow-list: each controller option (:attr:`FTADPController.OPTIONS`) the fused
-    #: step implements, with the values it has been shown (tests/test_fused.py) to run;
-    #: an option missing here, or another value, is refused with its name
-    OPTIONS: dict[str, Callable] = {
+    #: the allow-list of the robots-innermost step (the batch layout's is
+    #: :data:`ftadp_torch.step.OPTIONS`): each controller option with the values it has
+    #: been shown (tests/test_fused.py) to run; another value runs the batch layout
+    ROWS_OPTIONS: dict[str, Callable] = {
         "mode": lambda v: v == "sliding",
         "probing": lambda v: v is None,
         "probing_correction": lambda v: True,  # only read with probing noise
@@ -477,143 +434,80 @@ class FusedLoop:
 
     @staticmethod
     def supports(sim: Simulator) -> str:
-        """``""`` if the fused loop can run this simulator, else the reason it cannot."""
+        """``""`` if the fused loop can run this simulator (its batch-layout step,
+        :func:`ftadp_torch.step.refusal`), else the reason it cannot."""
+        return refusal(sim)
+
+    @staticmethod
+    def rows_supports(sim: Simulator) -> str:
+        """``""`` if the robots-innermost step (:meth:`_step_rows`, the CPU's compiled loop)
+        can also run it, else the reason (the run then takes the batch layout)."""
+        why = refusal(sim)
+        if why:
+            return why
         ctrl = sim.controller
-        if type(ctrl) is not FTADPController:
-            return "the controller is not an FTADPController (a subclass may change a law)"
         for name in ctrl.OPTIONS:
-            check = FusedLoop.OPTIONS.get(name)
-            if check is None:
-                return f"the controller option {name!r} is not implemented in the fused step"
-            if not check(getattr(ctrl, name)):
-                return f"the fused step does not implement {name}={getattr(ctrl, name)!r}"
+            check = FusedLoop.ROWS_OPTIONS.get(name)
+            if check is None or not check(getattr(ctrl, name)):
+                value = getattr(ctrl, name)
+                return f"the robots-innermost step does not implement {name}={value!r}"
         if type(sim.system) is not WheeledMobileRobot or sim.system.disturbance is not None:
             return "the plant is not the undisturbed WheeledMobileRobot"
-        if not ctrl.nominal.constant_input_matrix or ctrl.Xi_const is None:
-            return "the nominal input matrix is not constant"
         if type(ctrl.reference) is not SinusoidReference:
             return "the reference is not a SinusoidReference"
         if type(sim.integrator) is not RK4:
             return "the integrator is not rk4"
-        if sim.buffer.history is None or callable(sim.buffer.history):
-            return "the history is not a constant tensor"
-        if _steps_of(sim.delay, sim.dt) in (None, 0):
+        if steps_of(sim.delay, sim.dt) in (None, 0):
             return "the plant's delay is not a positive whole number of steps"
-        if _steps_of(ctrl.delay_estimate, sim.dt) is None:
+        if steps_of(ctrl.delay_estimate, sim.dt) is None:
             return "the delay estimate is not a whole number of steps"
         b = ctrl.critic.basis
         if not (type(b) is PolynomialBasis and b.degree == b.min_degree == 2):
             return "the basis is not the quadratic polynomial one"
-        if sim.t_start != ctrl.t_start:
-            return "the controller started at another time"
         return ""
 
-    # ----------------------------------------------------------------- the step
-    # Two forms of the same sums: eager, products with constant 0/1 matrices (a gather
-    # across the columns of a large [B, d] tensor is slow); compiled, gathers (which the
-    # compiler fuses into their consumers, where a matmul stays an external kernel).
-    @staticmethod
-    def _columns(G: Tensor, idx: Tensor, E: Tensor) -> Tensor:
-        """``G[:, idx]`` (= ``G @ E``, ``E`` one-hot ``[d, l]``)."""
-        return G.index_select(-1, idx) if torch.compiler.is_compiling() else G @ E
+    def _rows_constants(self) -> None:
+        """The robots-innermost step's constants: the quadratic basis's factors as Python
+        indices (static rows of the graph) and the controller's matrices as numbers."""
+        ctrl, device = self.ctrl, self.sim.x.device
+        basis: PolynomialBasis = ctrl.critic.basis  # type: ignore[assignment]
+        ia = torch.tensor([a for a, _ in basis.monomials], device=device)
+        ib = torch.tensor([b for _, b in basis.monomials], device=device)
+        z = torch.tensor(ctrl.critic.zpos.tolist(), device=device)
+        Sa = (ia.unsqueeze(1) == z).to(self.sim.x.dtype)  # [l, n]
+        Sb = (ib.unsqueeze(1) == z).to(self.sim.x.dtype)
+        cols = ctrl.critic.cols.to(device)
+        self.ca, self.cb = cols[ia], cols[ib]  # the Gamma columns of each factor
+        self.SaT, self.SbT = Sa.T.contiguous(), Sb.T.contiguous()
+        self.ca_l, self.cb_l = self.ca.tolist(), self.cb.tolist()
+        # for each z_i, the monomials whose first (second) factor is z_i
+        self.ja_l = [torch.nonzero(Sa[:, i]).flatten().tolist() for i in range(ctrl.n)]
+        self.jb_l = [torch.nonzero(Sb[:, i]).flatten().tolist() for i in range(ctrl.n)]
+        self.plant = self.sim.system
+        self.has_q2 = bool(ctrl.Q2.any())
+        # the controller's constants as numbers, for the robots-innermost step
+        sref = ctrl.reference
+        self._c = {
+            "ref": (
+                sref.offset[0].tolist(),
+                sref.amplitude[0].tolist(),
+                sref.phase[0].tolist(),
+                float(sref.frequency),
+            ),
+            "Xi": ctrl.Xi_const[0].tolist(),
+            "l1": ctrl.l1.tolist(),
+            "Q1": ctrl.Q1.tolist(),
+            "Q2": ctrl.Q2.tolist(),
+            "R": torch.diagonal(ctrl.R).tolist(),
+            "RT": ctrl.R.T.tolist(),
+        }
 
-    @staticmethod
-    def _select_sum(V: Tensor, S: Tensor, groups: list[Tensor]) -> Tensor:
-        """``V @ S`` for a one-hot ``S [l, n]``: column ``i`` sums ``V[..., groups[i]]``."""
-        if not torch.compiler.is_compiling():
-            return V @ S
-        return torch.stack([V.index_select(-1, g).sum(-1) for g in groups], dim=-1)
-
-    def _step(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
-        """One step at grid index ``n`` (a 0-d int64 tensor): the control (62) with the
-        finite-time term, the utility (8)-(9) of ``u_hat``, the IRL residual (63) and the
-        critic law (65) once the window has filled, the input error (66) and the actor law
-        (68), then RK4 over the plant (104) with the delayed state from the history.
-        Mutates the buffers and weights in place; returns the new ``x [B, N]`` and the
-        step's ``u [B, m]``, ``z [B, n]``, ``r [B]``, ``z_B [B]``, ``z_u [B, m]``, ``L_hat [B]``."""
-        ctrl, dt = self.ctrl, self.dt
-        K, Kc, M = self.K, self.Kc, self.M
-        cap, capp, Mp = hx.shape[0], psi_b.shape[0], M + 1
-        t = n.to(x.dtype) * dt + self.t_start
-        # ---- the controller at t_n (FTADPController.__call__)
-        ref = self.ref
-        xd = ref.offset + ref.amplitude * torch.sin(ref.phase + ref.frequency * t)
-        y = x[:, :2]
-        z = y - xd
-        psi = torch.cat((z, xd.expand_as(z)), dim=-1)
-        psi_b.index_copy_(0, (n % capp).reshape(1), psi.unsqueeze(0))
-        if Kc == 0:
-            psi_del = psi
-        else:
-            j = n - Kc
-            psi_del = _row(psi_b, torch.clamp(j, min=0) % capp)  # before t1hat: the first psi
-        G = torch.cat((psi, psi_del), dim=-1)
-        mm = small_matmul
-        # the basis inputs g = Gamma[:, cols]; Pa = g[:, b_j], Pb = g[:, a_j] (so that
-        # d phi_j / d g_a = Pa_j and d phi_j / d g_b = Pb_j), straight from Gamma
-        Pa, Pb = self._columns(G, self.cb, self.Eb), self._columns(G, self.ca, self.Ea)
-        phi = Pb * Pa
-        W = torch.stack((w_c, w_a))  # [2, B, l]
-        grad = self._select_sum(W * Pa, self.Sa, self.ja) + self._select_sum(
-            W * Pb, self.Sb, self.jb
-        )  # [2, B, n]
-        ft = sig(z, 2 * ctrl.b - 1) * ctrl.l1
-        A = mm(grad + ft, self.XiT).clamp(-ctrl.a_max, ctrl.a_max)  # [2, B, m]
-        T = torch.tanh(A)
-        tanh_c, tanh_a = T[0], T[1]
-        u = tanh_a * (-ctrl.eps)
-        r = (mm(z, ctrl.Q1) * z).sum(-1) + saturation_cost(u, ctrl.eps, ctrl.R)
-        if self.has_q2:
-            z_del = G[:, 4:6]
-            r = r + (mm(z_del, ctrl.Q2) * z_del).sum(-1)
-        slot = (n % Mp).reshape(1)
-        gam_b.index_copy_(0, slot, G.unsqueeze(0))
-        r_b.index_copy_(0, slot, r.unsqueeze(0))
-        active = mask & (n >= M)
-        if ctrl.learn_critic:
-            integral = mm(_row(ctrl.window_table, n % Mp).unsqueeze(0), r_b)[0]  # [B]
-            G_old = _row(gam_b, (n + 1) % Mp)
-            dphi = phi * ctrl.discount_T - self._columns(G_old, self.ca, self.Ea) * self._columns(
-                G_old, self.cb, self.Eb
-            )
-            z_B = integral * ctrl.kappa + (w_c * dphi).sum(-1)
-            rate = critic_irl_rate(dphi, z_B, self.hyper[0])
-            w_c.add_(torch.where(active.unsqueeze(-1), rate, self.zero), alpha=dt)
-        else:
-            z_B = None
-        z_u = u + tanh_c * ctrl.eps
-        if ctrl.learn_actor:
-            v = (1 - tanh_a * tanh_a) * mm(z_u, self.RT)
-            xtv = mm(v, self.Xi)  # [B, n]
-            g_w = (Pa * mm(xtv, self.SaT) + Pb * mm(xtv, self.SbT)) * (-ctrl.eps)
-            # (68); the leakage always in the sum (eta = 0 adds exact zeros): a change of
-            # eta must not change the graph
-            rate_a = g_w + self.hyper[2] * (w_a - w_c if ctrl.leak_to_critic else w_a)
-            rate_a = rate_a * (-self.hyper[1])
-            w_a.add_(torch.where(mask.unsqueeze(-1), rate_a, self.zero), alpha=dt)
-        value = (w_c * phi).sum(-1)
-        # ---- the plant over [t_n, t_n + dt] (Simulator.step with RK4)
-        h0 = self.hist0
-        pre = n < K  # the look-ups of k1 and k2/k3 fall before t_start
-        j1 = n - K
-        d1 = torch.where(pre, h0, _row(hx, torch.clamp(j1, min=0) % cap))
-        k1 = self.plant.f(t, x, d1, u)
-        idx = (n % cap).reshape(1)
-        hx.index_copy_(0, idx, y.unsqueeze(0))
-        hf.index_copy_(0, idx, k1[:, :2].unsqueeze(0))
-        i0, i1 = torch.clamp(j1, min=0) % cap, torch.clamp(j1 + 1, min=0) % cap
-        herm = (_row(hx, i0) + _row(hx, i1)) * 0.5 + (_row(hf, i0) - _row(hf, i1)) * (0.125 * dt)
-        dm = torch.where(pre, h0, herm)
-        d4 = torch.where(n + 1 < K, h0, _row(hx, torch.clamp(j1 + 1, min=0) % cap))
-        hstep = 0.5 * dt
-        k2 = self.plant.f(t, x + hstep * k1, dm, u)
-        k3 = self.plant.f(t, x + hstep * k2, dm, u)
-        k4 = self.plant.f(t, x + dt * k3, d4, u)
-        x_new = x + (dt / 6.0) * ((k2 + k3) * 2.0 + k1 + k4)
-        if energy is not None:
-            _accumulate(energy, u, r, t, ctrl.chi, dt, -1)
-            torch.maximum(max_u, u.abs().amax(-1), out=max_u)
-        return x_new, u, z, r, z_B, z_u, value
+    def _step(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u):
+        """One step of the batch layout: :class:`~ftadp_torch.step.Step` with the laws'
+        rates from :attr:`hyper`."""
+        return self.step(
+            n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u, self.hyper
+        )
 
     # ------------------------------------------------------ robots innermost
     def _relayout(self) -> None:
@@ -854,10 +748,12 @@ class FusedLoop:
             buf.index_copy_(0, s, v.unsqueeze(0))
 
     def _chunk(self, k: int) -> Callable:
-        def run(n, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u):
+        def run(n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u):
             out = None
             for i in range(k):
-                out = self._step(n + i, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, mask, energy, max_u)
+                out = self._step(
+                    n + i, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u
+                )
                 x = out[0]
             return out
 
@@ -972,7 +868,7 @@ class FusedLoop:
         if not self.ctrl.learn_critic:
             z_B = None
         t = lambda a: None if a is None else a.T  # noqa: E731
-        return x.T, u.T, z.T, r, z_B, t(z_u), value
+        return x.T, u.T, z.T, r, z_B, t(z_u), value, r  # (no probing: r is the applied one)
 
     def _run_shards(self, fn, n, k, x, bufs, live, energy, max_u, smp, first: bool) -> tuple:
         """The loop graph on each shard's robots (:meth:`_views_of_shards`): worker ``j``
@@ -1115,17 +1011,18 @@ class FusedLoop:
             if rec is not None:  # the compiler failed before a step ran: in pieces
                 return self._advance_in_pieces(k, energy, max_u, rec)
             res = self._advance_batch(k, mask, energy, max_u)
-        x, u, z, r, z_B, z_u, value = res
+        x, u, z, r, z_B, z_u, value, r_applied = res
         self._n_host = sim.n + k
         sim.x, sim.u = x, u
         sim.n += k
         sim.buffer.count += k
-        for buf in (ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf):
-            buf.count += k
+        for buf in (ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf, ctrl.q_buf):
+            if buf is not None:
+                buf.count += k
         ctrl.count += k
-        last = {"u": u, "r": r, "r_applied": r, "z": z, "value": value}
+        last = {"u": u, "r": r, "r_applied": r_applied, "z": z, "value": value}
         if z_B is not None and ctrl.count > ctrl.window_steps:
-            last["z_B"] = z_B
+            last["z_B"] = z_B  # (sampled: the residual of the last update, as the eager)
         if ctrl.learn_actor:
             last["z_u"] = z_u
         ctrl.last.update(last)
@@ -1226,6 +1123,7 @@ class FusedLoop:
             ctrl.psi_buf.values,
             ctrl.gamma_buf.values,
             ctrl.r_buf.values[..., 0],
+            None if ctrl.q_buf is None else ctrl.q_buf.values,
             ctrl.critic.weight,
             ctrl.actor.weight,
         )

@@ -87,8 +87,23 @@ def critic_replay_ls_rate(A: Tensor, c: Tensor, w_c: Tensor, gain: float) -> Ten
     return (torch.bmm(A, w_c.unsqueeze(-1)).squeeze(-1) + c) * (-gain)
 
 
+def apply_rate(p: Tensor, rate: Tensor, mask: Tensor | None, dt: float) -> None:
+    """One forward-Euler step of a law, in place: ``p += dt * rate`` where ``mask [B]``
+    (bool) is True (all robots for ``None``); a frozen robot keeps its weights exactly,
+    even where its rate is not finite (a ``where``, not a product).  The laws' ``step``
+    and the fused step (:mod:`ftadp_torch.step`) both end in it."""
+    if mask is not None:
+        rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
+    p.add_(rate, alpha=dt)
+
+
 def actor_gradient(
-    Jz: Tensor, Xi: Tensor, sech2: Tensor, R: Tensor, z_u: Tensor, eps: float
+    Jz: Tensor | Callable[[Tensor], Tensor],
+    Xi: Tensor,
+    sech2: Tensor,
+    R: Tensor,
+    z_u: Tensor,
+    eps: float,
 ) -> Tensor:
     r"""``d(Z_u / 2)/d w_a`` of (67), ``[B, l]``, written out:
 
@@ -97,13 +112,17 @@ def actor_gradient(
     .. math:: \frac{\partial (\tfrac12 z_u^T R z_u)}{\partial w_a}
               = -\varepsilon\, J_z\, \Xi^T \big(\mathrm{sech}^2(A_a) \odot R z_u\big)
 
-    ``Jz = d phi_a / d z`` ``[B, l, n]``, ``Xi`` ``[B or 1, m, n]``, ``sech2 [B, m]``,
+    ``Jz = d phi_a / d z`` ``[B, l, n]`` (or the product ``v -> J_z v`` as a function:
+    a basis's closed form, :meth:`~ftadp_torch.bases.Basis.products`), ``Xi`` ``[B or 1,
+    m, n]``, ``sech2 [B, m]``,
     ``R [m, m]``, ``z_u [B, m]``.  This is (68)'s ``Xi' dphi_a/dGamma sech^2(.) z_u``
     with ``Xi' = R Xi`` (SPEC section 5), with the factor ``-eps`` that the paper drops
     (the derivative of ``-eps tanh``; it also fixes the sign, as in (52)).
     """
     v = sech2 * (z_u @ R.T)  # [B, m]
     xi_t_v = torch.matmul(v.unsqueeze(1), Xi).squeeze(1)  # [B, n] = (Xi^T v)^T
+    if callable(Jz):
+        return (-eps) * Jz(xi_t_v)
     return (-eps) * torch.bmm(Jz, xi_t_v.unsqueeze(-1)).squeeze(-1)
 
 
@@ -111,8 +130,10 @@ def actor_rate(
     grad: Tensor, w_a: Tensor, alpha_a: float, eta: float, target: Tensor | None = None
 ) -> Tensor:
     r"""The actor flow (68): ``w_a' = -alpha_a (d(Z_u/2)/d w_a + eta (w_a - target))``,
-    ``[B, l]``.  ``target = None`` is the paper's leakage towards zero."""
-    if not eta:
+    ``[B, l]``.  ``target = None`` is the paper's leakage towards zero.  ``alpha_a`` and
+    ``eta`` may be tensors (a compiled step's inputs): the leakage is then always in the
+    sum (``eta = 0`` adds exact zeros), so a change of ``eta`` changes no graph."""
+    if isinstance(eta, int | float) and not eta:
         return (-alpha_a) * grad
     leak = w_a if target is None else w_a - target
     return (-alpha_a) * (grad + eta * leak)
@@ -224,9 +245,7 @@ class CriticIRL(_OneWeightLaw):
             )
         if replay is not None:  # the replay term's rate at these weights
             rate = rate + replay(p, group)
-        if mask is not None:  # where, not a product: a NaN rate must not leak in
-            rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
-        p.add_(rate, alpha=group["dt"])
+        apply_rate(p, rate, mask, group["dt"])
         return loss
 
 
@@ -269,7 +288,5 @@ class ActorLaw(_OneWeightLaw):
                 "ActorLaw.step needs grad=, or a closure (or a backward()) that sets w_a.grad"
             )
         rate = actor_rate(g, p, group["lr"], group["eta"], target)
-        if mask is not None:
-            rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
-        p.add_(rate, alpha=group["dt"])
+        apply_rate(p, rate, mask, group["dt"])
         return loss

@@ -500,13 +500,17 @@ def test_layout_choice_and_errors(monkeypatch):
 
 
 def test_supports_names_what_it_cannot_run():
+    """What the batch step takes and the robots-innermost one does not is named by
+    ``rows_supports`` (the batch step's own refusals: ``tests/test_step.py``)."""
     (sim, _) = _pair(batch=1, probing=noise())
-    assert "probing" in FusedLoop.supports(sim)
+    assert FusedLoop.supports(sim) == "" and "probing" in FusedLoop.rows_supports(sim)
     (sim, _) = _pair(batch=1, delay=0.3305)
-    assert "delay" in FusedLoop.supports(sim)
+    assert FusedLoop.supports(sim) == "" and "delay" in FusedLoop.rows_supports(sim)
     (sim, _) = _pair(batch=1, mode="sampled")
-    assert "sampled" in FusedLoop.supports(sim)
-    with pytest.raises(ValueError, match="sampled"):
+    assert FusedLoop.supports(sim) == "" and "sampled" in FusedLoop.rows_supports(sim)
+    (sim, _) = _pair(batch=1, replay_size=3)
+    assert "replay_size=3" in FusedLoop.supports(sim)
+    with pytest.raises(ValueError, match="replay_size"):
         FusedLoop(sim)
 
 
@@ -531,10 +535,10 @@ def test_trainer_backends_agree_and_report(tmp_path):
         atol=1e-12,
     )
     # a run the fused loop cannot take: auto falls back, an explicit request is refused
-    ftadp_train(tmp_path / "probe", "controller.probing.amplitude=0.5", *common)
+    ftadp_train(tmp_path / "probe", "controller.replay.size=5", *common)
     assert read_metrics(tmp_path / "probe")["backend"] == "eager"
     for bad, key in (
-        (["trainer.backend=fused", "controller.probing.amplitude=0.5"], "trainer.backend"),
+        (["trainer.backend=fused", "controller.replay.size=5"], "trainer.backend"),
         (["trainer.backend=compiled", "trainer.compile_chunk=3"], "trainer.compile_chunk"),
         (["trainer.backend=jit"], "trainer.backend"),
         (["trainer.shards=0"], "trainer.shards"),

@@ -697,9 +697,9 @@ def test_auto_compiles_where_the_steps_pay_for_it():
     cfg.trainer.compile_min_steps = 15000
     assert _compile_pays(cfg, run.sim, run.steps) is have
     assert _compile_pays(cfg, run.sim, run.steps - 1) is False
-    cfg.controller.probing.amplitude = 0.5  # not for the fused loop: eager, whatever the steps
-    probing = build(validate(cfg))
-    assert _backend(cfg, probing.sim, probing.steps) == (None, "eager")
+    cfg.controller.replay.size = 5  # not for the fused loop: eager, whatever the steps
+    replay = build(validate(cfg))
+    assert _backend(cfg, replay.sim, replay.steps) == (None, "eager")
 
 
 def test_figure_image_is_the_saved_drawing(tmp_path):

@@ -45,6 +45,9 @@ class LinearSystem(DelaySystem):
         )
         self.register_buffer("A_delay", Ad)
         self.has_delayed_term = A_delay is not None
+        # the coefficients as numbers, read by f_rows (a compiled step traces no
+        # tensor-to-list); A, B and A_delay are fixed after construction
+        self._terms = [A_t.tolist(), B_t.tolist()] + ([Ad.tolist()] if A_delay is not None else [])
 
     def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
         """``A x + A_d x_delayed + B u``, ``[B, n]`` (:meth:`f_rows` stacked)."""
@@ -52,9 +55,7 @@ class LinearSystem(DelaySystem):
 
     def f_rows(self, t, x, x_delayed, u) -> list:
         """:meth:`f` on rows (see :meth:`DelaySystem.f_rows`); zero coefficients dropped."""
-        terms = [(self.A.tolist(), x), (self.B.tolist(), u)]
-        if self.has_delayed_term:
-            terms.append((self.A_delay.tolist(), x_delayed))
+        terms = list(zip(self._terms, (x, u, x_delayed)))
         rows = []
         for i in range(self.state_dim):
             acc = x[0] * 0.0  # a zero of the rows' kind (tensor or symbol)

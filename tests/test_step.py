@@ -1,0 +1,285 @@
+"""The fused step (``ftadp_torch.step``, the batch layout of ``FusedLoop``) equals the
+generic eager step (``Simulator.step`` with ``FTADPController.__call__``) on every basis,
+plant and option it allows, and refuses the rest by name.
+
+The closed forms of the bases' products are exact rearrangements of the Jacobian's
+(``test_basis_products_equal_the_jacobian``), so a fused run differs from the eager one
+by rounding alone; with ``b = 1`` (no ``sig(z)^(2b-1)`` chattering band, see
+``ftadp_torch.fused``) 1200 steps agree to 1e-10."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from helpers import assert_same_run
+
+from ftadp_torch.bases import MLPBasis, PolynomialBasis, RBFBasis
+from ftadp_torch.controller import FTADPController
+from ftadp_torch.excitation import ProbingNoise
+from ftadp_torch.fused import FusedLoop
+from ftadp_torch.networks import Actor, Critic
+from ftadp_torch.sim import Simulator
+from ftadp_torch.systems import (
+    ConstantReference,
+    LinearSystem,
+    SinusoidDisturbance,
+    SinusoidReference,
+    VamvoudakisLewis2010,
+    WheeledMobileRobot,
+)
+
+TOL = 1e-10
+
+
+@pytest.mark.parametrize(
+    "basis",
+    [
+        PolynomialBasis(6, 2),
+        PolynomialBasis(4, 3, 1),  # the Jacobian's default products
+        RBFBasis(6, centers="sample", n_centers=20, width=0.7),
+        MLPBasis(6, hidden=(7, 5)),
+        MLPBasis(6, hidden=(9,), activation="softplus"),
+    ],
+    ids=["quadratic", "cubic", "rbf", "mlp", "mlp-softplus"],
+)
+def test_basis_products_equal_the_jacobian(basis):
+    """``phi``, ``J_z^T w`` and ``J_z v`` of :meth:`Basis.products` against the products
+    of :meth:`features_and_jacobian`'s Jacobian (z at inputs 2 and 0), with the weights
+    of two learners stacked: to 1e-14 of the largest entry."""
+    gen = torch.Generator().manual_seed(0)
+    d, zpos = basis.in_features, [2, 0]
+    g = torch.randn(5, d, generator=gen, dtype=torch.float64)
+    phi, vjp, jvp = basis.products(g, basis.plan(zpos, torch.float64, "cpu"))
+    phi0, J = basis.features_and_jacobian(g)
+    Jz = J[..., zpos]
+    w = torch.randn(2, 5, phi0.shape[-1], generator=gen, dtype=torch.float64)
+    v = torch.randn(2, 5, 2, generator=gen, dtype=torch.float64)
+    for got, want in (
+        (phi, phi0),
+        (vjp(w), torch.einsum("kbl,bln->kbn", w, Jz)),
+        (jvp(v), torch.einsum("bln,kbn->kbl", Jz, v)),
+    ):
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-14 * float(want.abs().max()))
+
+
+def _basis(kind: str, d: int):
+    return {
+        "quadratic": lambda: PolynomialBasis(d, 2),
+        "cubic": lambda: PolynomialBasis(d, 3, 1),
+        "rbf": lambda: RBFBasis(d, centers="sample", n_centers=12, low=-0.5, high=0.5, width=0.6),
+        "mlp": lambda: MLPBasis(d, hidden=(8, 6), scale=0.5),
+    }[kind]()
+
+
+def _run(
+    batch=2,
+    plant="wmr",
+    critic="quadratic",
+    actor=None,
+    inputs=("z", "z_delayed"),
+    disturbance=False,
+    method="rk4",
+    delay=0.5,
+    **kw,
+):
+    """A (simulator, controller) pair: the robot (delay 0.5 s), the linear plant (two
+    states, one input; ``linear``: undelayed, ``linear-delayed``: 0.2 s and a delayed
+    term) or the Vamvoudakis-Lewis plant; the critic's basis kind and the actor's
+    (``None``: the critic's own basis object)."""
+    if plant == "wmr":
+        dist = SinusoidDisturbance((0.3, 0.2), (1.0, 2.0)) if disturbance else None
+        sys_ = WheeledMobileRobot(delay=delay, disturbance=dist)
+        nom = WheeledMobileRobot(delay=delay)
+        ref = SinusoidReference()
+        x0 = torch.rand(batch, 2, generator=torch.Generator().manual_seed(1)) * 0.4
+        args = dict(eps=10.0, l1=[100.0, 5.0])
+    else:
+        if plant == "vl":
+            sys_, nom = VamvoudakisLewis2010(), VamvoudakisLewis2010()
+        else:
+            delayed = plant == "linear-delayed"
+            mats = dict(A=[[0.0, 1.0], [-1.0, -0.4]], B=[[0.0], [1.0]])
+            if delayed:
+                mats.update(delay=0.2, A_delay=[[0.0, 0.0], [0.3, 0.0]])
+            sys_, nom = LinearSystem(**mats), LinearSystem(**mats)
+        ref = ConstantReference([0.0, 0.0])
+        x0 = torch.rand(batch, 2, generator=torch.Generator().manual_seed(1)) * 0.8 - 0.4
+        args = dict(eps=5.0, l1=0.5)
+    d = 2 * len(inputs)
+    cb = _basis(critic, d)
+    ab = cb if actor is None else _basis(actor, d)
+    c = Critic(cb, 2, inputs=inputs, batch_size=batch, seed=0, init_low=-0.2, init_high=0.5)
+    a = Actor(ab, 2, inputs=inputs, batch_size=batch, seed=7, init_low=-0.2, init_high=0.5)
+    args.update(dt=1e-3, b=1.0, alpha_c=5.0, alpha_a=3.0, window=0.05, eta=0.2)
+    args.update(kw)
+    ctrl = FTADPController(nom, ref, c, a, **args)
+    return Simulator(sys_, 1e-3, method=method, history=x0, controller=ctrl)
+
+
+def _probing():
+    return ProbingNoise(amplitude=1.5, frequencies=[3.0, 7.0, 11.0], decay=2.0, seed=3)
+
+
+CASES = {
+    "rbf": dict(critic="rbf"),
+    "mlp": dict(critic="mlp"),
+    "cubic": dict(critic="cubic"),
+    "separate-actor": dict(critic="quadratic", actor="rbf"),
+    "mlp-critic-quadratic-actor": dict(critic="mlp", actor="quadratic"),
+    "whole-gamma-rbf": dict(critic="rbf", inputs=("z", "xd", "z_delayed", "xd_delayed")),
+    "disturbance": dict(disturbance=True),
+    "probing": dict(probing="noise"),
+    "probing-no-correction": dict(probing="noise", probing_correction=False),
+    "sampled": dict(mode="sampled"),
+    "euler": dict(method="euler"),
+    "q-delay-leak": dict(Q_delay=[[2.0, 0.0], [0.0, 1.0]], actor_leak_target="critic"),
+    "linear": dict(plant="linear", inputs=("z",)),
+    "linear-delayed-mlp": dict(plant="linear-delayed", critic="mlp", delay_estimate=0.1),
+    "vl-rbf": dict(plant="vl", critic="rbf", inputs=("z",)),  # Xi from the state each step
+    "off-grid-delay": dict(delay=0.5004, delay_estimate=0.3207),  # fixed Hermite fractions
+    "off-grid-delay-mlp": dict(critic="mlp", delay=0.0017, delay_estimate=0.0004),
+    "frozen-critic": dict(critic="rbf", learn_critic=False),
+    "frozen-actor": dict(critic="mlp", learn_actor=False),
+}
+
+
+def _case(name: str):
+    kw = dict(CASES[name])
+    if kw.get("probing") == "noise":
+        kw["probing"] = _probing()
+    return kw
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_fused_step_equals_the_generic_step(case):
+    """1200 steps (past the delays and the critic's window, 24 critic updates in the
+    sampled mode) of the eager fused loop, in calls of 100 and a last one of 50, equal the
+    generic loop's: state, weights, every ring and ``controller.last``, to 1e-10."""
+    a, b = _run(**_case(case)), _run(**_case(case))
+    assert FusedLoop.supports(a) == ""
+    loop = FusedLoop(a)
+    assert loop.layout == "batch"
+    acc = torch.zeros(2, 2, dtype=torch.float64)
+    with torch.no_grad():
+        for _ in range(1200):
+            b.step()
+    for k in [100] * 11 + [50, 50]:
+        loop.advance(k, acc, torch.zeros(2, dtype=torch.float64))
+    if b.controller.q_buf is not None:
+        torch.testing.assert_close(a.controller.q_buf.values, b.controller.q_buf.values)
+    assert_same_run(a, b, TOL)
+    assert bool(torch.isfinite(acc).all()) and bool((acc[1] > 0).all())
+
+
+def test_the_fused_cost_is_the_applied_inputs():
+    """With probing the realised cost (8) accumulates the utility of the applied (probed)
+    input, as the trainer's eager loop does (``r_applied``), not of ``u_hat``."""
+    from ftadp_torch.metrics import add_step_cost
+
+    a, b = _run(probing=_probing()), _run(probing=_probing())
+    acc = torch.zeros(2, 2, dtype=torch.float64)
+    FusedLoop(a).advance(300, acc, torch.zeros(2, dtype=torch.float64))
+    want = torch.zeros(2, dtype=torch.float64)
+    c = b.controller
+    with torch.no_grad():
+        for _ in range(300):
+            t = b.t
+            b.step()
+            add_step_cost(want, c.last["r_applied"], t, c.chi, b.dt)
+    torch.testing.assert_close(acc[1], want, rtol=1e-12, atol=0)
+    assert not torch.equal(a.controller.last["r_applied"], a.controller.last["r"])
+
+
+def test_what_the_step_refuses_it_names():
+    """A delay shorter than a step, a host-side reference, a replay stack, a subclass:
+    each refused with its reason, and ``FusedLoop`` raises it."""
+    from ftadp_torch.systems import FunctionReference
+
+    cases = [
+        (_run(delay=0.0004), None, "shorter than one step"),
+        (
+            _run(),
+            lambda s: setattr(s.controller, "reference", FunctionReference(lambda t: [0] * 2, 2)),
+            "reference",
+        ),  # fmt: skip
+        (_run(replay_size=5), None, "replay_size=5"),
+    ]
+    for sim, change, reason in cases:
+        if change is not None:
+            change(sim)
+        assert reason in FusedLoop.supports(sim)
+        with pytest.raises(ValueError, match=reason):
+            FusedLoop(sim)
+
+    class Mine(FTADPController):
+        pass
+
+    sim = _run()
+    sim.controller.__class__ = Mine
+    assert "subclass" in FusedLoop.supports(sim)
+
+
+def test_the_rows_step_names_what_only_the_batch_step_takes():
+    """Runs the batch step takes but the robots-innermost one does not: the reason, and
+    ``layout='rows'`` refused with it."""
+    for kw, reason in (
+        (dict(critic="rbf"), "quadratic polynomial"),
+        (dict(critic="quadratic", actor="rbf"), "share_basis=False"),
+        (dict(mode="sampled"), "mode='sampled'"),
+        (dict(probing=_probing()), "probing"),
+        (dict(plant="linear", inputs=("z",)), "WheeledMobileRobot"),
+        (dict(disturbance=True), "undisturbed"),
+        (dict(method="euler"), "rk4"),
+        (dict(delay=0.5004), "positive whole number"),
+        (dict(delay_estimate=0.3207), "delay estimate"),
+    ):
+        sim = _run(**kw)
+        assert FusedLoop.supports(sim) == ""
+        assert reason in FusedLoop.rows_supports(sim), (kw, FusedLoop.rows_supports(sim))
+    assert FusedLoop.rows_supports(_run()) == ""
+
+
+def test_vl_plant_value_after_learning_is_finite():
+    """The Vamvoudakis-Lewis plant's state-dependent input matrix enters Xi at each step
+    (``G_const`` None): 3 s of learning stay finite and the loop keeps the simulator's
+    clock."""
+    sim = _run(plant="vl", critic="quadratic", inputs=("z",))
+    assert sim.controller.G_const is None
+    FusedLoop(sim).advance(3000)
+    assert sim.n == 3000 and math.isclose(sim.t, 3.0)
+    assert bool(torch.isfinite(sim.x).all() and torch.isfinite(sim.controller.critic.weight).all())
+
+
+@pytest.mark.compiler
+@pytest.mark.parametrize(
+    "case",
+    [
+        dict(critic="rbf", actor="mlp", disturbance=True, probing="noise", delay=0.5004,
+             delay_estimate=0.3207, mode="sampled"),
+        dict(plant="linear-delayed", critic="mlp", delay_estimate=0.1),
+    ],
+    ids=["robot-rbf-mlp-disturbed-probed-offgrid-sampled", "linear-mlp"],
+)  # fmt: skip
+def test_compiled_batch_layout_equals_the_generic_step(case):
+    """The same step compiled (the batch layout's graphs of 5 steps) on two runs that
+    only it takes: a critic and an actor on two bases, a disturbance, probing noise,
+    delays off the grid and the sampled mode on the robot; the delayed linear plant
+    with an MLP basis.  600 steps equal the generic loop's to 1e-10."""
+    kw = dict(case)
+    if kw.get("probing") == "noise":
+        kw["probing"] = _probing()
+    a, b = _run(**kw), _run(**kw)
+    loop = FusedLoop(a, compile=True, chunk=5)
+    assert loop.layout == "batch" and loop.compile
+    with torch.no_grad():
+        for _ in range(600):
+            b.step()
+    for _ in range(6):
+        loop.advance(
+            100, torch.zeros(2, 2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+        )
+    assert loop.compile  # (not fallen back to the eager step)
+    assert_same_run(a, b, TOL)
