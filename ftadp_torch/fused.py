@@ -981,8 +981,8 @@ class FusedLoop:
     ):
         """Run ``k >= 1`` steps; returns the input of the last one ``[B, m]``.  With
         ``compile=True`` the robots-innermost layout runs the ``k`` steps in one compiled
-        call (any ``k``, one graph); the batch layout runs a multiple of ``chunk`` steps
-        as compiled chunks and any other ``k`` eagerly.
+        call (any ``k``, one graph); the batch layout runs the whole chunks of ``chunk``
+        steps compiled and the rest eagerly.
 
         ``rec``: a :class:`~ftadp_torch.samples.Recorder` of this run whose slots up to
         the current step are written (``rec.k == n // rec.every + 1`` after ``n`` steps);
@@ -1050,11 +1050,14 @@ class FusedLoop:
         aux = sim.system.initial_aux(x.shape[0], x.dtype, x.device)
         sim.x = torch.cat((x0, aux), dim=-1)
         sim.u = sim.system.zero_input(x.shape[0], x.dtype, x.device)
-        for buf in (sim.buffer, ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf):
+        for buf in (sim.buffer, ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf, ctrl.q_buf):
+            if buf is None:
+                continue
             buf.count = 0
             for ring in (buf.values, buf.rates):
                 if ring is not None:
                     ring.zero_()
+        self.step.z_B_held.zero_()
         sim.n = ctrl.count = 0
         self.hist0.copy_(x0)  # (the simulator's constant history: the same tensor)
         self.hist0_rows.copy_(x0.reshape(self.hist0_rows.shape[::-1]).T)
@@ -1111,11 +1114,13 @@ class FusedLoop:
         return u
 
     def _advance_batch(self, k: int, mask: Tensor, energy, max_u) -> tuple:
+        """``k`` steps of the batch layout: compiled, the whole chunks of ``chunk`` steps
+        (one graph) and the rest eagerly; else all eagerly."""
         sim, ctrl = self.sim, self.ctrl
-        if self.compile and k % self.chunk == 0:
-            fn, size = self._compiled_chunk(), self.chunk
-        else:
-            fn, size = self._chunk(k), k
+        whole = k // self.chunk if self.compile else 0
+        pieces = [(self._compiled_chunk(), self.chunk)] * whole if whole else []
+        if k - whole * self.chunk:
+            pieces.append((self._chunk(k - whole * self.chunk), k - whole * self.chunk))
         x = sim.x
         bufs = (
             sim.buffer.values,
@@ -1127,7 +1132,7 @@ class FusedLoop:
             ctrl.critic.weight,
             ctrl.actor.weight,
         )
-        for _ in range(k // size):
+        for fn, size in pieces:
             args = (self._n_dev, x, *bufs, mask, energy, max_u)
             if fn is self._pending:  # the first call compiles: a failure falls back to eager
                 try:
@@ -1138,6 +1143,8 @@ class FusedLoop:
                     fn = self._chunk(size)
                     out = fn(*args)
                 self._pending = None
+            elif not self.compile and fn is self._compiled.get(self.chunk):
+                out = self._chunk(size)(*args)  # (fallen back on an earlier piece)
             else:
                 out = fn(*args)
             x = out[0]
