@@ -1,7 +1,8 @@
 """``ftadp-bench``: the speed of the closed loop of the default WMR controller.
 
 Workload: the WMR plant (delay 0.5 s), the FT-ADP controller with a quadratic basis on the
-whole Gamma (36 features), RK4, dt = 1e-3, both laws at every step.  Reported: steps/s
+whole Gamma (36 features), RK4, dt = 1e-3, both laws at every step (``--workloads``: also
+the same with an RBF or MLP basis, or a linear plant, :data:`WORKLOADS`).  Reported: steps/s
 for one robot, robot-steps/s for batches, the memory the run's tensors hold, and the same
 workload as a plain NumPy per-step loop (written below) measured in the same run.
 """
@@ -17,22 +18,41 @@ from pathlib import Path
 
 import torch
 
-from .bases import PolynomialBasis
+from .bases import MLPBasis, PolynomialBasis, RBFBasis
 from .bench_numpy import CFG, time_numpy
 from .config import ConfigError, check_device, int_at_least
 from .controller import FTADPController
 from .io import save_json
 from .networks import Actor, Critic
 from .sim import Simulator
-from .systems import SinusoidReference, WheeledMobileRobot
+from .systems import ConstantReference, LinearSystem, SinusoidReference, WheeledMobileRobot
+
+#: the timed workloads: the default (the robot, the quadratic basis on the whole Gamma,
+#: the case the robots-innermost loop takes) and the others the fused step takes, each a
+#: change of one part of it: the basis (RBF on a grid of 2^8 centres, an MLP of 64 and 36
+#: tanh units) or the plant (a lightly damped linear plant, two states, one input, the
+#: same delay, regulated to zero)
+WORKLOADS = ("wmr", "rbf", "mlp", "linear")
 
 
-def torch_loop(batch: int, device: str, dtype: torch.dtype):
-    plant = WheeledMobileRobot()
-    basis = PolynomialBasis(8, 2)
+def torch_loop(batch: int, device: str, dtype: torch.dtype, workload: str = "wmr"):
+    """The timed (simulator, controller) pair of a workload (:data:`WORKLOADS`)."""
+    if workload not in WORKLOADS:
+        raise ValueError(f"workload must be one of {', '.join(WORKLOADS)}, got {workload!r}")
+    basis = {
+        "rbf": lambda: RBFBasis(8, per_dim=2, low=-1.0, high=1.0, width=1.0),
+        "mlp": lambda: MLPBasis(8, hidden=(64, 36)),
+    }.get(workload, lambda: PolynomialBasis(8, 2))()
+    args = dict(CFG)
+    if workload == "linear":
+        mats = dict(A=[[0.0, 1.0], [-1.0, -0.2]], B=[[0.0], [1.0]], delay=0.5)
+        plant, nominal, ref = LinearSystem(**mats), LinearSystem(**mats), ConstantReference()
+        args["l1"] = 1.0
+    else:
+        plant, nominal, ref = WheeledMobileRobot(), WheeledMobileRobot(), SinusoidReference()
     critic = Critic(basis, 2, batch_size=batch, seed=0)
     actor = Actor(basis, 2, batch_size=batch, seed=10_000)
-    ctrl = FTADPController(WheeledMobileRobot(), SinusoidReference(), critic, actor, **CFG)
+    ctrl = FTADPController(nominal, ref, critic, actor, **args)
     plant.to(device=device, dtype=dtype)
     ctrl.to(device=device, dtype=dtype)
     x0 = torch.zeros(batch, 2, dtype=dtype, device=device)
@@ -66,6 +86,7 @@ def time_torch(
     call_steps: int = 100,
     shards: int | None = None,
     record_every: int = 0,
+    workload: str = "wmr",
 ) -> dict:
     """Steps/s of the torch loop: ``eager`` (``Simulator.step``), ``fused``
     (:class:`~ftadp_torch.fused.FusedLoop`, eager) or ``compiled`` (``torch.compile``, the
@@ -79,7 +100,7 @@ def time_torch(
     from .fused import FusedLoop
     from .samples import Recorder
 
-    sim = torch_loop(batch, device, dtype)
+    sim = torch_loop(batch, device, dtype, workload)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     warm = 0.0
     layout = "batch"
@@ -126,6 +147,7 @@ def time_torch(
         walls.append(time.perf_counter() - t0)
     wall = min(walls)
     out = {
+        "workload": workload,
         "backend": backend,
         "layout": layout,
         "shards": 1 if loop is None else loop.shards,
@@ -226,6 +248,15 @@ def main(argv=None) -> None:
         "the --sizes, run by the torch threads (%(default)s: the loop's choice, a worker per "
         "thread from 64 robots each, blocks of at most 256; 1 = one loop)",
     )
+    p.add_argument(
+        "--workloads",
+        nargs="+",
+        default=["wmr"],
+        choices=list(WORKLOADS),
+        help="what is timed: wmr (the robot, the quadratic basis: the robots-innermost "
+        "loop's case), rbf / mlp (the robot with that basis), linear (a linear plant); the "
+        "NumPy peer is the wmr workload's",
+    )
     p.add_argument("--json", default="bench.json", help="where the figures go (JSON)")
     a = p.parse_args(argv)
     try:
@@ -259,7 +290,7 @@ def main(argv=None) -> None:
         results["gpu"] = torch.cuda.get_device_name()
     results["complete"] = False
     print(
-        f"ftadp-bench: WMR + FT-ADP (36 features), RK4, dt=1e-3; {results['machine']}, "
+        f"ftadp-bench: {' / '.join(a.workloads)} + FT-ADP, RK4, dt=1e-3; {results['machine']}, "
         f"{a.device}, {a.dtype}" + (f" ({results['gpu']})" if "gpu" in results else "")
     )
     head = f"{'loop':<48}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
@@ -268,28 +299,31 @@ def main(argv=None) -> None:
     base = results["numpy_B1"]["steps_per_s"]
     print(_row_line("numpy per-step", results["numpy_B1"], base, a.compile_chunk), flush=True)
     results["torch"] = runs = []
-    for backend in a.backends:
-        if backend == "compiled" and not a.compile_chunk:
-            continue
-        for b in [1] + a.sizes:
-            runs.append(
-                time_torch(
-                    b,
-                    a.steps if b == 1 else a.batch_steps,
-                    a.device,
-                    dtype,
-                    backend,
-                    a.compile_chunk if b == 1 else 1,  # a batch step outweighs the call
-                    a.repeats,
-                    a.call_steps,
-                    a.shards,
-                    a.record_every,
+    for workload in a.workloads:
+        for backend in a.backends:
+            if backend == "compiled" and not a.compile_chunk:
+                continue
+            for b in [1] + a.sizes:
+                runs.append(
+                    time_torch(
+                        b,
+                        a.steps if b == 1 else a.batch_steps,
+                        a.device,
+                        dtype,
+                        backend,
+                        a.compile_chunk if b == 1 else 1,  # a batch step outweighs the call
+                        a.repeats,
+                        a.call_steps,
+                        a.shards,
+                        a.record_every,
+                        workload,
+                    )
                 )
-            )
-            # each row as it is measured, and the figures so far on disk: a crash or
-            # Ctrl-C later keeps them ("complete": false)
-            print(_row_line(f"torch {backend}", runs[-1], base, a.compile_chunk), flush=True)
-            save_json(out, results)
+                # each row as it is measured, and the figures so far on disk: a crash or
+                # Ctrl-C later keeps them ("complete": false)
+                name = f"torch {backend}" + ("" if workload == "wmr" else f" {workload}")
+                print(_row_line(name, runs[-1], base, a.compile_chunk), flush=True)
+                save_json(out, results)
     if a.record_every:
         print(f"the fused loops record a sample every {a.record_every} steps, as the trainer's do")
     if "compiled" in a.backends and a.compile_chunk:

@@ -41,6 +41,29 @@ def test_bench_writes_its_table(tmp_path, capsys):
     assert "robot-steps/s" in capsys.readouterr().out
 
 
+def test_bench_times_the_other_workloads(tmp_path, capsys):
+    """``--workloads``: the RBF and MLP bases and the linear plant, each on the eager and
+    the fused loop (the fused step takes all three; the robots-innermost one none)."""
+    out = tmp_path / "w.json"
+    main(
+        ["--sizes", "3", "--steps", "20", "--batch-steps", "10", "--json", str(out)]
+        + ["--backends", "eager", "fused", "--repeats", "1", "--workloads", "rbf", "mlp", "linear"]
+    )
+    res = json.loads(out.read_text())
+    rows = [(r["workload"], r["backend"], r["batch"], r["layout"]) for r in res["torch"]]
+    assert rows == [
+        (w, b, n, "batch")
+        for w in ("rbf", "mlp", "linear")
+        for b in ("eager", "fused")
+        for n in (1, 3)
+    ]
+    assert all(r["finite"] and r["steps_per_s"] > 0 for r in res["torch"])
+    text = capsys.readouterr().out
+    assert "torch fused rbf" in text and "torch eager linear" in text
+    with pytest.raises(ValueError, match="workload must be one of"):
+        torch_loop(1, "cpu", torch.float64, "quadratic")
+
+
 @pytest.mark.compiler
 def test_compiled_call_floor_is_a_positive_time():
     from ftadp_torch.bench import compiled_call_floor
@@ -52,7 +75,7 @@ def test_compiled_call_floor_is_a_positive_time():
 BAD = [["--repeats", "0"], ["--call-steps", "0"], ["--shards", "0"], ["--record-every", "-1"]]
 BAD += [["--sizes", "16", "0"], ["--sizes", "x"], ["--steps", "0"], ["--batch-steps", "-2"]]
 BAD += [["--threads", "0"], ["--compile-chunk", "-1"], ["--json", "/proc/none/b.json"]]
-BAD += [["--shards", "3", "--sizes", "16", "256"], ["--device", "tpu"]]
+BAD += [["--shards", "3", "--sizes", "16", "256"], ["--device", "tpu"], ["--workloads", "x"]]
 if torch.cuda.is_available():  # (else "--device cuda" is refused as a device)
     BAD += [["--shards", "2", "--device", "cuda"]]
 else:

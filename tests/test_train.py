@@ -358,7 +358,7 @@ ONE_OF_TWO = [
     "trainer.x0=[0.0]", "trainer.x0_spread=0.3", "trainer.batch_size=2", "controller.eps=1.0",
     "controller.probing.amplitude=0.0", "controller.replay.size=0", "learning=false",
     "trainer.t_final=4.0", "trainer.log_every=10", "trainer.seed=0", "logger=none",
-    "trainer.figures=false",
+    "trainer.figures=false", "trainer.backend=eager",  # (asks for a signal at every step)
 ]  # fmt: skip
 
 
@@ -382,6 +382,12 @@ def test_one_robot_of_two_blows_up_at_the_default_threshold(tmp_path):
     assert per["rms_error_tail"][0] > 1e6 and per["rms_error_tail"][1] < 1e-5
     for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u"):
         assert m[key] == per[key][1], key  # the mean of the one robot left
+    # the fused loop (auto) sees the same divergence in the same bracket
+    ftadp_train(tmp_path / "fused", *ONE_OF_TWO, "trainer.backend=auto")
+    f = read_metrics(tmp_path / "fused")
+    assert f["backend"] == "fused" and f["status"] == "partially_diverged"
+    t_f = f["per_robot"]["diverged_at"][0]
+    assert lo <= t_f <= hi + 0.1 + 1e-9 and f["per_robot"]["rms_error_tail"][1] < 1e-5
     # interrupted after the divergence (at t = 3.6 s: the loop asks for a signal at every
     # step of this plant's eager loop), then resumed: the same run
     import ftadp_torch.train as T
