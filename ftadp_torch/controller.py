@@ -38,6 +38,16 @@ def sig(z: Tensor, p: float) -> Tensor:
     return torch.where(nz, torch.sign(z) * safe.pow(p), torch.zeros_like(z))
 
 
+def preactivation(Xi: Tensor, grad_z: Tensor, ft_term: Tensor, a_max: float) -> Tensor:
+    """The argument of tanh in the control (62), ``A = Xi (grad_z L + l1 sig(z)^{2b-1})``,
+    clamped to ``[-a_max, a_max]`` (:func:`max_preactivation`): ``Xi [B or 1, m, n]``,
+    ``grad_z`` and ``ft_term`` ``[..., B, n]`` (more leading axes broadcast); ``[..., B,
+    m]``.  The one source of (62)'s argument: the controller, the fused step and the
+    export call it."""
+    A = torch.matmul(Xi, (grad_z + ft_term).unsqueeze(-1)).squeeze(-1)
+    return A.clamp_(-a_max, a_max)
+
+
 def max_preactivation(dtype: torch.dtype) -> float:
     """The largest ``|a|`` with ``tanh(a) < 1`` in ``dtype``: clamping the argument of the
     control there keeps ``|u| < eps`` strictly (then ``atanh(u/eps)`` stays finite)."""
@@ -326,9 +336,9 @@ class FTADPController(ReplayMixin, nn.Module):
 
     # ----------------------------------------------------------------- the step
     def preactivation(self, Xi: Tensor, grad_z: Tensor, ft_term: Tensor) -> Tensor:
-        """``A = Xi (grad_z L + l1 sig(z)^{2b-1})``, ``[B, m]``, clamped (see the class doc)."""
-        A = torch.matmul(Xi, (grad_z + ft_term).unsqueeze(-1)).squeeze(-1)
-        return A.clamp_(-self.a_max, self.a_max)
+        """``A = Xi (grad_z L + l1 sig(z)^{2b-1})``, ``[B, m]``, clamped (see the class doc;
+        :func:`preactivation`)."""
+        return preactivation(Xi, grad_z, ft_term, self.a_max)
 
     def gamma(self, t: float, y: Tensor) -> tuple[Tensor, Tensor]:
         """Push psi(t) and return ``(Gamma [B, 4n], z [B, n])``."""

@@ -9,11 +9,20 @@ from ftadp_torch.sim import simulate
 
 
 @pytest.mark.filterwarnings("error::DeprecationWarning")  # no TorchScript (deprecated)
-@pytest.mark.parametrize("basis", ["poly", "rbf", "mlp"])
+@pytest.mark.parametrize("basis", ["poly", "rbf", "mlp", "mlp-sigmoid", "cubic"])
 def test_export_round_trip_equals_the_controller(tmp_path, basis):
+    """The exported law (the actor basis's closed-form products, any activation; a
+    cubic polynomial through its Jacobian) equals the controller's on the same inputs."""
+    from ftadp_torch.bases import PolynomialBasis
+
     plant, ctrl = wmr_controller(batch=2, seed=4)
     if basis != "poly":
-        b = RBFBasis(4, per_dim=2, width=0.8) if basis == "rbf" else MLPBasis(4, hidden=(6, 5))
+        b = {
+            "rbf": lambda: RBFBasis(4, per_dim=2, width=0.8),
+            "mlp": lambda: MLPBasis(4, hidden=(6, 5)),
+            "mlp-sigmoid": lambda: MLPBasis(4, hidden=(5,), activation="sigmoid"),
+            "cubic": lambda: PolynomialBasis(4, 3, 1),
+        }[basis]()
         ctrl.actor = Actor(b, 2, inputs=("z", "z_delayed"), batch_size=2, seed=9)
         ctrl.share_basis = False
         ctrl.actor_opt.param_groups[0]["params"] = [ctrl.actor.weight]
@@ -83,11 +92,4 @@ def test_export_refuses_what_it_cannot_fold(tmp_path):
     ctrl.reset(1, 0.0)
     with pytest.raises(ValueError, match="constant input matrix"):
         export(ctrl, tmp_path / "a.pt2")
-    # an MLP on sigmoids: the export has the tanh layers' closed form only
-    _, wmr = wmr_controller(batch=1)
-    wmr.actor = Actor(MLPBasis(4, hidden=(5,), activation="sigmoid"), 2, inputs=("z", "z_delayed"))
-    wmr.share_basis = False
-    wmr.reset(1, 0.0)
-    with pytest.raises(ValueError, match="cannot export a MLPBasis"):
-        export(wmr, tmp_path / "b.pt2")
-    assert not (tmp_path / "b.pt2").exists()
+    assert not (tmp_path / "a.pt2").exists()
