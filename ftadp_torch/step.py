@@ -18,7 +18,7 @@ tensor: no Python branch on data, no host read, so the same function runs eagerl
 compiled (:class:`~ftadp_torch.fused.FusedLoop`'s batch layout).
 
 Its layout is the simulator's, ``[B, ...]``.  The robots-innermost layout of the CPU's
-compiled loop (:meth:`FusedLoop._step_rows <ftadp_torch.fused.FusedLoop._step_rows>`)
+compiled loop (:meth:`RowsLayout._step_rows <ftadp_torch.rows.RowsLayout._step_rows>`)
 is a second form of the same equations, written row by row for the compiler, for the
 case it allows (:data:`~ftadp_torch.fused.FusedLoop.ROWS_OPTIONS`).
 """

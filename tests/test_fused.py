@@ -7,6 +7,7 @@ import torch
 from helpers import assert_same_run, noise, wmr_controller
 
 import ftadp_torch.fused as fused_mod
+import ftadp_torch.graphs as graphs_mod
 from ftadp_torch.bench import torch_loop
 from ftadp_torch.fused import FusedLoop, own_code, robots_innermost
 from ftadp_torch.metrics import add_step_cost
@@ -322,7 +323,7 @@ def test_rows_step_graph_where_the_loop_does_not_compile(monkeypatch):
     def no_loop(*args, **kw):
         raise NotImplementedError("no loops here")
 
-    monkeypatch.setattr(fused_mod, "while_loop", no_loop)
+    monkeypatch.setattr(graphs_mod, "while_loop", no_loop)
     a, b = _pair(batch=3, b=1.0, learn_critic=False)  # (and a critic that does not learn)
     rec_a, rec_b = _recorder(a, 7, 8, 3), _recorder(b, 7, 8, 3)
     fused = FusedLoop(b, compile=True, layout="rows")
@@ -488,7 +489,7 @@ def test_layout_choice_and_errors(monkeypatch):
     assert one == ("batch" if fused_mod.while_loop is None else "rows")  # (from one robot)
     small = FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True, layout="batch")
     assert small.layout == "batch" and small.shards == 1
-    monkeypatch.setattr(fused_mod, "while_loop", None)  # no loop of steps (a GPU's case)
+    monkeypatch.setattr(graphs_mod, "while_loop", None)  # no loop of steps (a GPU's case)
     assert FusedLoop(torch_loop(4, "cpu", torch.float64), compile=True).layout == "batch"
     assert FusedLoop(sim, compile=True).layout == "rows"  # one graph per step from 16
     monkeypatch.undo()
@@ -633,7 +634,7 @@ def test_each_loop_compiles_its_own_code(monkeypatch):
     seen = []
 
     def fake(fn, **kw):
-        if getattr(fn, "__func__", fn).__qualname__.startswith("FusedLoop."):
+        if getattr(fn, "__func__", fn).__qualname__.startswith(("FusedLoop.", "RowsLoop.")):
             seen.append(fn)  # (run eagerly, the loop of steps compiles its own helpers)
         return fn
 

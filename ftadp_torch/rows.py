@@ -1,0 +1,356 @@
+r"""The robots-innermost layout of :class:`~ftadp_torch.fused.FusedLoop`: the CPU's
+compiled loop of steps, for the case it is written for (:data:`RowsLayout.ROWS_OPTIONS`,
+:meth:`RowsLayout.rows_supports`: the robot, the quadratic polynomial basis shared by
+critic and actor, whole-step delays, no disturbance, no probing, the sliding mode).
+
+The run's per-robot tensors are re-laid robots-innermost (:func:`robots_innermost`: the
+same ``[B, ...]`` tensors to every reader, strided views of ``[..., B]`` stores) and
+:meth:`RowsLayout._step_rows` runs on the stores, every per-monomial quantity a static
+row ``[B]`` (the quadratic basis's two factors ``g_{a_j}``, ``g_{b_j}`` of ``phi_j``):
+the compiler then emits loops over the robots with the robots in the vector lanes.  It
+is a second form of the equations of :class:`~ftadp_torch.step.Step` (same order, same
+buffers; equal to it and to the generic step to rounding, ``tests/test_fused.py``),
+written row by row for the compiler.  On a CPU a call of :meth:`FusedLoop.advance
+<ftadp_torch.fused.FusedLoop.advance>` runs its ``k`` steps as one ``torch.while_loop``
+in one compiled graph (:meth:`~ftadp_torch.rows_loop.RowsLoop._loop_rows`, looped in the C++ wrapper): the
+cost of a call (~300 us on a slow CPU) is paid once per ``k`` steps, the graph compiles
+as fast as one step (an unrolled graph of ``k`` steps compiles for minutes), and the
+loop carries the step index alone (the state and the step's outputs are written in
+place: a carried value is a new tensor per step), so one robot's step costs a few
+microseconds.  On a GPU the loop's condition would be read on the host at every step,
+so there each step is one graph (no host-device sync).  A large batch runs in shards
+(:mod:`ftadp_torch.shards`).  The loop also writes the run's decimated samples
+(:meth:`~ftadp_torch.rows_loop.RowsLoop._sample_rows`).
+
+Tried on the rows loop, no faster (a 2-core AMD EPYC): glibc ``mallopt`` and a larger
+thread cache, inductor's ``memory_planning`` (the compiled loop crashes),
+``aggressive_fusion``, two steps per loop iteration (a 60 s compilation), a step with
+every row stored by itself (the compiler then writes each row in a loop of its own),
+torch's pointwise ``cat``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from .bases import PolynomialBasis
+from .controller import sig
+from .cost import saturation_cost
+from .metrics import add_step_cost, add_step_energy
+from .sim import Simulator
+from .sim.integrators import RK4
+from .step import _row, refusal, steps_of
+from .systems import SinusoidReference, WheeledMobileRobot
+from .systems.base import small_matmul
+
+
+def _rowsum(terms: list[Tensor]) -> Tensor | float:
+    """``terms[0] + terms[1] + ...`` (``0.0`` for none): a sum over rows the compiler fuses
+    into one pointwise loop over the robots (a reduction over a ``[l, B]`` tensor makes it
+    write and re-read the whole tensor)."""
+    out: Tensor | float = 0.0
+    for i, q in enumerate(terms):
+        out = q if i == 0 else out + q
+    return out
+
+
+def _linear_rows(a: list[Tensor] | tuple[Tensor, ...], b: list[list[float]]) -> list[Tensor]:
+    """``b^T a`` on rows for a constant ``b [k][j]`` given as numbers: ``out_j = sum_i
+    a_i b[i][j]`` (``a``: ``k`` rows ``[B]``; ``j`` rows out)."""
+    return [_rowsum([a[i] * b[i][j] for i in range(len(a))]) for j in range(len(b[0]))]  # type: ignore[misc]
+
+
+def _quadratic_rows(z: list[Tensor] | tuple[Tensor, ...], Q: list[list[float]]) -> Tensor:
+    """``z^T Q z`` on rows ``z [n]`` of ``[B]``, ``Q`` as numbers."""
+    Qz = _linear_rows(z, Q)
+    return _rowsum([Qz[j] * z[j] for j in range(len(z))])  # type: ignore[return-value]
+
+
+def _perm_rows(t: Tensor, bdim: int) -> list[int]:
+    return [d for d in range(t.ndim) if d != bdim] + [bdim]
+
+
+def robots_innermost(t: Tensor, bdim: int) -> Tensor:
+    """``t`` (same shape and values) with its robot axis ``bdim`` innermost in memory: a
+    strided view of a ``[..., B]`` store (``t`` itself if already so).  Every op sees the
+    same ``[B, ...]`` tensor; :meth:`FusedLoop.advance` works on the contiguous store."""
+    perm = _perm_rows(t, bdim)
+    if t.permute(perm).is_contiguous():
+        return t
+    inv = sorted(range(t.ndim), key=perm.__getitem__)
+    return t.permute(perm).contiguous().permute(inv)
+
+
+def _accumulate(
+    acc: Tensor, u: Tensor, r: Tensor, t: Tensor, chi: float, dt: float, dim: int
+) -> None:
+    """``acc [B]``: the energy (:func:`~ftadp_torch.metrics.add_step_energy`, the inputs
+    along ``dim``); ``acc [2, B]``: the energy and the discounted cost
+    (:func:`~ftadp_torch.metrics.add_step_cost`); the left rules the eager loop uses."""
+    if acc.ndim == 1:
+        add_step_energy(acc, u, dt, dim)
+        return
+    add_step_energy(acc[0], u, dt, dim)
+    add_step_cost(acc[1], r, t, chi, dt)
+
+
+class RowsLayout:
+    """The robots-innermost layout's part of :class:`~ftadp_torch.fused.FusedLoop` (a
+    mixin: it reads the loop's run, constants and options)."""
+
+    #: the allow-list of the robots-innermost step (the batch layout's is
+    #: :data:`ftadp_torch.step.OPTIONS`): each controller option with the values it has
+    #: been shown (tests/test_fused.py) to run; another value runs the batch layout
+    ROWS_OPTIONS: dict[str, Callable] = {
+        "mode": lambda v: v == "sliding",
+        "probing": lambda v: v is None,
+        "probing_correction": lambda v: True,  # only read with probing noise
+        "basis_opt": lambda v: v is None,
+        "replay_size": lambda v: v == 0,
+        "learn_critic": lambda v: True,
+        "learn_actor": lambda v: True,
+        "leak_to_critic": lambda v: True,
+        "has_q2": lambda v: True,
+        "share_basis": lambda v: v is True,
+        "G_const": lambda v: v is not None,
+    }
+
+    @staticmethod
+    def rows_supports(sim: Simulator) -> str:
+        """``""`` if the robots-innermost step (:meth:`_step_rows`, the CPU's compiled loop)
+        can also run it, else the reason (the run then takes the batch layout)."""
+        why = refusal(sim)
+        if why:
+            return why
+        ctrl = sim.controller
+        for name in ctrl.OPTIONS:
+            check = RowsLayout.ROWS_OPTIONS.get(name)
+            if check is None or not check(getattr(ctrl, name)):
+                value = getattr(ctrl, name)
+                return f"the robots-innermost step does not implement {name}={value!r}"
+        if type(sim.system) is not WheeledMobileRobot or sim.system.disturbance is not None:
+            return "the plant is not the undisturbed WheeledMobileRobot"
+        if type(ctrl.reference) is not SinusoidReference:
+            return "the reference is not a SinusoidReference"
+        if type(sim.integrator) is not RK4:
+            return "the integrator is not rk4"
+        if steps_of(sim.delay, sim.dt) in (None, 0):
+            return "the plant's delay is not a positive whole number of steps"
+        if steps_of(ctrl.delay_estimate, sim.dt) is None:
+            return "the delay estimate is not a whole number of steps"
+        b = ctrl.critic.basis
+        if not (type(b) is PolynomialBasis and b.degree == b.min_degree == 2):
+            return "the basis is not the quadratic polynomial one"
+        return ""
+
+    def _rows_constants(self) -> None:
+        """The robots-innermost step's constants: the quadratic basis's factors as Python
+        indices (static rows of the graph) and the controller's matrices as numbers."""
+        ctrl, device = self.ctrl, self.sim.x.device
+        basis: PolynomialBasis = ctrl.critic.basis  # type: ignore[assignment]
+        ia = torch.tensor([a for a, _ in basis.monomials], device=device)
+        ib = torch.tensor([b for _, b in basis.monomials], device=device)
+        z = torch.tensor(ctrl.critic.zpos.tolist(), device=device)
+        Sa = (ia.unsqueeze(1) == z).to(self.sim.x.dtype)  # [l, n]
+        Sb = (ib.unsqueeze(1) == z).to(self.sim.x.dtype)
+        cols = ctrl.critic.cols.to(device)
+        self.ca, self.cb = cols[ia], cols[ib]  # the Gamma columns of each factor
+        self.SaT, self.SbT = Sa.T.contiguous(), Sb.T.contiguous()
+        self.ca_l, self.cb_l = self.ca.tolist(), self.cb.tolist()
+        # for each z_i, the monomials whose first (second) factor is z_i
+        self.ja_l = [torch.nonzero(Sa[:, i]).flatten().tolist() for i in range(ctrl.n)]
+        self.jb_l = [torch.nonzero(Sb[:, i]).flatten().tolist() for i in range(ctrl.n)]
+        self.plant = self.sim.system
+        self.has_q2 = bool(ctrl.Q2.any())
+        # the controller's constants as numbers, for the robots-innermost step
+        sref = ctrl.reference
+        self._c = {
+            "ref": (
+                sref.offset[0].tolist(),
+                sref.amplitude[0].tolist(),
+                sref.phase[0].tolist(),
+                float(sref.frequency),
+            ),
+            "Xi": ctrl.Xi_const[0].tolist(),
+            "l1": ctrl.l1.tolist(),
+            "Q1": ctrl.Q1.tolist(),
+            "Q2": ctrl.Q2.tolist(),
+            "R": torch.diagonal(ctrl.R).tolist(),
+            "RT": ctrl.R.T.tolist(),
+        }
+
+    def _relayout(self) -> None:
+        """Store the run's per-robot tensors robots-innermost (:func:`robots_innermost`),
+        in place of the simulator's and controller's own: the same ``[B, ...]`` tensors to
+        every reader (logs, checkpoints, the generic step), whose memory the compiled
+        step runs through with the robots in the vector lanes.  Idempotent."""
+        sim, ctrl = self.sim, self.ctrl
+        sim.buffer.values = robots_innermost(sim.buffer.values, 1)
+        sim.buffer.rates = robots_innermost(sim.buffer.rates, 1)
+        ctrl.psi_buf.values = robots_innermost(ctrl.psi_buf.values, 1)
+        ctrl.gamma_buf.values = robots_innermost(ctrl.gamma_buf.values, 1)
+        ctrl.r_buf.values = robots_innermost(ctrl.r_buf.values, 1)
+        for p in (ctrl.critic.weight, ctrl.actor.weight):  # the optimisers keep the Parameter
+            p.data = robots_innermost(p.data, 0)
+
+    def _run_tensors(self) -> tuple[Tensor, ...]:
+        sim, ctrl = self.sim, self.ctrl
+        return (
+            sim.buffer.values,
+            sim.buffer.rates,
+            ctrl.psi_buf.values,
+            ctrl.gamma_buf.values,
+            ctrl.r_buf.values,
+            ctrl.critic.weight,
+            ctrl.actor.weight,
+        )
+
+    def _rows_args(self) -> tuple:
+        """The robots-innermost views ``[..., B]`` of the run's tensors, re-laid first if
+        something replaced one (a tensor, or a weight's ``.data``): reused while the same
+        tensors hold the run (checked by identity, storage and strides; the cached views
+        keep the storages alive, so a replacement never shares an address with them)."""
+        run = self._run_tensors()
+        key = tuple((id(t), t.data_ptr(), t.stride()) for t in run)
+        if self._rows_key != key:
+            sim, ctrl = self.sim, self.ctrl
+            self._relayout()
+            T = lambda t: t.permute(_perm_rows(t, 1))  # noqa: E731
+            self._rows_bufs = (
+                T(sim.buffer.values),
+                T(sim.buffer.rates),
+                T(ctrl.psi_buf.values),
+                T(ctrl.gamma_buf.values),
+                ctrl.r_buf.values[..., 0],
+                ctrl.critic.weight.T,
+                ctrl.actor.weight.T,
+            )
+            run = self._run_tensors()
+            self._rows_key = tuple((id(t), t.data_ptr(), t.stride()) for t in run)
+        return self._rows_bufs
+
+    def _step_rows(
+        self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, hyp
+    ):
+        """:meth:`_step` on robots-innermost tensors (``x [N, B]``, ``hx [cap, n, B]``,
+        ``w_c [l, B]``, ...), written for the compiler: every per-monomial quantity is a
+        static row ``[B]`` (``phi`` and ``dphi``, which several loops read, computed once
+        as ``[l, B]`` and read as rows), every sum over the monomials a sum of rows, the
+        RK4 stages rows (:meth:`WheeledMobileRobot.f_rows`), and the controller's
+        constant matrices (``Xi``, ``Q``, ``R``, the gains, the reference) numbers in the
+        expressions (:attr:`_c`), so the step compiles to a few loops over the robots with
+        the robots in the vector lanes, few stored temporaries and no constant tensors to
+        pass.  Same equations, same order; returns the step's outputs
+        with the robots last and the next step index.  ``live [B]`` is the learning mask
+        as numbers (1 learns, 0 frozen): a compare of numbers vectorises where a mask of
+        bools is read byte by byte in every ``[l, B]`` loop.  ``h0 [n, B]`` (or ``[n, 1]``)
+        is the constant history before the run (an argument, so a shard gets its
+        columns)."""
+        ctrl, dt, nz, c = self.ctrl, self.dt, self.ctrl.n, self._c
+        K, Kc, M = self.K, self.Kc, self.M
+        cap, capp, Mp = hx.shape[0], psi_b.shape[0], M + 1
+        t = n.to(x.dtype) * dt + self.t_start
+        # ---- the controller at t_n: Gamma (6)-(7), the features (48), the control (62)
+        off, amp, ph, fr = c["ref"]
+        y = x[:nz].unbind(0)
+        xd = [off[i] + amp[i] * torch.sin(ph[i] + fr * t) for i in range(nz)]
+        zr = [y[i] - xd[i] for i in range(nz)]  # z, rows [B]
+        psi = torch.stack([*zr, *(xd[i].expand_as(zr[i]) for i in range(nz))])  # [2n, B]
+        psi_b.index_copy_(0, (n % capp).reshape(1), psi.unsqueeze(0))
+        psi_del = psi if Kc == 0 else _row(psi_b, torch.clamp(n - Kc, min=0) % capp)
+        G = torch.cat((psi, psi_del), dim=0)  # [4n, B]
+        g = G.unbind(0)
+        Pa = [g[j] for j in self.cb_l]  # d phi_j / d g_{a_j}
+        Pb = [g[j] for j in self.ca_l]  # d phi_j / d g_{b_j}
+        Pa_t, Pb_t = G.index_select(0, self.cb), G.index_select(0, self.ca)  # the same, [l, B]
+        L = len(Pa)
+        phi_t = Pa_t * Pb_t  # (48), [l, B]
+        phi = phi_t.unbind(0)
+        z = torch.stack(zr)  # [n, B]
+        ft = (sig(z, 2 * ctrl.b - 1)).unbind(0)
+        Xi, l1 = c["Xi"], c["l1"]  # [m][n], [n]
+
+        def preactivation(w: tuple[Tensor, ...]) -> Tensor:  # Xi (grad_z(w^T phi) + ft), [m, B]
+            gz = [
+                _rowsum([w[j] * Pa[j] for j in self.ja_l[i]])
+                + _rowsum([w[j] * Pb[j] for j in self.jb_l[i]])
+                + ft[i] * l1[i]
+                for i in range(nz)
+            ]
+            rows = [_rowsum([Xi[k][i] * gz[i] for i in range(nz)]) for k in range(len(Xi))]
+            return torch.stack(rows).clamp(-ctrl.a_max, ctrl.a_max)
+
+        wc, wa = w_c.unbind(0), w_a.unbind(0)
+        tanh_c, tanh_a = torch.tanh(preactivation(wc)), torch.tanh(preactivation(wa))
+        u = tanh_a * (-ctrl.eps)  # [m, B]
+        ur = u.unbind(0)
+        U = [saturation_cost(ur[k].unsqueeze(-1), ctrl.eps) * c["R"][k] for k in range(len(ur))]
+        r = _quadratic_rows(zr, c["Q1"]) + _rowsum(U)  # (9) per input, R diagonal
+        if self.has_q2:
+            r = r + _quadratic_rows(g[2 * nz : 3 * nz], c["Q2"])
+        slot = (n % Mp).reshape(1)
+        gam_b.index_copy_(0, slot, G.unsqueeze(0))
+        r_b.index_copy_(0, slot, r.unsqueeze(0))
+        learns = live > 0
+        active = live * (n >= M).to(live.dtype) > 0  # (compares of numbers only, see above)
+        # ---- the IRL residual (63) and the critic law (65)
+        value = _rowsum([q * p for q, p in zip(wc, phi)])  # w_c^T phi (before the update)
+        if ctrl.learn_critic:
+            integral = (_row(ctrl.window_table, n % Mp).unsqueeze(-1) * r_b).sum(0)  # [B]
+            Go = _row(gam_b, (n + 1) % Mp)  # Gamma one window back, [4n, B]
+            Go_a, Go_b = Go.index_select(0, self.ca), Go.index_select(0, self.cb)
+            dphi_t = phi_t * ctrl.discount_T - Go_a * Go_b
+            dphi = dphi_t.unbind(0)
+            z_B = integral * ctrl.kappa + _rowsum([wc[j] * dphi[j] for j in range(L)])
+            norm = 1.0 + _rowsum([d * d for d in dphi])
+            coef = torch.where(active, z_B / (norm * norm) * (hyp[0] * (-dt)), 0.0)
+            # the update as one [l, B] expression (the rows only feed the sums above); a
+            # frozen robot keeps its weights exactly, even when its state is not finite
+            w_c.add_(torch.where(active, dphi_t * coef, 0.0))
+            # w_c^T phi with the updated weights, from the old ones (no re-read of w_c)
+            value = value + coef * _rowsum([d * p for d, p in zip(dphi, phi)])
+        else:
+            z_B = None
+        # ---- the input error (66) and the actor law (68)
+        z_u = u + tanh_c * ctrl.eps
+        if ctrl.learn_actor:
+            ta = tanh_a.unbind(0)
+            Rz = _linear_rows(z_u.unbind(0), c["RT"])  # R z_u
+            v = [(1 - ta[k] * ta[k]) * Rz[k] for k in range(len(ta))]
+            xtv = torch.stack(_linear_rows(v, Xi))  # Xi^T v, [n, B]
+            mm = small_matmul
+            g_w = Pa_t * mm(xtv, self.SaT, 0) + Pb_t * mm(xtv, self.SbT, 0)  # (67), [l, B]
+            rate_a = g_w * (-ctrl.eps)
+            rate_a = rate_a + hyp[2] * (w_a - w_c if ctrl.leak_to_critic else w_a)
+            rate_a = rate_a * (-hyp[1])
+            w_a.add_(torch.where(learns, rate_a, 0.0), alpha=dt)
+        # ---- the plant over [t_n, t_n + dt] (RK4 on (104), the delayed state from history)
+        pre = n < K
+        j1 = n - K
+        # (row by row: the stages stay in registers, only x_new is stored)
+        d1 = torch.where(pre, h0, _row(hx, torch.clamp(j1, min=0) % cap))
+        f = self.plant.f_rows
+        xr, ur = x.unbind(0), u.unbind(0)
+        k1 = f(t, xr, d1.unbind(0), ur)
+        idx = (n % cap).reshape(1)
+        hx.index_copy_(0, idx, x[:nz].unsqueeze(0))
+        hf.index_copy_(0, idx, torch.stack(k1[:nz]).unsqueeze(0))
+        i0, i1 = torch.clamp(j1, min=0) % cap, torch.clamp(j1 + 1, min=0) % cap
+        herm = (_row(hx, i0) + _row(hx, i1)) * 0.5 + (_row(hf, i0) - _row(hf, i1)) * (0.125 * dt)
+        dm = torch.where(pre, h0, herm).unbind(0)
+        d4 = torch.where(n + 1 < K, h0, _row(hx, torch.clamp(j1 + 1, min=0) % cap)).unbind(0)
+        hstep = 0.5 * dt
+        N = len(xr)
+        k2 = f(t, [xr[i] + hstep * k1[i] for i in range(N)], dm, ur)
+        k3 = f(t, [xr[i] + hstep * k2[i] for i in range(N)], dm, ur)
+        k4 = f(t, [xr[i] + dt * k3[i] for i in range(N)], d4, ur)
+        x_new = torch.stack(
+            [xr[i] + (dt / 6.0) * ((k2[i] + k3[i]) * 2.0 + k1[i] + k4[i]) for i in range(N)]
+        )
+        if energy is not None:
+            _accumulate(energy, u, r, t, ctrl.chi, dt, 0)
+            torch.maximum(max_u, u.abs().amax(0), out=max_u)
+        return x_new, u, z, r, z_B, z_u, value, n + 1
