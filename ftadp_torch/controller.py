@@ -9,6 +9,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from .control import max_preactivation, preactivation, sig  # noqa: F401 (re-exported)
+from .controller_state import BuffersState
 from .cost import quadratic, resolve_kappa, saturation_cost, window_weights
 from .excitation import ProbingNoise
 from .networks import Actor, Critic
@@ -24,37 +26,7 @@ from .systems.base import DelaySystem, as_matrix
 from .systems.references import Reference
 
 
-def sig(z: Tensor, p: float) -> Tensor:
-    r"""``sig(z)^p = sign(z) |z|^p`` elementwise, ``p > 0``.
-
-    For ``p < 1`` the derivative is infinite at ``z = 0``; the value there is 0 and the
-    autograd gradient is taken as 0 (no NaN or inf reaches a weight or a gradient).
-    """
-    if p == 1.0:
-        return z
-    a = z.abs()
-    nz = a > 0
-    safe = torch.where(nz, a, torch.ones_like(a))
-    return torch.where(nz, torch.sign(z) * safe.pow(p), torch.zeros_like(z))
-
-
-def preactivation(Xi: Tensor, grad_z: Tensor, ft_term: Tensor, a_max: float) -> Tensor:
-    """The argument of tanh in the control (62), ``A = Xi (grad_z L + l1 sig(z)^{2b-1})``,
-    clamped to ``[-a_max, a_max]`` (:func:`max_preactivation`): ``Xi [B or 1, m, n]``,
-    ``grad_z`` and ``ft_term`` ``[..., B, n]`` (more leading axes broadcast); ``[..., B,
-    m]``.  The one source of (62)'s argument: the controller, the fused step and the
-    export call it."""
-    A = torch.matmul(Xi, (grad_z + ft_term).unsqueeze(-1)).squeeze(-1)
-    return A.clamp_(-a_max, a_max)
-
-
-def max_preactivation(dtype: torch.dtype) -> float:
-    """The largest ``|a|`` with ``tanh(a) < 1`` in ``dtype``: clamping the argument of the
-    control there keeps ``|u| < eps`` strictly (then ``atanh(u/eps)`` stays finite)."""
-    return math.atanh(1.0 - 4.0 * torch.finfo(dtype).eps)
-
-
-class FTADPController(ReplayMixin, nn.Module):
+class FTADPController(ReplayMixin, BuffersState, nn.Module):
     r"""The adaptive finite-time neural optimal tracking controller.
 
     At each grid time ``t_n`` (``__call__(t, y)``, ``y = x [B, n]`` measured):
@@ -482,44 +454,3 @@ class FTADPController(ReplayMixin, nn.Module):
             dw = self.actor.weight - self.critic.weight
             out["L4"] = (dw * dw).sum(-1) / self.alpha_a
         return out
-
-    # ----------------------------------------------------------------- checkpoints
-    def buffers_state(self) -> dict:
-        return {
-            "q": None if self.q_buf is None else self.q_buf.state_dict(),
-            "count": self.count,
-            "psi": self.psi_buf.state_dict(),
-            "gamma": self.gamma_buf.state_dict(),
-            "r": self.r_buf.state_dict(),
-            "replay": None
-            if not self.replay_size
-            else {
-                "gamma": self.rp_gamma.clone(),
-                "u": self.rp_u.clone(),
-                "norm": self.rp_norm.clone(),
-                "phi": self.rp_phi.clone(),
-                "target": self.rp_target.clone(),
-                "ls": tuple(t.clone() for t in self.rp_ls),
-                "count": self.rp_count,
-                "spans": self.rp_spans.clone(),
-                "rank": self.rp_rank.clone(),
-                "u_buf": self.u_buf.state_dict(),
-            },
-        }
-
-    def load_buffers_state(self, state: dict) -> None:
-        self.count = int(state["count"])
-        self.psi_buf.load_state_dict(state["psi"])
-        self.gamma_buf.load_state_dict(state["gamma"])
-        self.r_buf.load_state_dict(state["r"])
-        rp = state["replay"]
-        if rp is not None:
-            for key in ("gamma", "u", "norm", "phi", "target"):
-                setattr(self, f"rp_{key}", rp[key].to(self.R.device))
-            self.rp_count = int(rp["count"])
-            self.rp_spans = rp["spans"].to(self.R.device)
-            self.rp_rank = rp["rank"].to(self.R.device)
-            self.rp_ls = tuple(t.to(self.R.device) for t in rp["ls"])
-            self.u_buf.load_state_dict(rp["u_buf"])
-        if self.q_buf is not None:
-            self.q_buf.load_state_dict(state["q"])

@@ -17,7 +17,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from .controller import FTADPController, max_preactivation, preactivation, sig
+from .control import max_preactivation, preactivation, sig
+from .controller import FTADPController
 
 
 class ExportedController(nn.Module):

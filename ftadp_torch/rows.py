@@ -12,9 +12,9 @@ is a second form of the equations of :class:`~ftadp_torch.step.Step` (same order
 buffers; equal to it and to the generic step to rounding, ``tests/test_fused.py``),
 written row by row for the compiler.  On a CPU a call of :meth:`FusedLoop.advance
 <ftadp_torch.fused.FusedLoop.advance>` runs its ``k`` steps as one ``torch.while_loop``
-in one compiled graph (:meth:`~ftadp_torch.rows_loop.RowsLoop._loop_rows`, looped in the C++ wrapper): the
-cost of a call (~300 us on a slow CPU) is paid once per ``k`` steps, the graph compiles
-as fast as one step (an unrolled graph of ``k`` steps compiles for minutes), and the
+in one compiled graph (:meth:`~ftadp_torch.rows_loop.RowsLoop._loop_rows`, looped in
+the C++ wrapper): the cost of a call (~300 us on a slow CPU) is paid once per ``k``
+steps, the graph compiles as fast as one step (an unrolled graph of ``k`` steps compiles for minutes), and the
 loop carries the step index alone (the state and the step's outputs are written in
 place: a carried value is a new tensor per step), so one robot's step costs a few
 microseconds.  On a GPU the loop's condition would be read on the host at every step,
@@ -37,7 +37,7 @@ import torch
 from torch import Tensor
 
 from .bases import PolynomialBasis
-from .controller import sig
+from .control import sig
 from .cost import saturation_cost
 from .metrics import add_step_cost, add_step_energy
 from .sim import Simulator

@@ -32,7 +32,8 @@ import torch
 from torch import Tensor
 
 from .bases import MLPBasis, PolynomialBasis, RBFBasis
-from .controller import FTADPController, sig
+from .control import sig
+from .controller import FTADPController
 from .cost import quadratic, saturation_cost
 from .excitation import ProbingNoise
 from .metrics import add_step_cost, add_step_energy

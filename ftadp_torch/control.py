@@ -1,0 +1,40 @@
+"""The pure functions of the control (62): ``sig(z)^p``, the clamped argument of tanh
+and its bound.  The one source of each: the controller, the fused steps and the export
+call them."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+
+def sig(z: Tensor, p: float) -> Tensor:
+    r"""``sig(z)^p = sign(z) |z|^p`` elementwise, ``p > 0``.
+
+    For ``p < 1`` the derivative is infinite at ``z = 0``; the value there is 0 and the
+    autograd gradient is taken as 0 (no NaN or inf reaches a weight or a gradient).
+    """
+    if p == 1.0:
+        return z
+    a = z.abs()
+    nz = a > 0
+    safe = torch.where(nz, a, torch.ones_like(a))
+    return torch.where(nz, torch.sign(z) * safe.pow(p), torch.zeros_like(z))
+
+
+def preactivation(Xi: Tensor, grad_z: Tensor, ft_term: Tensor, a_max: float) -> Tensor:
+    """The argument of tanh in the control (62), ``A = Xi (grad_z L + l1 sig(z)^{2b-1})``,
+    clamped to ``[-a_max, a_max]`` (:func:`max_preactivation`): ``Xi [B or 1, m, n]``,
+    ``grad_z`` and ``ft_term`` ``[..., B, n]`` (more leading axes broadcast); ``[..., B,
+    m]``.  The one source of (62)'s argument: the controller, the fused step and the
+    export call it."""
+    A = torch.matmul(Xi, (grad_z + ft_term).unsqueeze(-1)).squeeze(-1)
+    return A.clamp_(-a_max, a_max)
+
+
+def max_preactivation(dtype: torch.dtype) -> float:
+    """The largest ``|a|`` with ``tanh(a) < 1`` in ``dtype``: clamping the argument of the
+    control there keeps ``|u| < eps`` strictly (then ``atanh(u/eps)`` stays finite)."""
+    return math.atanh(1.0 - 4.0 * torch.finfo(dtype).eps)
