@@ -7,19 +7,19 @@ The run's per-robot tensors are re-laid robots-innermost (:func:`robots_innermos
 same ``[B, ...]`` tensors to every reader, strided views of ``[..., B]`` stores) and
 :meth:`RowsLayout._step_rows` runs on the stores, every per-monomial quantity a static
 row ``[B]`` (the quadratic basis's two factors ``g_{a_j}``, ``g_{b_j}`` of ``phi_j``):
-the compiler then emits loops over the robots with the robots in the vector lanes.  It
-is a second form of the equations of :class:`~ftadp_torch.step.Step` (same order, same
+the compiler then emits loops over the robots with the robots in the vector lanes. It is
+a second form of the equations of :class:`~ftadp_torch.step.Step` (same order, same
 buffers; equal to it and to the generic step to rounding, ``tests/test_fused.py``),
-written row by row for the compiler.  On a CPU a call of :meth:`FusedLoop.advance
+written row by row for the compiler. On a CPU a call of :meth:`FusedLoop.advance
 <ftadp_torch.fused.FusedLoop.advance>` runs its ``k`` steps as one ``torch.while_loop``
-in one compiled graph (:meth:`~ftadp_torch.rows_loop.RowsLoop._loop_rows`, looped in
-the C++ wrapper): the cost of a call (~300 us on a slow CPU) is paid once per ``k``
-steps, the graph compiles as fast as one step (an unrolled graph of ``k`` steps compiles for minutes), and the
-loop carries the step index alone (the state and the step's outputs are written in
-place: a carried value is a new tensor per step), so one robot's step costs a few
-microseconds.  On a GPU the loop's condition would be read on the host at every step,
-so there each step is one graph (no host-device sync).  A large batch runs in shards
-(:mod:`ftadp_torch.shards`).  The loop also writes the run's decimated samples
+in one compiled graph (:meth:`~ftadp_torch.rows_loop.RowsLoop._loop_rows`, looped in the
+C++ wrapper): the cost of a call (~300 us on a slow CPU) is paid once per ``k`` steps,
+the graph compiles as fast as one step (an unrolled graph of ``k`` steps compiles for
+minutes), and the loop carries the step index alone (the state and the step's outputs
+are written in place: a carried value is a new tensor per step), so one robot's step
+costs a few microseconds. On a GPU the loop's condition would be read on the host at
+every step, so there each step is one graph (no host-device sync). A large batch runs in
+shards (:mod:`ftadp_torch.shards`). The loop also writes the run's decimated samples
 (:meth:`~ftadp_torch.rows_loop.RowsLoop._sample_rows`).
 
 Tried on the rows loop, no faster (a 2-core AMD EPYC): glibc ``mallopt`` and a larger
