@@ -32,15 +32,12 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-import threading
 from collections.abc import Iterator
 
 import torch
 
-from .compile_fixes import active
+from .compile_fixes import active, scoped_patch
 
-_lock = threading.Lock()
-_depth = 0
 _saved: dict = {}
 
 #: the higher-order operator marked cacheable for AOTAutograd while a graph compiles
@@ -93,29 +90,26 @@ def warm_start() -> Iterator[None]:
     probes remembered on disk, ``while_loop`` graphs cached by AOTAutograd (see the
     module's docstring).  Re-entrant and thread-safe; torch's own behaviour is restored
     when the last user leaves."""
-    global _depth
     if not active():
         yield
         return
     import torch._inductor.config as inductor_config
 
     isa = _vec_isa()
-    with _lock:
-        if _depth == 0:
-            if isa is not None:
-                _saved["probe"] = isa._probe_load
-                isa._probe_load = _remembered(_saved["probe"])
-            marked = dict(inductor_config.unsafe_marked_cacheable_functions)
-            _saved["marked"] = inductor_config.unsafe_marked_cacheable_functions
-            marked.setdefault(WHILE_LOOP, torch.__version__)
-            inductor_config.unsafe_marked_cacheable_functions = marked
-        _depth += 1
-    try:
+
+    def apply() -> None:
+        if isa is not None:
+            _saved["probe"] = isa._probe_load
+            isa._probe_load = _remembered(_saved["probe"])
+        marked = dict(inductor_config.unsafe_marked_cacheable_functions)
+        _saved["marked"] = inductor_config.unsafe_marked_cacheable_functions
+        marked.setdefault(WHILE_LOOP, torch.__version__)
+        inductor_config.unsafe_marked_cacheable_functions = marked
+
+    def undo() -> None:
+        if "probe" in _saved:
+            isa._probe_load = _saved.pop("probe")
+        inductor_config.unsafe_marked_cacheable_functions = _saved.pop("marked")
+
+    with scoped_patch("warm_start", apply, undo):
         yield
-    finally:
-        with _lock:
-            _depth -= 1
-            if _depth == 0:
-                if "probe" in _saved:
-                    isa._probe_load = _saved.pop("probe")
-                inductor_config.unsafe_marked_cacheable_functions = _saved.pop("marked")

@@ -41,19 +41,19 @@ of 22.3 / 86.3 / 159.2 us at 16 / 128 / 256 robots (same machine and calls).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import os
 import threading
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 
 _lock = threading.Lock()
-_depth = 0
+_users: collections.Counter = collections.Counter()  # the users of each patch now
 _saved: dict = {}
-_stack_depth = 0
 _stack_saved: dict = {}
 
 #: inductor settings of a graph compiled under :func:`loop_buffers_on_stack`: stack
@@ -136,6 +136,25 @@ def active(version: str | None = None) -> bool:
     return False
 
 
+@contextlib.contextmanager
+def scoped_patch(key: str, apply: Callable[[], None], undo: Callable[[], None]) -> Iterator[None]:
+    """``apply()`` as the first of nested or concurrent users of the patch ``key`` enters,
+    ``undo()`` as the last one leaves (thread-safe): what torch does is changed only
+    while one of this library's graphs compiles.  The patches here and in
+    :mod:`ftadp_torch.compile_cache` go through it."""
+    with _lock:
+        if _users[key] == 0:
+            apply()
+        _users[key] += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _users[key] -= 1
+            if _users[key] == 0:
+                undo()
+
+
 def _wrapper_codegen():
     """``(PythonWrapperCodegen, EnterSubgraphLine, V)`` or ``None`` where torch lacks them
     (or is outside the verified range, or turned off: :func:`active`)."""
@@ -175,24 +194,21 @@ def loop_buffers_dropped() -> Iterator[None]:
     """While active, inductor's wrapper does not allocate the buffers that the kernels of
     an inlined ``while_loop``/``cond`` subgraph keep local (see the module's docstring).
     Re-entrant and thread-safe; restores torch's own planning when the last user leaves."""
-    global _depth
     found = _wrapper_codegen()
     if found is None:
         yield
         return
     cls, enter_line, V = found
-    with _lock:
-        if _depth == 0:
-            _saved["plan"] = cls.memory_plan_reuse
-            cls.memory_plan_reuse = _planning_with_subgraph_removals(_saved["plan"], enter_line, V)
-        _depth += 1
-    try:
+
+    def apply() -> None:
+        _saved["plan"] = cls.memory_plan_reuse
+        cls.memory_plan_reuse = _planning_with_subgraph_removals(_saved["plan"], enter_line, V)
+
+    def undo() -> None:
+        cls.memory_plan_reuse = _saved.pop("plan")
+
+    with scoped_patch("plan", apply, undo):
         yield
-    finally:
-        with _lock:
-            _depth -= 1
-            if _depth == 0:
-                cls.memory_plan_reuse = _saved.pop("plan")
 
 
 def _array_ref_codegen():
@@ -312,26 +328,23 @@ def loop_buffers_on_stack() -> Iterator[None]:
     values excepted (see the module's docstring).  Re-entrant and thread-safe; restores
     torch's own wrapper when the last user leaves.  On a torch without these internals
     (:func:`stack_supported` false) it changes nothing."""
-    global _stack_depth
     found = _array_ref_codegen()
     if found is None:
         yield
         return
     common, aref, enter_line, V = found
     common.init_backend_registration()
-    with _lock:
-        if _stack_depth == 0:
-            cpu = common.device_codegens["cpu"]
-            _stack_saved["cpu"], _stack_saved["max"] = cpu, aref.MAX_STACK_ALLOCATION_SIZE
-            wrapper = _loop_stack_wrapper(aref, enter_line, V)
-            common.device_codegens["cpu"] = dataclasses.replace(cpu, cpp_wrapper_codegen=wrapper)
-            aref.MAX_STACK_ALLOCATION_SIZE = STACK_BYTES
-        _stack_depth += 1
-    try:
+
+    def apply() -> None:
+        cpu = common.device_codegens["cpu"]
+        _stack_saved["cpu"], _stack_saved["max"] = cpu, aref.MAX_STACK_ALLOCATION_SIZE
+        wrapper = _loop_stack_wrapper(aref, enter_line, V)
+        common.device_codegens["cpu"] = dataclasses.replace(cpu, cpp_wrapper_codegen=wrapper)
+        aref.MAX_STACK_ALLOCATION_SIZE = STACK_BYTES
+
+    def undo() -> None:
+        common.device_codegens["cpu"] = _stack_saved.pop("cpu")
+        aref.MAX_STACK_ALLOCATION_SIZE = _stack_saved.pop("max")
+
+    with scoped_patch("stack", apply, undo):
         yield
-    finally:
-        with _lock:
-            _stack_depth -= 1
-            if _stack_depth == 0:
-                common.device_codegens["cpu"] = _stack_saved.pop("cpu")
-                aref.MAX_STACK_ALLOCATION_SIZE = _stack_saved.pop("max")

@@ -101,19 +101,12 @@ class RowsLayout:
     """The robots-innermost layout's part of :class:`~ftadp_torch.fused.FusedLoop` (a
     mixin: it reads the loop's run, constants and options)."""
 
-    #: the allow-list of the robots-innermost step (the batch layout's is
-    #: :data:`ftadp_torch.step.OPTIONS`): each controller option with the values it has
-    #: been shown (tests/test_fused.py) to run; another value runs the batch layout
+    #: what the robots-innermost step narrows of the batch step's allow-list
+    #: (:data:`ftadp_torch.step.OPTIONS`, checked first): each option with the values it
+    #: has been shown (tests/test_fused.py) to run; another value runs the batch layout
     ROWS_OPTIONS: dict[str, Callable] = {
         "mode": lambda v: v == "sliding",
         "probing": lambda v: v is None,
-        "probing_correction": lambda v: True,  # only read with probing noise
-        "basis_opt": lambda v: v is None,
-        "replay_size": lambda v: v == 0,
-        "learn_critic": lambda v: True,
-        "learn_actor": lambda v: True,
-        "leak_to_critic": lambda v: True,
-        "has_q2": lambda v: True,
         "share_basis": lambda v: v is True,
         "G_const": lambda v: v is not None,
     }
@@ -126,9 +119,8 @@ class RowsLayout:
         if why:
             return why
         ctrl = sim.controller
-        for name in ctrl.OPTIONS:
-            check = RowsLayout.ROWS_OPTIONS.get(name)
-            if check is None or not check(getattr(ctrl, name)):
+        for name, check in RowsLayout.ROWS_OPTIONS.items():
+            if not check(getattr(ctrl, name)):
                 value = getattr(ctrl, name)
                 return f"the robots-innermost step does not implement {name}={value!r}"
         if type(sim.system) is not WheeledMobileRobot or sim.system.disturbance is not None:
