@@ -104,6 +104,19 @@ def refusal(sim: Simulator) -> str:
             return f"the controller option {name!r} is not implemented in the fused step"
         if not check(getattr(ctrl, name)):
             return f"the fused step does not implement {name}={getattr(ctrl, name)!r}"
+    why = plant_refusal(sim)
+    if why:
+        return why
+    for who, net in (("critic", ctrl.critic), ("actor", ctrl.actor)):
+        if type(net.basis) not in BASES:
+            return f"the {who}'s basis is not one of {', '.join(b.__name__ for b in BASES)}"
+    return ""
+
+
+def plant_refusal(sim: Simulator) -> str:
+    """``""`` if :class:`PlantStep` can integrate this simulator's plant and evaluate its
+    controller's reference at a tensor time, else the reason it cannot."""
+    ctrl = sim.controller
     plant = sim.system
     if not _own_f(plant):
         return f"the plant {type(plant).__name__} does not write f with the row helpers (f_rows)"
@@ -118,9 +131,6 @@ def refusal(sim: Simulator) -> str:
         return "the history is not a constant tensor"
     if 0 < sim.delay < sim.dt * (1 - 1e-9):
         return "the plant's delay is shorter than one step (its look-ups would extrapolate)"
-    for who, net in (("critic", ctrl.critic), ("actor", ctrl.actor)):
-        if type(net.basis) not in BASES:
-            return f"the {who}'s basis is not one of {', '.join(b.__name__ for b in BASES)}"
     if sim.t_start != ctrl.t_start:
         return "the controller started at another time"
     return ""
@@ -131,7 +141,68 @@ def _row(buf: Tensor, i: Tensor) -> Tensor:
     return buf.index_select(0, i.reshape(1)).squeeze(0)
 
 
-class Step:
+class PlantStep:
+    """The simulator's half of a step (:meth:`integrate`): RK4 or Euler over the plant's
+    ``f`` with the delayed state from the history rings, for any controller; its
+    constants made here from ``sim``."""
+
+    def __init__(self, sim: Simulator) -> None:
+        self.sim, self.ctrl, self.plant = sim, sim.controller, sim.system
+        self.dt, self.t_start = sim.dt, sim.t_start
+        self.K = steps_of(sim.delay, sim.dt)  # None off the grid
+        self.delay = sim.delay
+        #: per stage offset ``c`` (0, 1/2, 1 steps): the look-up's point ``k - n`` and
+        #: fraction ``theta`` for the delayed state at ``t_n + c dt - delay``
+        self.lags = {c: lag_of(c - sim.delay / sim.dt) for c in (0.0, 0.5, 1.0)}
+        self.n = sim.system.state_dim
+        self.rk4 = type(sim.integrator) is RK4
+        self.hist0 = sim.buffer.history  # the constant history [B, n]
+
+    def _delayed(self, n: Tensor, c: float, hx: Tensor, hf: Tensor) -> Tensor:
+        """The controlled states at the stage time ``t_n + c dt - delay`` ``[B, n]``, as the
+        simulator's :class:`~ftadp_torch.sim.history.HistoryBuffer` gives them: before
+        ``t_start`` the history; else the cubic Hermite interpolant between the stored
+        points ``k`` and ``k + 1`` (values and rates) at the fraction ``theta``, a stored
+        point where ``theta = 0``.  A constant delay fixes ``k - n`` and ``theta`` per
+        stage (:attr:`lags`), so the look-up is a few ring reads."""
+        base, theta = self.lags[c]
+        k = n + base
+        cap = hx.shape[0]
+        i0 = torch.clamp(k, min=0) % cap
+        x0 = _row(hx, i0)
+        if theta == 0.0:
+            return torch.where(k < 0, self.hist0, x0)
+        i1 = torch.clamp(k + 1, min=0) % cap
+        th2, th3, dt = theta * theta, theta**3, self.dt
+        h00, h01 = 2 * th3 - 3 * th2 + 1, -2 * th3 + 3 * th2
+        h10, h11 = (th3 - 2 * th2 + theta) * dt, (th3 - th2) * dt
+        out = x0 * h00 + _row(hf, i0) * h10 + _row(hx, i1) * h01 + _row(hf, i1) * h11
+        return torch.where(k < 0, self.hist0, out)
+
+    def integrate(self, n: Tensor, t: Tensor, x, u, hx, hf) -> Tensor:
+        """RK4 (or Euler) over ``f``, the stages at their own times, the delayed state of
+        each from :meth:`_delayed` (without a delay, the stage's own state); the step's
+        point and rate pushed into the rings after ``k1``, as the simulator does."""
+        f, dt, nz, lag = self.plant.f, self.dt, self.n, self.delay > 0
+        k1 = f(t, x, self._delayed(n, 0.0, hx, hf) if lag else x[:, :nz], u)
+        idx = (n % hx.shape[0]).reshape(1)
+        hx.index_copy_(0, idx, x[:, :nz].unsqueeze(0))
+        hf.index_copy_(0, idx, k1[:, :nz].unsqueeze(0))
+        if not self.rk4:
+            return x + dt * k1
+        h = 0.5 * dt
+        dm = self._delayed(n, 0.5, hx, hf) if lag else None
+        x2 = x + h * k1
+        k2 = f(t + h, x2, dm if lag else x2[:, :nz], u)
+        x3 = x + h * k2
+        k3 = f(t + h, x3, dm if lag else x3[:, :nz], u)
+        x4 = x + dt * k3
+        k4 = f(t + dt, x4, self._delayed(n, 1.0, hx, hf) if lag else x4[:, :nz], u)
+        acc = (k2 + k3) * 2.0 + k1 + k4
+        return x + (dt / 6.0) * acc
+
+
+class Step(PlantStep):
     """One closed-loop step of ``sim`` (see the module docstring), its constants made
     here; :meth:`__call__` works in place on the run's rings and weights."""
 
@@ -139,21 +210,13 @@ class Step:
         why = refusal(sim)
         if why:
             raise ValueError(f"the fused step does not support this run: {why}")
+        super().__init__(sim)
         ctrl: FTADPController = sim.controller  # type: ignore[assignment]
         x = sim.x
-        self.sim, self.ctrl, self.plant = sim, ctrl, sim.system
-        self.dt, self.t_start = sim.dt, sim.t_start
-        self.K = steps_of(sim.delay, sim.dt)  # None off the grid
-        self.delay = sim.delay
-        #: per stage offset ``c`` (0, 1/2, 1 steps): the look-up's point ``k - n`` and
-        #: fraction ``theta`` for the delayed state at ``t_n + c dt - delay``
-        self.lags = {c: lag_of(c - sim.delay / sim.dt) for c in (0.0, 0.5, 1.0)}
         self.Kc = steps_of(ctrl.delay_estimate, sim.dt)  # None off the grid
         self.no_estimate = ctrl.delay_estimate == 0
         self.psi_lag = lag_of(-ctrl.delay_estimate / sim.dt)
         self.M = ctrl.window_steps
-        self.n = ctrl.n
-        self.rk4 = type(sim.integrator) is RK4
         self.dt_c = sim.dt if ctrl.mode == "sliding" else ctrl.window  # CriticIRL's dt
         self.sampled = ctrl.mode == "sampled"
         dtype, device = x.dtype, x.device
@@ -167,7 +230,6 @@ class Step:
         self.correct = ctrl.q_buf is not None  # the probing correction of the regressor
         self.Xi = ctrl.Xi_const  # [1, m, n], or None: from the nominal model at each step
         self.G_hat = ctrl.G_const
-        self.hist0 = sim.buffer.history  # the constant history [B, n]
         self.zero = torch.zeros((), dtype=dtype, device=device)
         #: the sampled mode's residual of the last critic update, ``[B]``
         self.z_B_held = torch.zeros(x.shape[0], dtype=dtype, device=device)
@@ -253,7 +315,7 @@ class Step:
             apply_rate(w_a, actor_rate(g_w, w_a, hyper[1], hyper[2], target), mask, dt)
         value = (w_c * phi).sum(-1)
         # ---- the plant over [t_n, t_n + dt] (Simulator.step)
-        x_new = self._integrate(n, t, x, u, hx, hf)
+        x_new = self.integrate(n, t, x, u, hx, hf)
         if energy is not None:
             add_step_energy(energy if energy.ndim == 1 else energy[0], u, dt)
             if energy.ndim == 2:
@@ -272,46 +334,3 @@ class Step:
         if theta != 0.0:
             x0 = torch.lerp(x0, _row(psi_b, torch.clamp(k + 1, min=0) % cap), theta)
         return torch.where(k < 0, psi_b[0], x0)
-
-    def _delayed(self, n: Tensor, c: float, hx: Tensor, hf: Tensor) -> Tensor:
-        """The controlled states at the stage time ``t_n + c dt - delay`` ``[B, n]``, as the
-        simulator's :class:`~ftadp_torch.sim.history.HistoryBuffer` gives them: before
-        ``t_start`` the history; else the cubic Hermite interpolant between the stored
-        points ``k`` and ``k + 1`` (values and rates) at the fraction ``theta``, a stored
-        point where ``theta = 0``.  A constant delay fixes ``k - n`` and ``theta`` per
-        stage (:attr:`lags`), so the look-up is a few ring reads."""
-        base, theta = self.lags[c]
-        k = n + base
-        cap = hx.shape[0]
-        i0 = torch.clamp(k, min=0) % cap
-        x0 = _row(hx, i0)
-        if theta == 0.0:
-            return torch.where(k < 0, self.hist0, x0)
-        i1 = torch.clamp(k + 1, min=0) % cap
-        th2, th3, dt = theta * theta, theta**3, self.dt
-        h00, h01 = 2 * th3 - 3 * th2 + 1, -2 * th3 + 3 * th2
-        h10, h11 = (th3 - 2 * th2 + theta) * dt, (th3 - th2) * dt
-        out = x0 * h00 + _row(hf, i0) * h10 + _row(hx, i1) * h01 + _row(hf, i1) * h11
-        return torch.where(k < 0, self.hist0, out)
-
-    def _integrate(self, n: Tensor, t: Tensor, x, u, hx, hf) -> Tensor:
-        """RK4 (or Euler) over ``f``, the stages at their own times, the delayed state of
-        each from :meth:`_delayed` (without a delay, the stage's own state); the step's
-        point and rate pushed into the rings after ``k1``, as the simulator does."""
-        f, dt, nz, lag = self.plant.f, self.dt, self.n, self.delay > 0
-        k1 = f(t, x, self._delayed(n, 0.0, hx, hf) if lag else x[:, :nz], u)
-        idx = (n % hx.shape[0]).reshape(1)
-        hx.index_copy_(0, idx, x[:, :nz].unsqueeze(0))
-        hf.index_copy_(0, idx, k1[:, :nz].unsqueeze(0))
-        if not self.rk4:
-            return x + dt * k1
-        h = 0.5 * dt
-        dm = self._delayed(n, 0.5, hx, hf) if lag else None
-        x2 = x + h * k1
-        k2 = f(t + h, x2, dm if lag else x2[:, :nz], u)
-        x3 = x + h * k2
-        k3 = f(t + h, x3, dm if lag else x3[:, :nz], u)
-        x4 = x + dt * k3
-        k4 = f(t + dt, x4, self._delayed(n, 1.0, hx, hf) if lag else x4[:, :nz], u)
-        acc = (k2 + k3) * 2.0 + k1 + k4
-        return x + (dt / 6.0) * acc

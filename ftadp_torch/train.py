@@ -128,7 +128,8 @@ def _train(cfg: DictConfig) -> dict:
             ctrl.diverged_mask = ~torch.isfinite(diverged_at).to(device)
     else:
         rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
-    fused, backend = _backend(cfg, sim, run.steps - start)  # (a config error: before the run)
+    # (a config error here: before the run starts)
+    fused, backend = _backend(cfg, sim, run.steps - start, spec)
     logger = make_logger(cfg, run_dir, start)
     if logger is not None and start == 0:
         write_hparams_start(logger, cfg)
@@ -276,22 +277,30 @@ def _train(cfg: DictConfig) -> dict:
     return metrics
 
 
-def _backend(cfg: DictConfig, sim: Simulator, steps: int):
-    """``(FusedLoop or None, the backend used)`` for ``trainer.backend``: ``auto`` takes the
-    fused loop where it supports the run (:meth:`FusedLoop.supports`), compiled where that
-    pays (:func:`_compile_pays`), else the eager one; ``fused``/``compiled`` on a run it
+def _backend(cfg: DictConfig, sim: Simulator, steps: int, spec=None):
+    """``(the loop or None, the backend used)`` for ``trainer.backend``: ``auto`` takes the
+    fused loop where it supports the run (:meth:`FusedLoop.supports`; a baseline's,
+    :class:`~ftadp_torch.baseline_loop.BaselineLoop`), compiled where that pays
+    (:func:`_compile_pays`), else the eager one; ``fused``/``compiled`` on a run it
     does not support is a config error with the reason."""
+    from .baseline_loop import BaselineLoop
     from .fused import FusedLoop
 
     want = cfg.trainer.backend
     if want == "eager":
         return None, "eager"
+    compiled = want == "compiled" or (want == "auto" and _compile_pays(cfg, sim, steps))
+    if BaselineLoop.supports(sim) == "":  # a baseline: its own fused loop
+        if want == "auto" and not compiled:  # (eagerly the generic step is the faster)
+            return None, "eager"
+        t = cfg.trainer
+        loop = BaselineLoop(sim, compile=compiled, chunk=int(t.compile_chunk), spec=spec)
+        return loop, "compiled" if compiled else "fused"
     why = FusedLoop.supports(sim)
     if why:
         if want == "auto":
             return None, "eager"
         raise ConfigError("trainer.backend", want, f"not for this run: {why}; use eager or auto")
-    compiled = want == "compiled" or (want == "auto" and _compile_pays(cfg, sim, steps))
     shards = cfg.trainer.get("shards")
     t = cfg.trainer
     try:
