@@ -3,6 +3,7 @@ and actor, the laws and the controller (:func:`build`), the initial weights of `
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -199,7 +200,43 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
             decay=c.probing.decay,
             seed=c.probing.seed + t.seed,
         )
-    ctrl = FTADPController(
+    with constructor_errors("controller", c, CONTROLLER_KEYS):
+        ctrl = _controller(cfg, nominal, reference, critic, actor, probing)
+    if critic_basis.trainable:
+        ctrl.set_basis_optimizer(
+            torch.optim.Adam(
+                [p for p in critic_basis.parameters() if p.requires_grad], lr=c.basis_lr
+            )
+        )
+    return ctrl
+
+
+#: the controller's constructor parameters whose config key is not their name
+CONTROLLER_KEYS = {f"replay_{k}": f"replay.{k}" for k in ("size", "every", "keep", "solver",
+                                                          "gain", "rcond")}  # fmt: skip
+
+
+@contextlib.contextmanager
+def constructor_errors(prefix: str, node, keys: dict | None = None):
+    """A constructor's ``ValueError`` as a :class:`ConfigError` naming the key: the
+    message's first word is the parameter (``keys`` maps a parameter to its config key
+    where they differ), its value read from ``node``.  The constructors validate their
+    own arguments; ``config.py`` checks across fields."""
+    try:
+        yield
+    except ValueError as e:
+        msg = str(e).splitlines()[0]
+        first = msg.split(" ", 1)[0]
+        key = (keys or {}).get(first, first)
+        value = OmegaConf.select(node, key, default=None) if OmegaConf.is_config(node) else None
+        if value is None and key not in (node or {}):
+            raise ConfigError(prefix, None, msg) from None
+        raise ConfigError(f"{prefix}.{key}", plain(value), msg) from None
+
+
+def _controller(cfg, nominal, reference, critic, actor, probing) -> FTADPController:
+    t, c = cfg.trainer, cfg.controller
+    return FTADPController(
         nominal,
         reference,
         critic,
@@ -235,10 +272,3 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
         replay_actor_waits=c.replay.actor_waits,
         replay_rcond=c.replay.rcond,
     )
-    if critic_basis.trainable:
-        ctrl.set_basis_optimizer(
-            torch.optim.Adam(
-                [p for p in critic_basis.parameters() if p.requires_grad], lr=c.basis_lr
-            )
-        )
-    return ctrl

@@ -252,7 +252,8 @@ def _validate_baseline(c: DictConfig, state_dim: int | None, input_dim: int | No
 def _validate_adp(
     c: DictConfig, dt: float, t_final: float, state_dim: int | None, input_dim: int | None
 ) -> None:
-    _num("controller.b", c.b, 0.5, 1.0, lo_open=True)
+    # (the controller's own fields are checked by its constructor, FTADPController, and
+    # named by build.constructor_errors; here: what crosses fields or guards the build)
     _num("controller.chi", c.chi, 0)
     _num("controller.t0", c.t0, 0)
     if c.kappa is not None:
@@ -261,42 +262,10 @@ def _validate_adp(
         raise ConfigError(
             "controller.kappa", None, "must be given (> 0, usually 1) when chi * t0 = 0"
         )
-    window = _num("controller.window", c.window, dt, t_final)
-    wsteps = round(window / dt)
-    if abs(wsteps * dt - window) > 1e-9 * max(1.0, window):
-        raise ConfigError("controller.window", c.window, f"must be a multiple of trainer.dt={dt}")
-    if c.delay_estimate is not None:
-        _num("controller.delay_estimate", c.delay_estimate, 0)
-    for key in ("alpha_c", "alpha_a", "eta", "basis_lr", "Q3"):
-        _num(f"controller.{key}", c[key], 0)
-    if c.mode not in ("sliding", "sampled"):
-        raise ConfigError("controller.mode", c.mode, "must be 'sliding' or 'sampled'")
-    if c.actor_leak_target not in ("zero", "critic"):
-        raise ConfigError(
-            "controller.actor_leak_target", c.actor_leak_target, "must be 'zero' or 'critic'"
-        )
-    if c.n_lkf < 1:
-        raise ConfigError("controller.n_lkf", c.n_lkf, "must be an integer >= 1")
+    _num("controller.window", c.window, dt, t_final)  # (a multiple of dt: the constructor)
+    _num("controller.basis_lr", c.basis_lr, 0)
     _num("controller.probing.amplitude", c.probing.amplitude, 0)
-    if c.replay.size < 0:
-        raise ConfigError("controller.replay.size", c.replay.size, "must be an integer >= 0")
-    if c.replay.keep not in ("recent", "largest"):
-        raise ConfigError("controller.replay.keep", c.replay.keep, "must be 'recent' or 'largest'")
-    if c.replay.solver not in ("gradient", "least_squares"):
-        raise ConfigError(
-            "controller.replay.solver", c.replay.solver, "must be 'gradient' or 'least_squares'"
-        )
-    _num("controller.replay.gain", c.replay.gain, 0, 2 / dt, lo_open=True, hi_open=True)
-    _num("controller.replay.rcond", c.replay.rcond, 0, 1, lo_open=True, hi_open=True)
-    if c.replay.every < 1:
-        raise ConfigError("controller.replay.every", c.replay.every, "must be an integer >= 1")
-    l1 = OmegaConf.to_object(c.l1) if OmegaConf.is_config(c.l1) else c.l1
-    l1s = l1 if isinstance(l1, list) else [l1]
-    for v in l1s:
-        _num("controller.l1", v, 0)
-    if state_dim is not None:
-        if len(l1s) not in (1, state_dim):
-            raise ConfigError("controller.l1", l1, f"must be a scalar or {state_dim} values")
+    if state_dim is not None:  # (the LQR initial weights read them before the constructor)
         _matrix("controller.Q", c.Q, state_dim, "psd")
         _matrix("controller.Q_delay", c.Q_delay, state_dim, "psd")
     if input_dim is not None:

@@ -150,7 +150,7 @@ class FTADPController(ReplayMixin, BuffersState, nn.Module):
             raise ValueError(f"dt must be > 0, got {dt}")
         steps = round(window / dt)
         if steps < 1 or abs(steps * dt - window) > 1e-9 * max(1.0, window):
-            raise ValueError(f"the IRL window T={window} must be a positive multiple of dt={dt}")
+            raise ValueError(f"window T={window} must be a positive multiple of dt={dt} (s)")
         self.nominal, self.reference, self.critic, self.actor = nominal, reference, critic, actor
         self.n, self.m, self.dt = n, m, float(dt)
         self.eps, self.b, self.chi = float(eps), float(b), float(chi)
@@ -163,6 +163,10 @@ class FTADPController(ReplayMixin, BuffersState, nn.Module):
         self.delay_estimate = float(nominal.delay if delay_estimate is None else delay_estimate)
         if self.delay_estimate < 0:
             raise ValueError(f"delay_estimate must be >= 0, got {delay_estimate}")
+        if isinstance(n_lkf, bool) or int(n_lkf) != n_lkf or n_lkf < 1:
+            raise ValueError(f"n_lkf must be an integer >= 1, got {n_lkf}")
+        if not float(Q3) >= 0:
+            raise ValueError(f"Q3 must be >= 0, got {Q3}")
         self.mode, self.probing, self.n_lkf, self.Q3 = mode, probing, int(n_lkf), float(Q3)
         self.learn_critic, self.learn_actor = bool(learn_critic), bool(learn_actor)
         if actor_leak_target not in ("zero", "critic"):
@@ -171,9 +175,11 @@ class FTADPController(ReplayMixin, BuffersState, nn.Module):
             )
         self.leak_to_critic = actor_leak_target == "critic"
         self.probing_correction = bool(probing_correction)
-        if int(replay_size) < 0 or int(replay_every) < 1:
+        if int(replay_size) < 0:
+            raise ValueError(f"replay_size must be an integer >= 0, got {replay_size}")
+        if int(replay_every) < 1:
             raise ValueError(
-                f"replay_size must be >= 0 and replay_every >= 1, got {replay_size}, {replay_every}"
+                f"replay_every must be an integer >= 1 (critic steps), got {replay_every}"
             )
         if replay_keep not in ("recent", "largest"):
             raise ValueError(f"replay_keep must be 'recent' or 'largest', got {replay_keep!r}")

@@ -152,6 +152,10 @@ def test_slurm_launcher_config_composes():
         ("controller.R=[[1,0.5],[0.5,1]]", "controller.R"),
         ("+controller.bogus=1", "controller"),
         ("trainer.compile_min_steps=-1", "trainer.compile_min_steps"),
+        # checked by the controller's constructor, named by the build
+        ("controller.replay.keep=newest", "controller.replay.keep"),
+        ("controller.n_lkf=0", "controller.n_lkf"),
+        ("controller.window=0.0015", "controller.window"),
     ],
 )
 def test_bad_value_is_one_line_exit_2(tmp_path, override, key):
