@@ -217,7 +217,7 @@ class LQRController(FixedController):
         try:
             P = solve_continuous_are(A.numpy(), B.numpy(), Qn, Rn)
         except (np.linalg.LinAlgError, ValueError) as e:
-            raise ValueError(f"Q: no stabilising Riccati solution for this model ({e})") from None
+            raise ValueError(f"Q gives no stabilising Riccati solution here ({e})") from None
         K = np.linalg.solve(Rn, B.numpy().T @ P)
         self.register_buffer("K", torch.from_numpy(K))  # [m, n]
         self.register_buffer("A_lin", A)

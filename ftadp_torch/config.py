@@ -195,9 +195,7 @@ def validate(
 
     c = controller
     _num("controller.eps", c.eps, 0, None, lo_open=True)
-    if target != ControllerConfig._target_:
-        _validate_baseline(c, state_dim, input_dim)
-    else:
+    if target == ControllerConfig._target_:  # (a baseline's fields: its constructor)
         _validate_adp(c, dt, t_final, state_dim, input_dim)
     cost = None
     if cfg.get("cost") is not None:
@@ -227,26 +225,6 @@ def validate(
     if cost is not None:
         out.cost = cost
     return out
-
-
-def _validate_baseline(c: DictConfig, state_dim: int | None, input_dim: int | None) -> None:
-    for key in ("kp", "ki"):
-        if key in c:
-            v = OmegaConf.to_object(c[key]) if OmegaConf.is_config(c[key]) else c[key]
-            vs = v if isinstance(v, list) else [v]
-            for x in vs:
-                _num(f"controller.{key}", x, 0)
-            if state_dim is not None and len(vs) not in (1, state_dim):
-                raise ConfigError(f"controller.{key}", v, f"must be a scalar or {state_dim} values")
-    if state_dim is not None:
-        _matrix("controller.Q", c.Q, state_dim, "psd")
-        op = c.get("operating_point")
-        if op is not None and len(op) != state_dim:
-            raise ConfigError(
-                "controller.operating_point", list(op), f"must have {state_dim} values"
-            )
-    if input_dim is not None:
-        _matrix("controller.R", c.R, input_dim, "pd_diag")
 
 
 def _validate_adp(

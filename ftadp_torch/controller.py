@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from .control import max_preactivation, preactivation, sig  # noqa: F401 (re-exported)
-from .controller_state import BuffersState
+from .controller_state import BuffersState, Diagnostics
 from .cost import quadratic, resolve_kappa, saturation_cost, window_weights
 from .excitation import ProbingNoise
 from .networks import Actor, Critic
@@ -26,7 +26,7 @@ from .systems.base import DelaySystem, as_matrix
 from .systems.references import Reference
 
 
-class FTADPController(ReplayMixin, BuffersState, nn.Module):
+class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
     r"""The adaptive finite-time neural optimal tracking controller.
 
     At each grid time ``t_n`` (``__call__(t, y)``, ``y = x [B, n]`` measured):
@@ -424,39 +424,3 @@ class FTADPController(ReplayMixin, BuffersState, nn.Module):
             self.basis_opt.zero_grad()
             loss.backward()
         self.basis_opt.step()
-
-    # ----------------------------------------------------------------- diagnostics
-    def lkf(self) -> Tensor:
-        r"""The Lyapunov-Krasovskii term (70): ``L2 = sum_theta dpsi^T Q3 dpsi``,
-        ``dpsi_theta = psi(t - (theta-1) Dt) - psi(t - theta Dt)``, ``Dt = t1hat / n_LKF``;
-        ``[B]`` (zero without a delay estimate)."""
-        t = self.psi_buf.t_newest
-        if self.delay_estimate == 0 or self.psi_buf.count == 0:
-            return torch.zeros(self.batch, dtype=self.R.dtype, device=self.R.device)
-        step = self.delay_estimate / self.n_lkf
-        pts = [self.psi_buf(t - k * step) for k in range(self.n_lkf + 1)]
-        return sum(((pts[k] - pts[k + 1]) ** 2).sum(-1) for k in range(self.n_lkf)) * self.Q3
-
-    def actor_input(self, G: Tensor, w_a: Tensor) -> Tensor:
-        """The actor's input (62) ``mu = -eps tanh(A(w_a))`` at Gamma points ``G [K, 4n]``
-        with one weight row per point ``w_a [K, l]``; ``[K, m]``.  The same
-        :meth:`preactivation` as the step; the input matrix at the points' states."""
-        n = self.n
-        z = G[:, :n]
-        Xi = self.Xi_const
-        if Xi is None:
-            Xi = self._xi(self.nominal.input_matrix(self.psi_buf.t_newest, z + G[:, n : 2 * n]))
-        Jz = self.actor.z_jacobian(self.actor.features_and_jacobian(G)[1])
-        grad = torch.bmm(w_a.unsqueeze(1), Jz).squeeze(1)
-        A = self.preactivation(Xi, grad, sig(z, 2 * self.b - 1) * self.l1)
-        return torch.tanh(A) * (-self.eps)
-
-    def diagnostics(self) -> dict[str, Tensor]:
-        """The computable parts of (69): ``L_hat_1``, ``L2`` (70), ``|w_a - w_c|^2/alpha_a``
-        (the last only where actor and critic weigh the same features: with a separate
-        actor basis the difference of the weights has no meaning)."""
-        out = {"L1_hat": self.last.get("value"), "L2": self.lkf()}
-        if self.alpha_a > 0 and self.share_basis:
-            dw = self.actor.weight - self.critic.weight
-            out["L4"] = (dw * dw).sum(-1) / self.alpha_a
-        return out

@@ -1,7 +1,14 @@
-"""The checkpointed state of :class:`~ftadp_torch.controller.FTADPController` beyond its
-weights: the rings, the step count and the replay stack (a mixin of the controller)."""
+"""What :class:`~ftadp_torch.controller.FTADPController` gives besides its step (mixins of
+the controller): its checkpointed state beyond the weights (the rings, the step count,
+the replay stack) and its diagnostics (the Lyapunov-Krasovskii term (70), the parts of
+(69), the actor's input at recorded points)."""
 
 from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .control import sig
 
 
 class BuffersState:
@@ -47,3 +54,42 @@ class BuffersState:
             self.u_buf.load_state_dict(rp["u_buf"])
         if self.q_buf is not None:
             self.q_buf.load_state_dict(state["q"])
+
+
+class Diagnostics:
+    """The controller's diagnostics (a mixin: it reads the controller's buffers)."""
+
+    def lkf(self) -> Tensor:
+        r"""The Lyapunov-Krasovskii term (70): ``L2 = sum_theta dpsi^T Q3 dpsi``,
+        ``dpsi_theta = psi(t - (theta-1) Dt) - psi(t - theta Dt)``, ``Dt = t1hat / n_LKF``;
+        ``[B]`` (zero without a delay estimate)."""
+        t = self.psi_buf.t_newest
+        if self.delay_estimate == 0 or self.psi_buf.count == 0:
+            return torch.zeros(self.batch, dtype=self.R.dtype, device=self.R.device)
+        step = self.delay_estimate / self.n_lkf
+        pts = [self.psi_buf(t - k * step) for k in range(self.n_lkf + 1)]
+        return sum(((pts[k] - pts[k + 1]) ** 2).sum(-1) for k in range(self.n_lkf)) * self.Q3
+
+    def actor_input(self, G: Tensor, w_a: Tensor) -> Tensor:
+        """The actor's input (62) ``mu = -eps tanh(A(w_a))`` at Gamma points ``G [K, 4n]``
+        with one weight row per point ``w_a [K, l]``; ``[K, m]``.  The same
+        :meth:`preactivation` as the step; the input matrix at the points' states."""
+        n = self.n
+        z = G[:, :n]
+        Xi = self.Xi_const
+        if Xi is None:
+            Xi = self._xi(self.nominal.input_matrix(self.psi_buf.t_newest, z + G[:, n : 2 * n]))
+        Jz = self.actor.z_jacobian(self.actor.features_and_jacobian(G)[1])
+        grad = torch.bmm(w_a.unsqueeze(1), Jz).squeeze(1)
+        A = self.preactivation(Xi, grad, sig(z, 2 * self.b - 1) * self.l1)
+        return torch.tanh(A) * (-self.eps)
+
+    def diagnostics(self) -> dict[str, Tensor]:
+        """The computable parts of (69): ``L_hat_1``, ``L2`` (70), ``|w_a - w_c|^2/alpha_a``
+        (the last only where actor and critic weigh the same features: with a separate
+        actor basis the difference of the weights has no meaning)."""
+        out = {"L1_hat": self.last.get("value"), "L2": self.lkf()}
+        if self.alpha_a > 0 and self.share_basis:
+            dw = self.actor.weight - self.critic.weight
+            out["L4"] = (dw * dw).sum(-1) / self.alpha_a
+        return out
