@@ -39,6 +39,7 @@ from .excitation import ProbingNoise
 from .metrics import add_step_cost, add_step_energy
 from .optim import actor_gradient, actor_rate, apply_rate, critic_irl_rate
 from .sim import Simulator
+from .sim.history import hermite_weights
 from .sim.integrators import RK4, Euler
 from .systems import ConstantReference, SinusoidDisturbance, SinusoidReference
 from .systems.base import DelaySystem
@@ -173,9 +174,7 @@ class PlantStep:
         if theta == 0.0:
             return torch.where(k < 0, self.hist0, x0)
         i1 = torch.clamp(k + 1, min=0) % cap
-        th2, th3, dt = theta * theta, theta**3, self.dt
-        h00, h01 = 2 * th3 - 3 * th2 + 1, -2 * th3 + 3 * th2
-        h10, h11 = (th3 - 2 * th2 + theta) * dt, (th3 - th2) * dt
+        h00, h10, h01, h11 = hermite_weights(theta, self.dt)  # (constants of the graph)
         out = x0 * h00 + _row(hf, i0) * h10 + _row(hx, i1) * h01 + _row(hf, i1) * h11
         return torch.where(k < 0, self.hist0, out)
 
@@ -233,6 +232,11 @@ class Step(PlantStep):
         self.zero = torch.zeros((), dtype=dtype, device=device)
         #: the sampled mode's residual of the last critic update, ``[B]``
         self.z_B_held = torch.zeros(x.shape[0], dtype=dtype, device=device)
+
+    def phi(self, which: int, G: Tensor) -> Tensor:
+        """The features alone (48), ``[B, l]``, at a Gamma ``[B, 4n]``."""
+        basis, cols, _ = self.nets[which]
+        return basis(G if cols is None else G.index_select(-1, cols))
 
     def features(self, which: int, G: Tensor) -> tuple:
         basis, cols, plan = self.nets[which]
@@ -297,7 +301,7 @@ class Step(PlantStep):
         if ctrl.learn_critic:  # the IRL residual (63) and the critic law (65)
             row = _row(ctrl.window_table, n % Mp).unsqueeze(0)
             integral = (row @ r_b)[0]
-            phi_old = self.features(0, _row(gam_b, (n + 1) % Mp))[0]
+            phi_old = self.phi(0, _row(gam_b, (n + 1) % Mp))  # (47): phi one window back
             dphi = phi * ctrl.discount_T - phi_old
             if self.correct:
                 dphi = dphi - (row @ q_b.reshape(Mp, -1)).reshape_as(dphi)

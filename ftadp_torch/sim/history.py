@@ -11,6 +11,21 @@ from torch import Tensor
 History = Callable[[float], Tensor] | Tensor
 
 
+def hermite_weights(theta: float, dt: float) -> tuple[float, float, float, float]:
+    r"""The cubic Hermite basis at the fraction ``theta`` of a step ``dt`` (s):
+    ``x(t_k + theta dt) ~ h00 x_k + h10 x'_k + h01 x_{k+1} + h11 x'_{k+1}``, the rates'
+    weights carrying ``dt``.  The one source of the interpolant the simulator's history
+    look-ups use (:class:`HistoryBuffer`, the fused step's
+    :meth:`~ftadp_torch.step.PlantStep._delayed`)."""
+    th2, th3 = theta * theta, theta * theta * theta
+    return (
+        2 * th3 - 3 * th2 + 1,
+        (th3 - 2 * th2 + theta) * dt,
+        -2 * th3 + 3 * th2,
+        (th3 - th2) * dt,
+    )
+
+
 class HistoryBuffer:
     r"""Values (and optionally derivatives) of a ``[B, d]`` signal on the grid
     ``t_k = t_start + k dt``, kept in a ring of ``capacity`` slots.
@@ -123,11 +138,7 @@ class HistoryBuffer:
             return x1
         if not self.derivatives:
             return torch.lerp(x0, x1, theta)
-        th2, th3 = theta * theta, theta * theta * theta
-        h00 = 2 * th3 - 3 * th2 + 1
-        h10 = (th3 - 2 * th2 + theta) * self.dt
-        h01 = -2 * th3 + 3 * th2
-        h11 = (th3 - th2) * self.dt
+        h00, h10, h01, h11 = hermite_weights(theta, self.dt)
         out = x0 * h00
         out.add_(self.rates[i0], alpha=h10).add_(x1, alpha=h01).add_(self.rates[i1], alpha=h11)
         return out
