@@ -32,12 +32,7 @@ def instantiate_node(node: Any, key: str, **kwargs) -> Any:
         return instantiate(node, **kwargs)
     except InstantiationException as e:
         cause = e.__cause__ if e.__cause__ is not None else e
-        msg = str(cause).splitlines()[0] if str(cause) else repr(cause)
-        first = msg.split(" ", 1)[0]
-        keys = node.keys() if hasattr(node, "keys") else ()
-        full = f"{key}.{first}" if first in keys else key
-        value = node.get(first) if first in keys else None
-        raise ConfigError(full, plain(value), msg) from None
+        raise _named(key, node, cause) from None
 
 
 def build_basis(cfg: DictConfig, n: int, key: str) -> tuple[Basis, tuple[str, ...]]:
@@ -225,13 +220,21 @@ def constructor_errors(prefix: str, node, keys: dict | None = None):
     try:
         yield
     except ValueError as e:
-        msg = str(e).splitlines()[0]
-        first = msg.split(" ", 1)[0]
-        key = (keys or {}).get(first, first)
-        value = OmegaConf.select(node, key, default=None) if OmegaConf.is_config(node) else None
-        if value is None and key not in (node or {}):
-            raise ConfigError(prefix, None, msg) from None
-        raise ConfigError(f"{prefix}.{key}", plain(value), msg) from None
+        raise _named(prefix, node, e, keys) from None
+
+
+def _named(prefix: str, node, error: BaseException, keys: dict | None = None) -> ConfigError:
+    """``error`` (a constructor's) as a :class:`ConfigError`: the key is ``prefix`` and
+    the message's first word where that names a field of ``node`` (``keys`` maps a
+    parameter to its config key where they differ), the value read from ``node``."""
+    msg = str(error).splitlines()[0] if str(error) else repr(error)
+    first = msg.split(" ", 1)[0]
+    key = (keys or {}).get(first, first)
+    found = OmegaConf.select(node, key, default=None) if OmegaConf.is_config(node) else None
+    has = hasattr(node, "keys") and (key in node.keys() or found is not None)
+    if not has:
+        return ConfigError(prefix, None, msg)
+    return ConfigError(f"{prefix}.{key}", plain(found), msg)
 
 
 def _controller(cfg, nominal, reference, critic, actor, probing) -> FTADPController:
