@@ -123,10 +123,24 @@ def _on_the_run_loop(cfg: DictConfig, loop, rec: Recorder | None, steps: int) ->
     max_u = torch.zeros(B, dtype=x.dtype, device=x.device)
     scratch = None if rec is None else rec.scratch_like()
     t_end = (steps - 1) * dt
+    # the run's constant history is its initial state, which the run's readers after the
+    # check (the optimum J*, from x0) still read: restarts overwrite it, so it goes back
+    history = loop.hist0.clone()
+    try:
+        return _restarts(loop, x0s, steps, scratch, acc, max_u, chi, kappa, t_end)
+    finally:
+        with torch.no_grad():
+            loop.hist0.copy_(history)
+            loop.hist0_rows.copy_(history.T)
+
+
+def _restarts(loop, x0s, steps, scratch, acc, max_u, chi, kappa, t_end) -> tuple:
+    """The check's samples on ``loop``, ``B`` at a time (see :func:`_on_the_run_loop`)."""
+    ctrl, M, B = loop.ctrl, x0s.shape[0], loop.sim.batch
     with torch.no_grad():
         for w in (ctrl.critic.weight, ctrl.actor.weight):
             w.copy_(w[:1].expand_as(w).clone())
-        ctrl.diverged_mask = torch.zeros(B, dtype=torch.bool, device=x.device)
+        ctrl.diverged_mask = torch.zeros(B, dtype=torch.bool, device=acc.device)
         out: list[list[torch.Tensor]] = [[], [], []]
         for i in range(0, M, B):
             part = x0s[i : i + B]

@@ -802,7 +802,8 @@ def test_value_check_runs_on_the_runs_compiled_graph():
     """On a compiled run the value check steps the run's own graph: 3 samples on 2
     robots (two restarts, one robot spare), a horizon of 500 steps past the run's 200
     (the scratch recorder's slots wrap), and no graph compiled for it; its values equal
-    those of the eager check of 3 robots (b = 1: no chattering band) to 1e-9."""
+    those of the eager check of 3 robots (b = 1: no chattering band) to 1e-9; the run's
+    initial state is left as it was."""
     from torch._dynamo.utils import counters
 
     from ftadp_torch.build import build
@@ -818,7 +819,10 @@ def test_value_check_runs_on_the_runs_compiled_graph():
         loop.advance(100, acc, max_u, rec)
     w0 = [w.weight[:1].clone() for w in (run.controller.critic, run.controller.actor)]
     graphs = counters["stats"]["unique_graphs"]
+    x0 = run.x0.clone()
     got = value_check(cfg, run.controller, build, loop, rec)
+    # the run's initial state (its constant history, what J* starts from) is left as it was
+    assert torch.equal(run.x0, x0) and torch.equal(run.sim.buffer.history, x0)
     assert counters["stats"]["unique_graphs"] == graphs  # no compilation for the check
     assert got["value_check"]["backend"] == "compiled"
     for w, w_0 in zip((run.controller.critic, run.controller.actor), w0):  # robot 0's, frozen
