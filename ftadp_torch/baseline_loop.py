@@ -17,14 +17,13 @@ the realised cost of (8) with the run's cost weights
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 
 import torch
 from torch import Tensor
 
 from .baselines import LQRController, PIController
-from .graphs import _compiling, own_code
+from .graphs import Chunks, signature
 from .metrics import add_step_cost, add_step_energy
 from .run_metrics import CostSpec, utility_of, weights_of
 from .samples import Recorder
@@ -57,13 +56,20 @@ class BaselineLoop:
         why = refusal(sim)
         if why:
             raise ValueError(f"the fused baseline loop does not support this run: {why}")
-        if int(chunk) < 1:
-            raise ValueError(f"chunk must be >= 1 steps, got {chunk}")
         self.sim, self.ctrl, self.spec = sim, sim.controller, spec
         self.plant = PlantStep(sim)
-        self.compile, self.chunk = bool(compile), int(chunk)
-        self._compiled: Callable | None = None
-        self._first = True
+        self.chunks = Chunks(
+            self._chunk,
+            int(chunk),
+            compile=compile,
+            key=lambda: signature("baseline", sim.x, sim.buffer.values, sim.buffer.rates),
+            what="running the baseline loop eagerly",
+        )
+
+    @property
+    def compile(self) -> bool:
+        """Whether whole chunks run compiled (``False`` after a compiler error)."""
+        return self.chunks.compile
 
     @staticmethod
     def supports(sim: Simulator) -> str:
@@ -120,36 +126,8 @@ class BaselineLoop:
     def _run(self, k: int, energy, max_u) -> Tensor:
         sim = self.sim
         n = torch.tensor(sim.n, device=sim.x.device)
-        x, hx, hf = sim.x, sim.buffer.values, sim.buffer.rates
-        whole = k // self.chunk if self.compile else 0
-        u = sim.u
-        for _ in range(whole):
-            if not self.compile:  # (fallen back on an earlier chunk)
-                x, u = self._chunk(self.chunk)(n, x, hx, hf, energy, max_u)
-                n = n + self.chunk
-                continue
-            if self._compiled is None:
-                self._compiled = torch.compile(
-                    own_code(self._chunk(self.chunk)), fullgraph=True, dynamic=False
-                )
-            try:
-                with _compiling() if self._first else warnings.catch_warnings():
-                    x, u = self._compiled(n, x, hx, hf, energy, max_u)
-            except Exception as e:  # a compiler error is raised before the graph runs
-                if not self._first:
-                    raise
-                warnings.warn(
-                    f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
-                    "running the baseline loop eagerly",
-                    stacklevel=3,
-                )
-                self.compile = False
-                x, u = self._chunk(self.chunk)(n, x, hx, hf, energy, max_u)
-            self._first = False
-            n = n + self.chunk
-        rest = k - whole * self.chunk
-        if rest:
-            x, u = self._chunk(rest)(n, x, hx, hf, energy, max_u)
+        hx, hf = sim.buffer.values, sim.buffer.rates
+        (x, u), _ = self.chunks.run(k, n, sim.x, hx, hf, energy, max_u)
         sim.x, sim.u = x, u
         sim.n += k
         sim.buffer.count += k

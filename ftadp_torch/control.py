@@ -10,13 +10,13 @@ import torch
 from torch import Tensor
 
 
-def sig(z: Tensor, p: float) -> Tensor:
+def sig(z: Tensor, p: float | Tensor) -> Tensor:
     r"""``sig(z)^p = sign(z) |z|^p`` elementwise, ``p > 0``.
 
     For ``p < 1`` the derivative is infinite at ``z = 0``; the value there is 0 and the
     autograd gradient is taken as 0 (no NaN or inf reaches a weight or a gradient).
     """
-    if p == 1.0:
+    if not isinstance(p, Tensor) and p == 1.0:
         return z
     a = z.abs()
     nz = a > 0

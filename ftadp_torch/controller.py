@@ -59,18 +59,8 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
     5. The input error (66) ``z_u = u_hat - u_1``, ``u_1 = -eps tanh(A(w_c))`` (61), and
        the actor law (68).
     6. Experience replay, off-policy (an extension beyond the paper, ``replay_size > 0``):
-       every ``replay_every`` critic steps the window's Gamma and applied inputs
-       (``[M + 1]`` points each) are recorded into a stack of ``replay_size`` slots; at
-       each recording the stack's IRL equations are re-evaluated for the *current* actor
-       :meth:`replay_equations` (the utility of its input ``mu`` at the recorded points
-       and the correction ``-int e^{-chi(tau - t + T)} (dphi_c/dz) G_hat (u - mu) dtau``
-       of the probing case above, with ``u`` the input that was applied), and the critic
-       law adds the law (65) averaged over them with the current weights
-       (:func:`~ftadp_torch.optim.critic_replay_rate`; concurrent learning after Modares,
-       Lewis and Naghibi-Sistani, Automatica 2014, in the off-policy form of Jiang and
-       Jiang, Automatica 2012).  So recorded data keep evaluating the policy the actor has
-       now, and once the stack spans the features (:meth:`replay_rank`) the critic
-       converges without persistent excitation.
+       a stack of recorded windows re-evaluated for the current actor, whose law (65)
+       the critic adds (:class:`~ftadp_torch.replay.ReplayMixin`).
 
     The paper's simulation lists ``lambda = 0.05`` and ``gamma = 0.10`` without defining
     them (SPEC section 8); they are read as the IRL window ``T`` and the discount ``chi``
@@ -175,29 +165,16 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
             )
         self.leak_to_critic = actor_leak_target == "critic"
         self.probing_correction = bool(probing_correction)
-        if int(replay_size) < 0:
-            raise ValueError(f"replay_size must be an integer >= 0, got {replay_size}")
-        if int(replay_every) < 1:
-            raise ValueError(
-                f"replay_every must be an integer >= 1 (critic steps), got {replay_every}"
-            )
-        if replay_keep not in ("recent", "largest"):
-            raise ValueError(f"replay_keep must be 'recent' or 'largest', got {replay_keep!r}")
-        if replay_solver not in ("gradient", "least_squares"):
-            raise ValueError(
-                f"replay_solver must be 'gradient' or 'least_squares', got {replay_solver!r}"
-            )
-        if not 0 < float(replay_gain) * float(dt) < 2:
-            raise ValueError(
-                f"replay_gain must be in (0, 2/dt) = (0, {2 / dt:g}) 1/s, got {replay_gain}"
-            )
-        self.replay_size, self.replay_every = int(replay_size), int(replay_every)
-        self.replay_keep, self.replay_solver = replay_keep, replay_solver
-        self.replay_gain = float(replay_gain)
-        self.replay_actor_waits = bool(replay_actor_waits)
-        if not 0 < float(replay_rcond) < 1:
-            raise ValueError(f"replay_rcond must be in (0, 1), got {replay_rcond}")
-        self.replay_rcond = float(replay_rcond)
+        self._init_replay(
+            replay_size,
+            replay_every,
+            replay_keep,
+            replay_solver,
+            replay_gain,
+            replay_actor_waits,
+            replay_rcond,
+            dt,
+        )
         R_m = as_matrix(R, m, m, "R")
         if not torch.equal(R_m, torch.diag(torch.diagonal(R_m))) or bool(
             (torch.diagonal(R_m) <= 0).any()
@@ -289,24 +266,7 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
             self.probing.reset(batch, self.m)
         self.diverged_mask = None
         self.last: dict[str, Tensor] = {}
-        P, lc = self.replay_size, self.critic.n_features
-        # the replay stack: each slot a window of Gamma [M + 1, B, 4n] and of the applied
-        # inputs [M + 1, B, m], oldest first; its IRL equations for the current actor,
-        # Delta_phi [P, B, l] and kappa I [P, B] (zeros where a slot is empty)
-        self.rp_gamma = torch.zeros(P, M + 1, batch, 4 * self.n, dtype=dtype, device=device)
-        self.rp_u = torch.zeros(P, M + 1, batch, self.m, dtype=dtype, device=device)
-        self.rp_norm = torch.zeros(P, batch, dtype=dtype, device=device)  # |Delta_phi|^2 then
-        self.rp_phi = torch.zeros(P, batch, lc, dtype=dtype, device=device)
-        self.rp_target = torch.zeros(P, batch, dtype=dtype, device=device)
-        self.rp_count = 0
-        self.rp_ls = (
-            torch.zeros(batch, lc, lc, dtype=dtype, device=device),
-            torch.zeros(batch, lc, dtype=dtype, device=device),
-        )
-        self.u_buf = ring(self.m, M + 1) if P else None
-        # whether each robot's stack spans the critic's features (replay_actor_waits)
-        self.rp_spans = torch.zeros(batch, dtype=torch.bool, device=device)
-        self.rp_rank = torch.zeros(batch, dtype=torch.long, device=device)
+        self._reset_replay(batch, ring, dtype, device)
 
     def _xi(self, G: Tensor) -> Tensor:
         """``Xi = R^-1 G_hat^T / (2 eps kappa)``, ``[B, m, n]`` from ``G_hat [B, n, m]``."""

@@ -18,7 +18,7 @@ def _diag(R: Tensor | float, m: int, like: Tensor) -> Tensor:
     return R.expand(m) if R.ndim == 0 else R
 
 
-def saturation_cost(u: Tensor, eps: float, R: Tensor | float = 1.0) -> Tensor:
+def saturation_cost(u: Tensor, eps: float | Tensor, R: Tensor | float = 1.0) -> Tensor:
     r"""The nonquadratic input penalty (9), in closed form, ``[...]`` from ``u [..., m]``:
 
     .. math::
@@ -34,9 +34,10 @@ def saturation_cost(u: Tensor, eps: float, R: Tensor | float = 1.0) -> Tensor:
 
     ``R`` is diagonal (the integral (9) is taken per input; a full R would make it path
     dependent): a scalar, the ``[m]`` diagonal, or a diagonal ``[m, m]`` matrix.  Inputs
-    outside ``[-eps, eps]`` are clamped to the bound (the actuator saturates).
+    outside ``[-eps, eps]`` are clamped to the bound (the actuator saturates).  ``eps``
+    may be a 0-d tensor (a compiled step's input; its caller has checked it).
     """
-    if not eps > 0:
+    if not isinstance(eps, Tensor) and not eps > 0:
         raise ValueError(f"eps must be > 0, got {eps}")
     x = (u / eps).clamp(-1.0, 1.0)
     ax = x.abs()

@@ -47,25 +47,28 @@ from torch import Tensor
 
 from . import graphs
 from .controller import FTADPController
-from .graphs import LOOP_SINCE, _compiling, own_code, while_loop  # noqa: F401 (re-exported)
+from .graphs import (  # noqa: F401 (re-exported)
+    LOOP_SINCE,
+    Chunks,
+    _compiling,
+    own_code,
+    signature,
+    while_loop,
+)
 from .rows import RowsLayout, robots_innermost  # noqa: F401 (re-exported)
 from .rows_loop import RowsLoop
 from .samples import Recorder
 from .shards import Shards
 from .sim import Simulator
-from .step import Step, refusal
+from .step import HYPER, Step, hyper_values, refusal
 from .toolchain import compiler_missing, warn_once
 
 
 def _sync_rates(loop) -> None:
-    """Copy the optimizers' ``lr``/``eta`` into ``loop.hyper`` where they changed (a copy
+    """Copy the controller's :data:`~ftadp_torch.step.HYPER` values (the optimizers'
+    ``lr``/``eta``, ``eps``, ``kappa``, ...) into ``loop.hyper`` where they changed (a copy
     to the device only then)."""
-    ctrl = loop.ctrl
-    now = (
-        float(ctrl.critic_opt.param_groups[0]["lr"]),
-        float(ctrl.actor_opt.param_groups[0]["lr"]),
-        float(ctrl.actor_opt.param_groups[0]["eta"]),
-    )
+    now = hyper_values(loop.ctrl)
     if now != loop._hyper_host:
         loop.hyper.copy_(torch.tensor(now, dtype=loop.hyper.dtype))
         loop._hyper_host = now
@@ -133,14 +136,15 @@ class FusedLoop(RowsLayout, RowsLoop, Shards):
         self.t_start = sim.t_start
         self.mask_ones = torch.ones(x.shape[0], dtype=torch.bool, device=device)
         self.zero = torch.zeros((), dtype=dtype, device=device)
-        self._compiled: dict[int, Callable] = {}
         self._pending: Callable | None = None  # compiled, not yet called
         self._n_host, self._n_dev = -1, torch.zeros((), dtype=torch.long, device=device)
-        #: the laws' rates and leakage ``[alpha_c, alpha_a, eta]`` as a tensor the steps
-        #: read (a graph input, not a constant; the rows layout's as an operand): a
-        #: scheduler or a caller that changes the optimizers' param_groups between calls
-        #: changes them without a recompilation (:func:`_sync_rates` at each call)
-        self.hyper = torch.zeros(3, dtype=dtype, device=device)
+        #: the settings :data:`~ftadp_torch.step.HYPER` (the laws' rates and leakage,
+        #: ``eps``, ``kappa``, ``chi``, ``b``) as a tensor the steps read (a graph input,
+        #: not a constant; the rows layout's as an operand): a scheduler that changes the
+        #: optimizers' param_groups between calls, or another loop of the same shapes in
+        #: the process (:meth:`_signature`), runs without a recompilation
+        #: (:func:`_sync_rates` at each call)
+        self.hyper = torch.zeros(len(HYPER), dtype=dtype, device=device)
         self._hyper_host: tuple[float, ...] | None = None
         self.compile = bool(compile)
         self.compile_missing = compiler_missing(device.type) if self.compile else None
@@ -202,6 +206,18 @@ class FusedLoop(RowsLayout, RowsLoop, Shards):
             # the other way)
             self.options["cpp.threads"] = 1
 
+        #: the batch layout's calls: whole chunks of ``chunk`` steps compiled, the rest
+        #: eagerly (:class:`~ftadp_torch.graphs.Chunks`)
+        self._batch = Chunks(
+            self._chunk,
+            self.chunk,
+            compile=self.compile,
+            key=lambda: self._signature("chunk"),
+            options=self.options,
+            what="running the fused loop eagerly",
+            on_fallback=lambda e: self._eager_from_now(),
+        )
+
     # ----------------------------------------------------------------- support
     @staticmethod
     def supports(sim: Simulator) -> str:
@@ -216,6 +232,19 @@ class FusedLoop(RowsLayout, RowsLoop, Shards):
             n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u, self.hyper
         )
 
+    def _signature(self, kind: str) -> tuple:
+        """The key of a compiled graph's shared code object (:func:`~ftadp_torch.graphs.
+        shared_code`): the run's tensors' shapes and strides, the layout and its options;
+        loops with the same key (a sweep's jobs in one process) run the same graphs."""
+        sim, ctrl = self.sim, self.ctrl
+        opts = tuple(sorted(self.options.items()))
+        bufs = (ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf, ctrl.q_buf)
+        return signature(
+            kind, self.layout, self.chunk, self.shards, opts, sim.x, sim.buffer.values,
+            sim.buffer.rates, ctrl.critic.weight, ctrl.actor.weight,
+            *(None if b is None else b.values for b in bufs),
+        )  # fmt: skip
+
     # ------------------------------------------------------ robots innermost
     def _chunk(self, k: int) -> Callable:
         def run(n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u):
@@ -229,23 +258,18 @@ class FusedLoop(RowsLayout, RowsLoop, Shards):
 
         return run
 
-    def _compiled_chunk(self) -> Callable:
-        if self.chunk not in self._compiled:
-            self._compiled[self.chunk] = self._pending = torch.compile(
-                own_code(self._chunk(self.chunk)),
-                fullgraph=True,
-                dynamic=False,
-                options=self.options,
-            )
-        return self._compiled[self.chunk]
-
     def _fallback(self, e: Exception) -> None:
         warnings.warn(
             f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
             "running the fused loop eagerly",
             stacklevel=3,
         )
+        self._eager_from_now()
+
+    def _eager_from_now(self) -> None:
+        """After a compiler error: every later step runs the eager fused step."""
         self.compile, self.layout, self._pending = False, "batch", None
+        self._batch.compile = False
 
     @torch.no_grad()
     def advance(
@@ -393,11 +417,6 @@ class FusedLoop(RowsLayout, RowsLoop, Shards):
         """``k`` steps of the batch layout: compiled, the whole chunks of ``chunk`` steps
         (one graph) and the rest eagerly; else all eagerly."""
         sim, ctrl = self.sim, self.ctrl
-        whole = k // self.chunk if self.compile else 0
-        pieces = [(self._compiled_chunk(), self.chunk)] * whole if whole else []
-        if k - whole * self.chunk:
-            pieces.append((self._chunk(k - whole * self.chunk), k - whole * self.chunk))
-        x = sim.x
         bufs = (
             sim.buffer.values,
             sim.buffer.rates,
@@ -408,21 +427,5 @@ class FusedLoop(RowsLayout, RowsLoop, Shards):
             ctrl.critic.weight,
             ctrl.actor.weight,
         )
-        for fn, size in pieces:
-            args = (self._n_dev, x, *bufs, mask, energy, max_u)
-            if fn is self._pending:  # the first call compiles: a failure falls back to eager
-                try:
-                    with _compiling():
-                        out = fn(*args)
-                except Exception as e:  # a compiler error is raised before the graph runs
-                    self._fallback(e)
-                    fn = self._chunk(size)
-                    out = fn(*args)
-                self._pending = None
-            elif not self.compile and fn is self._compiled.get(self.chunk):
-                out = self._chunk(size)(*args)  # (fallen back on an earlier piece)
-            else:
-                out = fn(*args)
-            x = out[0]
-            self._n_dev = self._n_dev + size
+        out, self._n_dev = self._batch.run(k, self._n_dev, sim.x, *bufs, mask, energy, max_u)
         return out

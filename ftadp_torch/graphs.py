@@ -1,5 +1,6 @@
 """Compiling the fused loop's graphs: the loop of steps (``torch.while_loop``, from
-:data:`LOOP_SINCE`), the context a first call compiles in, and a code object per loop."""
+:data:`LOOP_SINCE`), the context a first call compiles in, and the code objects the
+graphs are kept on (:func:`shared_code`: one per shape of run, shared by its loops)."""
 
 from __future__ import annotations
 
@@ -50,3 +51,130 @@ def own_code(fn: Callable) -> Callable:
         f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__
     )
     return types.MethodType(g, fn.__self__) if hasattr(fn, "__func__") else g
+
+
+#: the most graphs kept on one shared code object (:func:`shared_code`) before the next
+#: loop of that shape gets a fresh copy: below dynamo's ``recompile_limit`` (8), so a
+#: graph that a loop's other constants (a plant's parameters, a delay) make anew always
+#: compiles
+SHARED_GRAPHS = 4
+_shared: dict[tuple, types.CodeType] = {}
+
+
+def _graphs_on(code: types.CodeType) -> int | None:
+    """How many compiled graphs dynamo keeps on ``code`` (``None`` where this torch does
+    not say)."""
+    try:
+        from torch._C._dynamo.eval_frame import _debug_get_cache_entry_list
+    except ImportError:  # pragma: no cover - another torch
+        return None
+    try:
+        return len(_debug_get_cache_entry_list(code))
+    except Exception:  # pragma: no cover - another torch
+        return None
+
+
+def shared_code(fn: Callable, key: tuple) -> Callable:
+    """``fn`` on a code object shared by every call with the same ``fn`` code and
+    ``key`` (the caller's: the shapes, dtypes, devices and strides of the run's tensors):
+    dynamo keeps its graphs per code object, so a new loop of a shape already compiled in
+    this process (a job of a sweep: another ``eps``, ``l1``, ``Q``, rate, whatever the
+    steps read from tensors) runs the graph compiled for the first, after dynamo's guards
+    (which check everything else the graph was specialised on) have passed.  A code
+    object that holds :data:`SHARED_GRAPHS` graphs is retired for a new copy (the
+    recompile limit, see :func:`own_code`); where this torch does not count them, a copy
+    per call (:func:`own_code`)."""
+    f = getattr(fn, "__func__", fn)
+    k = (f.__code__, key)
+    code = _shared.get(k)
+    held = _graphs_on(f.__code__ if code is None else code)
+    if held is None:
+        return own_code(fn)
+    if code is None or held >= SHARED_GRAPHS:
+        code = _shared[k] = f.__code__.replace()
+    g = types.FunctionType(code, f.__globals__, f.__name__, f.__defaults__, f.__closure__)
+    return types.MethodType(g, fn.__self__) if hasattr(fn, "__func__") else g
+
+
+def signature(*items) -> tuple:
+    """A key for :func:`shared_code`: each tensor of ``items`` as its shape, dtype, device
+    and strides (``None`` kept), anything else as itself (hashable)."""
+    import torch
+
+    return tuple(
+        (tuple(t.shape), t.dtype, str(t.device), t.stride()) if isinstance(t, torch.Tensor) else t
+        for t in items
+    )
+
+
+class Chunks:
+    """``k`` steps as whole chunks of ``size`` steps, each one call of a compiled graph of
+    the chunk, and the rest eagerly (the batch layout of
+    :class:`~ftadp_torch.fused.FusedLoop` and :class:`~ftadp_torch.baseline_loop.
+    BaselineLoop`).  ``chunk(j)`` is the eager function of ``j`` steps ``(n, x, *args) ->
+    out`` (``out[0]`` the new state); the graph of ``chunk(size)`` is compiled on first
+    use (on the code object :func:`shared_code` gives for ``key``) inside
+    :func:`_compiling`; a compiler error there (raised before the graph runs) warns
+    (``what`` says what runs instead), calls ``on_fallback(error)`` and runs every later
+    chunk eagerly."""
+
+    def __init__(
+        self,
+        chunk: Callable[[int], Callable],
+        size: int,
+        *,
+        compile: bool,
+        key: Callable[[], tuple],
+        options: dict | None = None,
+        what: str = "running eagerly",
+        on_fallback: Callable[[Exception], None] | None = None,
+    ) -> None:
+        if int(size) < 1:
+            raise ValueError(f"chunk must be >= 1 steps, got {size}")
+        self.chunk, self.size, self.compile = chunk, int(size), bool(compile)
+        self.key, self.options, self.what, self.on_fallback = key, options, what, on_fallback
+        self.graph: Callable | None = None
+        self.first = True  # the graph's first call (it compiles, or loads)
+
+    def run(self, k: int, n, x, *args) -> tuple:
+        """``k`` steps from grid index ``n`` (a 0-d tensor) and state ``x``: the last
+        piece's outputs and ``n + k``."""
+        whole = k // self.size if self.compile else 0
+        out = None
+        for _ in range(whole):
+            out = self._whole(n, x, *args)
+            x, n = out[0], n + self.size
+        rest = k - whole * self.size
+        if rest:
+            out = self.chunk(rest)(n, x, *args)
+            n = n + rest
+        return out, n
+
+    def _whole(self, n, x, *args):
+        if not self.compile:  # (fallen back on an earlier chunk of this call)
+            return self.chunk(self.size)(n, x, *args)
+        if self.graph is None:
+            import torch
+
+            self.graph = torch.compile(
+                shared_code(self.chunk(self.size), self.key()),
+                fullgraph=True,
+                dynamic=False,
+                options=self.options,
+            )
+        if not self.first:
+            return self.graph(n, x, *args)
+        try:
+            with _compiling():
+                out = self.graph(n, x, *args)
+        except Exception as e:  # a compiler error is raised before the graph runs
+            warnings.warn(
+                f"torch.compile failed ({type(e).__name__}: {str(e)[:200]}); {self.what}",
+                stacklevel=4,
+            )
+            self.compile = False
+            if self.on_fallback is not None:
+                self.on_fallback(e)
+            return self.chunk(self.size)(n, x, *args)
+        self.first = False
+        return out

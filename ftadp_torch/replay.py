@@ -15,8 +15,68 @@ from .sim.history import HistoryBuffer
 
 
 class ReplayMixin:
-    """The replay stack's methods; the state (``rp_*``, ``replay_*``) is set up by
-    :meth:`FTADPController.reset` and read here."""
+    """The replay stack's methods; the options (``replay_*``) are checked and kept by
+    :meth:`_init_replay`, the state (``rp_*``) is set up by
+    :meth:`FTADPController.reset` and read here.
+
+    Experience replay, off-policy (``replay_size > 0``):
+    every ``replay_every`` critic steps the window's Gamma and applied inputs
+    (``[M + 1]`` points each) are recorded into a stack of ``replay_size`` slots; at
+    each recording the stack's IRL equations are re-evaluated for the *current* actor
+    :meth:`replay_equations` (the utility of its input ``mu`` at the recorded points
+    and the correction ``-int e^{-chi(tau - t + T)} (dphi_c/dz) G_hat (u - mu) dtau``
+    of the probing case of :class:`~ftadp_torch.controller.FTADPController`, with ``u``
+    the input that was applied), and the critic
+    law adds the law (65) averaged over them with the current weights
+    (:func:`~ftadp_torch.optim.critic_replay_rate`; concurrent learning after Modares,
+    Lewis and Naghibi-Sistani, Automatica 2014, in the off-policy form of Jiang and
+    Jiang, Automatica 2012).  So recorded data keep evaluating the policy the actor has
+    now, and once the stack spans the features (:meth:`replay_rank`) the critic
+    converges without persistent excitation.
+    """
+
+    def _init_replay(
+        self, size, every, keep: str, solver: str, gain, actor_waits, rcond, dt: float
+    ) -> None:
+        """Check and keep the replay options (the controller's ``replay_*`` arguments)."""
+        if int(size) < 0:
+            raise ValueError(f"replay_size must be an integer >= 0, got {size}")
+        if int(every) < 1:
+            raise ValueError(f"replay_every must be an integer >= 1 (critic steps), got {every}")
+        if keep not in ("recent", "largest"):
+            raise ValueError(f"replay_keep must be 'recent' or 'largest', got {keep!r}")
+        if solver not in ("gradient", "least_squares"):
+            raise ValueError(f"replay_solver must be 'gradient' or 'least_squares', got {solver!r}")
+        if not 0 < float(gain) * float(dt) < 2:
+            raise ValueError(f"replay_gain must be in (0, 2/dt) = (0, {2 / dt:g}) 1/s, got {gain}")
+        if not 0 < float(rcond) < 1:
+            raise ValueError(f"replay_rcond must be in (0, 1), got {rcond}")
+        self.replay_size, self.replay_every = int(size), int(every)
+        self.replay_keep, self.replay_solver = keep, solver
+        self.replay_gain, self.replay_rcond = float(gain), float(rcond)
+        self.replay_actor_waits = bool(actor_waits)
+
+    def _reset_replay(self, batch: int, ring, dtype, device) -> None:
+        """Allocate the (empty) stack for ``batch`` robots (``ring(dim, capacity)`` makes
+        one of the controller's rings), by :meth:`FTADPController.reset`."""
+        P, lc, M = self.replay_size, self.critic.n_features, self.window_steps
+        # the replay stack: each slot a window of Gamma [M + 1, B, 4n] and of the applied
+        # inputs [M + 1, B, m], oldest first; its IRL equations for the current actor,
+        # Delta_phi [P, B, l] and kappa I [P, B] (zeros where a slot is empty)
+        self.rp_gamma = torch.zeros(P, M + 1, batch, 4 * self.n, dtype=dtype, device=device)
+        self.rp_u = torch.zeros(P, M + 1, batch, self.m, dtype=dtype, device=device)
+        self.rp_norm = torch.zeros(P, batch, dtype=dtype, device=device)  # |Delta_phi|^2 then
+        self.rp_phi = torch.zeros(P, batch, lc, dtype=dtype, device=device)
+        self.rp_target = torch.zeros(P, batch, dtype=dtype, device=device)
+        self.rp_count = 0
+        self.rp_ls = (
+            torch.zeros(batch, lc, lc, dtype=dtype, device=device),
+            torch.zeros(batch, lc, dtype=dtype, device=device),
+        )
+        self.u_buf = ring(self.m, M + 1) if P else None
+        # whether each robot's stack spans the critic's features (replay_actor_waits)
+        self.rp_spans = torch.zeros(batch, dtype=torch.bool, device=device)
+        self.rp_rank = torch.zeros(batch, dtype=torch.long, device=device)
 
     def _replay_term(self, w: Tensor, group: dict) -> Tensor:
         """The replay term's rate at the critic's weights ``w [B, l]`` (for

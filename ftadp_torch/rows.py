@@ -58,13 +58,14 @@ def _rowsum(terms: list[Tensor]) -> Tensor | float:
 
 
 def _linear_rows(a: list[Tensor] | tuple[Tensor, ...], b: list[list[float]]) -> list[Tensor]:
-    """``b^T a`` on rows for a constant ``b [k][j]`` given as numbers: ``out_j = sum_i
-    a_i b[i][j]`` (``a``: ``k`` rows ``[B]``; ``j`` rows out)."""
+    """``b^T a`` on rows for a constant ``b [k][j]`` (numbers, or a small tensor whose
+    entries the graph reads): ``out_j = sum_i a_i b[i][j]`` (``a``: ``k`` rows ``[B]``;
+    ``j`` rows out)."""
     return [_rowsum([a[i] * b[i][j] for i in range(len(a))]) for j in range(len(b[0]))]  # type: ignore[misc]
 
 
 def _quadratic_rows(z: list[Tensor] | tuple[Tensor, ...], Q: list[list[float]]) -> Tensor:
-    """``z^T Q z`` on rows ``z [n]`` of ``[B]``, ``Q`` as numbers."""
+    """``z^T Q z`` on rows ``z [n]`` of ``[B]``, ``Q`` numbers or a small tensor."""
     Qz = _linear_rows(z, Q)
     return _rowsum([Qz[j] * z[j] for j in range(len(z))])  # type: ignore[return-value]
 
@@ -140,7 +141,7 @@ class RowsLayout:
 
     def _rows_constants(self) -> None:
         """The robots-innermost step's constants: the quadratic basis's factors as Python
-        indices (static rows of the graph) and the controller's matrices as numbers."""
+        indices (static rows of the graph) and the controller's matrices (:attr:`_c`)."""
         ctrl, device = self.ctrl, self.sim.x.device
         basis: PolynomialBasis = ctrl.critic.basis  # type: ignore[assignment]
         ia = torch.tensor([a for a, _ in basis.monomials], device=device)
@@ -157,8 +158,11 @@ class RowsLayout:
         self.jb_l = [torch.nonzero(Sb[:, i]).flatten().tolist() for i in range(ctrl.n)]
         self.plant = self.sim.system
         self.has_q2 = bool(ctrl.Q2.any())
-        # the controller's constants as numbers, for the robots-innermost step
+        # the reference as numbers; the controller's matrices and gains as tensors (graph
+        # inputs: another loop of the same shapes with other values runs the same graph),
+        # each its own copy (views of one tensor would alias in the loop's inputs)
         sref = ctrl.reference
+        own = lambda t: t.detach().clone().contiguous()  # noqa: E731
         self._c = {
             "ref": (
                 sref.offset[0].tolist(),
@@ -166,12 +170,12 @@ class RowsLayout:
                 sref.phase[0].tolist(),
                 float(sref.frequency),
             ),
-            "Xi": ctrl.Xi_const[0].tolist(),
-            "l1": ctrl.l1.tolist(),
-            "Q1": ctrl.Q1.tolist(),
-            "Q2": ctrl.Q2.tolist(),
-            "R": torch.diagonal(ctrl.R).tolist(),
-            "RT": ctrl.R.T.tolist(),
+            "Xi": own(ctrl.Xi_const[0]),
+            "l1": own(ctrl.l1),
+            "Q1": own(ctrl.Q1),
+            "Q2": own(ctrl.Q2),
+            "R": own(torch.diagonal(ctrl.R)),
+            "RT": own(ctrl.R.T),
         }
 
     def _relayout(self) -> None:
@@ -231,11 +235,11 @@ class RowsLayout:
         ``w_c [l, B]``, ...), written for the compiler: every per-monomial quantity is a
         static row ``[B]`` (``phi`` and ``dphi``, which several loops read, computed once
         as ``[l, B]`` and read as rows), every sum over the monomials a sum of rows, the
-        RK4 stages rows (:meth:`WheeledMobileRobot.f_rows`), and the controller's
-        constant matrices (``Xi``, ``Q``, ``R``, the gains, the reference) numbers in the
-        expressions (:attr:`_c`), so the step compiles to a few loops over the robots with
-        the robots in the vector lanes, few stored temporaries and no constant tensors to
-        pass.  Same equations, same order; returns the step's outputs
+        RK4 stages rows (:meth:`WheeledMobileRobot.f_rows`), and the entries of the
+        controller's small matrices (``Xi``, ``Q``, ``R``, the gains: :attr:`_c`) and of
+        ``hyp`` (:data:`~ftadp_torch.step.HYPER`) scalars in the expressions, so the step
+        compiles to a few loops over the robots with the robots in the vector lanes and
+        few stored temporaries.  Same equations, same order; returns the step's outputs
         with the robots last and the next step index.  ``live [B]`` is the learning mask
         as numbers (1 learns, 0 frozen): a compare of numbers vectorises where a mask of
         bools is read byte by byte in every ``[l, B]`` loop.  ``h0 [n, B]`` (or ``[n, 1]``)
@@ -245,6 +249,7 @@ class RowsLayout:
         K, Kc, M = self.K, self.Kc, self.M
         cap, capp, Mp = hx.shape[0], psi_b.shape[0], M + 1
         t = n.to(x.dtype) * dt + self.t_start
+        alpha_c, alpha_a, eta, eps, kappa, disc, chi, p = hyp.unbind(0)  # (step.HYPER)
         # ---- the controller at t_n: Gamma (6)-(7), the features (48), the control (62)
         off, amp, ph, fr = c["ref"]
         y = x[:nz].unbind(0)
@@ -262,7 +267,7 @@ class RowsLayout:
         phi_t = Pa_t * Pb_t  # (48), [l, B]
         phi = phi_t.unbind(0)
         z = torch.stack(zr)  # [n, B]
-        ft = (sig(z, 2 * ctrl.b - 1)).unbind(0)
+        ft = (sig(z, p) if self.step.finite_time else z).unbind(0)
         Xi, l1 = c["Xi"], c["l1"]  # [m][n], [n]
 
         def preactivation(w: tuple[Tensor, ...]) -> Tensor:  # Xi (grad_z(w^T phi) + ft), [m, B]
@@ -277,9 +282,9 @@ class RowsLayout:
 
         wc, wa = w_c.unbind(0), w_a.unbind(0)
         tanh_c, tanh_a = torch.tanh(preactivation(wc)), torch.tanh(preactivation(wa))
-        u = tanh_a * (-ctrl.eps)  # [m, B]
+        u = tanh_a * (-eps)  # [m, B]
         ur = u.unbind(0)
-        U = [saturation_cost(ur[k].unsqueeze(-1), ctrl.eps) * c["R"][k] for k in range(len(ur))]
+        U = [saturation_cost(ur[k].unsqueeze(-1), eps) * c["R"][k] for k in range(len(ur))]
         r = _quadratic_rows(zr, c["Q1"]) + _rowsum(U)  # (9) per input, R diagonal
         if self.has_q2:
             r = r + _quadratic_rows(g[2 * nz : 3 * nz], c["Q2"])
@@ -294,11 +299,11 @@ class RowsLayout:
             integral = (_row(ctrl.window_table, n % Mp).unsqueeze(-1) * r_b).sum(0)  # [B]
             Go = _row(gam_b, (n + 1) % Mp)  # Gamma one window back, [4n, B]
             Go_a, Go_b = Go.index_select(0, self.ca), Go.index_select(0, self.cb)
-            dphi_t = phi_t * ctrl.discount_T - Go_a * Go_b
+            dphi_t = phi_t * disc - Go_a * Go_b
             dphi = dphi_t.unbind(0)
-            z_B = integral * ctrl.kappa + _rowsum([wc[j] * dphi[j] for j in range(L)])
+            z_B = integral * kappa + _rowsum([wc[j] * dphi[j] for j in range(L)])
             norm = 1.0 + _rowsum([d * d for d in dphi])
-            coef = torch.where(active, z_B / (norm * norm) * (hyp[0] * (-dt)), 0.0)
+            coef = torch.where(active, z_B / (norm * norm) * (alpha_c * (-dt)), 0.0)
             # the update as one [l, B] expression (the rows only feed the sums above); a
             # frozen robot keeps its weights exactly, even when its state is not finite
             w_c.add_(torch.where(active, dphi_t * coef, 0.0))
@@ -307,7 +312,7 @@ class RowsLayout:
         else:
             z_B = None
         # ---- the input error (66) and the actor law (68)
-        z_u = u + tanh_c * ctrl.eps
+        z_u = u + tanh_c * eps
         if ctrl.learn_actor:
             ta = tanh_a.unbind(0)
             Rz = _linear_rows(z_u.unbind(0), c["RT"])  # R z_u
@@ -315,9 +320,9 @@ class RowsLayout:
             xtv = torch.stack(_linear_rows(v, Xi))  # Xi^T v, [n, B]
             mm = small_matmul
             g_w = Pa_t * mm(xtv, self.SaT, 0) + Pb_t * mm(xtv, self.SbT, 0)  # (67), [l, B]
-            rate_a = g_w * (-ctrl.eps)
-            rate_a = rate_a + hyp[2] * (w_a - w_c if ctrl.leak_to_critic else w_a)
-            rate_a = rate_a * (-hyp[1])
+            rate_a = g_w * (-eps)
+            rate_a = rate_a + eta * (w_a - w_c if ctrl.leak_to_critic else w_a)
+            rate_a = rate_a * (-alpha_a)
             w_a.add_(torch.where(learns, rate_a, 0.0), alpha=dt)
         # ---- the plant over [t_n, t_n + dt] (RK4 on (104), the delayed state from history)
         pre = n < K
@@ -343,6 +348,6 @@ class RowsLayout:
             [xr[i] + (dt / 6.0) * ((k2[i] + k3[i]) * 2.0 + k1[i] + k4[i]) for i in range(N)]
         )
         if energy is not None:
-            _accumulate(energy, u, r, t, ctrl.chi, dt, 0)
+            _accumulate(energy, u, r, t, chi, dt, 0)
             torch.maximum(max_u, u.abs().amax(0), out=max_u)
         return x_new, u, z, r, z_B, z_u, value, n + 1

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from . import graphs
 from .compile_fixes import STACK_OPTIONS, stack_supported
-from .graphs import _compiling, own_code
+from .graphs import _compiling, shared_code
 from .rows import _rowsum
 from .samples import SERIES, Recorder
 
@@ -110,7 +110,7 @@ class RowsLoop:
             stack = self._rows_loop and stack_supported()
             opts = {**self.options, **STACK_OPTIONS} if stack else self.options
             self._rows_fns[key] = self._pending = torch.compile(
-                own_code(fn), fullgraph=True, dynamic=False, options=opts
+                shared_code(fn, self._signature(key)), fullgraph=True, dynamic=False, options=opts
             )
         return self._rows_fns[key]
 

@@ -69,6 +69,30 @@ DISTURBANCES = (SinusoidDisturbance,)
 INTEGRATORS = (RK4, Euler)
 
 
+#: what the steps read from their ``hyper`` tensor (:func:`hyper_values`), in order: the
+#: laws' rates and leakage, the saturation bound, kappa, the window's discount
+#: ``e^{-chi T}``, the discount rate, the finite-time exponent ``2 b - 1``.  A graph
+#: input, not a constant: another value (a scheduler, a job of a sweep in the same
+#: process) runs the same compiled graph.  (``b = 1``, no finite-time term, is another
+#: law: the step leaves out ``sig`` there.)
+HYPER = ("alpha_c", "alpha_a", "eta", "eps", "kappa", "discount_T", "chi", "p")
+
+
+def hyper_values(ctrl: FTADPController) -> tuple[float, ...]:
+    """The controller's values of :data:`HYPER` (the rates from its optimizers'
+    ``param_groups``, where a scheduler changes them)."""
+    return (
+        float(ctrl.critic_opt.param_groups[0]["lr"]),
+        float(ctrl.actor_opt.param_groups[0]["lr"]),
+        float(ctrl.actor_opt.param_groups[0]["eta"]),
+        ctrl.eps,
+        ctrl.kappa,
+        ctrl.discount_T,
+        ctrl.chi,
+        2 * ctrl.b - 1,
+    )
+
+
 def steps_of(delay: float, dt: float) -> int | None:
     """``delay / dt`` if it is a whole number (to 1e-9 relative), else ``None``."""
     k = round(delay / dt)
@@ -218,6 +242,9 @@ class Step(PlantStep):
         self.M = ctrl.window_steps
         self.dt_c = sim.dt if ctrl.mode == "sliding" else ctrl.window  # CriticIRL's dt
         self.sampled = ctrl.mode == "sampled"
+        #: b < 1: the finite-time term sig(z)^(2b-1) (its exponent from ``hyper``); b = 1
+        #: leaves out sig (a bool the graph is specialised on, not b's value)
+        self.finite_time = ctrl.b != 1.0
         dtype, device = x.dtype, x.device
         self.nets = []
         for net in (ctrl.critic, ctrl.actor):
@@ -249,12 +276,15 @@ class Step(PlantStep):
         n]`` the plant's history rings, ``psi_b``, ``gam_b``, ``r_b [M + 1, B]`` and
         ``q_b`` (the probing correction's, or ``None``) the controller's, ``w_c``,
         ``w_a [B, l]`` the weights, ``mask [B]`` the learning mask, ``energy`` / ``max_u``
-        the accumulators (or ``None``), ``hyper`` ``[alpha_c, alpha_a, eta]``.  Returns the
+        the accumulators (or ``None``), ``hyper`` the settings the step reads as a tensor
+        (:data:`HYPER`: the rates, ``eps``, ``kappa``, the window's discount, ``chi``,
+        ``2 b - 1``; a change of one needs no recompilation).  Returns the
         new ``x`` and the step's ``u [B, m]``, ``z [B, n]``, ``r [B]``, ``z_B [B]`` (or
         ``None``), ``z_u [B, m]``, ``value [B]`` and the applied input's utility ``[B]``."""
         ctrl, dt, nz = self.ctrl, self.dt, self.n
         M = self.M
         Mp = M + 1
+        alpha_c, alpha_a, eta, eps, kappa, disc, chi, p = hyper.unbind(0)
         t = n.to(x.dtype) * dt + self.t_start
         # ---- the controller at t_n (FTADPController.__call__)
         y = x[:, :nz]
@@ -266,7 +296,7 @@ class Step(PlantStep):
         G = torch.cat((psi, psi_del), dim=-1)  # Gamma (6)-(7), [B, 4n]
         phi, vjp_c, jvp_c = self.features(0, G)
         Xi = self.Xi if self.Xi is not None else ctrl._xi(ctrl.nominal.input_matrix(t, y))
-        ft = sig(z, 2 * ctrl.b - 1) * ctrl.l1
+        ft = (sig(z, p) if self.finite_time else z) * ctrl.l1
         if self.share:  # one pass for both weights: grad_z (w^T phi) of (62), [2, B, n]
             jvp_a = jvp_c
             grad = vjp_c(torch.stack((w_c, w_a)))
@@ -277,16 +307,16 @@ class Step(PlantStep):
             A_c = ctrl.preactivation(Xi, vjp_c(w_c), ft)
             A_a = ctrl.preactivation(Xi, vjp_a(w_a), ft)
         tanh_a = torch.tanh(A_a)
-        u_hat = tanh_a * (-ctrl.eps)
+        u_hat = tanh_a * (-eps)
         u = u_hat
         if self.probing is not None:  # zero where the noise is off: then u = u_hat exactly
-            pre = (A_a - self.probing.at(t) / ctrl.eps).clamp(-ctrl.a_max, ctrl.a_max)
-            u = torch.tanh(pre) * (-ctrl.eps)
+            pre = (A_a - self.probing.at(t) / eps).clamp(-ctrl.a_max, ctrl.a_max)
+            u = torch.tanh(pre) * (-eps)
         q = quadratic(z, ctrl.Q1)
         if ctrl.has_q2:
             q = q + quadratic(G[:, 2 * nz : 3 * nz], ctrl.Q2)
-        r = q + saturation_cost(u_hat, ctrl.eps, ctrl.R)
-        r_applied = r if self.probing is None else q + saturation_cost(u, ctrl.eps, ctrl.R)
+        r = q + saturation_cost(u_hat, eps, ctrl.R)
+        r_applied = r if self.probing is None else q + saturation_cost(u, eps, ctrl.R)
         slot = (n % Mp).reshape(1)
         gam_b.index_copy_(0, slot, G.unsqueeze(0))
         r_b.index_copy_(0, slot, r.unsqueeze(0))
@@ -302,28 +332,28 @@ class Step(PlantStep):
             row = _row(ctrl.window_table, n % Mp).unsqueeze(0)
             integral = (row @ r_b)[0]
             phi_old = self.phi(0, _row(gam_b, (n + 1) % Mp))  # (47): phi one window back
-            dphi = phi * ctrl.discount_T - phi_old
+            dphi = phi * disc - phi_old
             if self.correct:
                 dphi = dphi - (row @ q_b.reshape(Mp, -1)).reshape_as(dphi)
-            z_B = integral * ctrl.kappa + (w_c * dphi).sum(-1)
-            apply_rate(w_c, critic_irl_rate(dphi, z_B, hyper[0]), active, self.dt_c)
+            z_B = integral * kappa + (w_c * dphi).sum(-1)
+            apply_rate(w_c, critic_irl_rate(dphi, z_B, alpha_c), active, self.dt_c)
             if self.sampled:  # the residual of the last update (the eager step's last)
                 update = (n >= M) & ((n - M) % M == 0)
                 z_B = torch.where(update, z_B, self.z_B_held)
                 self.z_B_held.copy_(z_B)
-        z_u = u_hat - torch.tanh(A_c) * (-ctrl.eps)  # (66)
+        z_u = u_hat - torch.tanh(A_c) * (-eps)  # (66)
         if ctrl.learn_actor:
             sech2 = 1 - tanh_a * tanh_a
-            g_w = actor_gradient(jvp_a, Xi, sech2, ctrl.R, z_u, ctrl.eps)
+            g_w = actor_gradient(jvp_a, Xi, sech2, ctrl.R, z_u, eps)
             target = w_c if ctrl.leak_to_critic else None
-            apply_rate(w_a, actor_rate(g_w, w_a, hyper[1], hyper[2], target), mask, dt)
+            apply_rate(w_a, actor_rate(g_w, w_a, alpha_a, eta, target), mask, dt)
         value = (w_c * phi).sum(-1)
         # ---- the plant over [t_n, t_n + dt] (Simulator.step)
         x_new = self.integrate(n, t, x, u, hx, hf)
         if energy is not None:
             add_step_energy(energy if energy.ndim == 1 else energy[0], u, dt)
             if energy.ndim == 2:
-                add_step_cost(energy[1], r_applied, t, ctrl.chi, dt)
+                add_step_cost(energy[1], r_applied, t, chi, dt)
             torch.maximum(max_u, u.abs().amax(-1), out=max_u)
         return x_new, u, z, r, z_B, z_u, value, r_applied
 

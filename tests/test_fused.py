@@ -675,6 +675,36 @@ def test_own_code_lifts_the_recompile_limit():
     assert getattr(cfg, key) == before  # restored
 
 
+@pytest.mark.compiler
+def test_shared_code_rotates_before_the_recompile_limit():
+    """Calls of ``shared_code`` with one key share a code object (a second compile of the
+    same shape traces nothing) until it holds ``SHARED_GRAPHS`` graphs; then the next
+    gets a fresh copy, so twelve shapes under one key (dynamo's limit is 8 graphs per
+    code object) all compile."""
+    from torch._dynamo.utils import counters
+
+    from ftadp_torch import graphs
+
+    def step(x):
+        return x * 2 + 1
+
+    codes = []
+    for n in range(1, 13):
+        fn = graphs.shared_code(step, ("test", 1))
+        codes.append(fn.__code__)
+        assert torch.equal(torch.compile(fn, fullgraph=True, dynamic=False)(torch.ones(n)),
+                           torch.full((n,), 3.0))  # fmt: skip
+    per = graphs.SHARED_GRAPHS
+    assert all(codes[i] is codes[i - i % per] for i in range(12))
+    assert len({id(c) for c in codes}) == -(-12 // per)
+    traced = []
+    for _ in range(2):  # another key: its own code; the second compile traces nothing
+        fn = torch.compile(graphs.shared_code(step, ("test", 2)), fullgraph=True, dynamic=False)
+        fn(torch.ones(3))
+        traced.append(counters["stats"]["unique_graphs"])
+    assert traced[1] == traced[0]
+
+
 def test_a_machine_without_a_compiler_warns_once_and_runs_the_eager_step(monkeypatch):
     """compiler_missing finds no C++ compiler when inductor's search list names none that
     exists (and no Python.h where the headers are missing); FusedLoop(compile=True) then
@@ -743,8 +773,42 @@ def test_changed_rates_need_no_recompilation(layout):
             continue
         with torch._dynamo.config.patch(error_on_recompile=True):
             fused.advance(50)
-    assert torch.equal(fused.hyper, torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64))
+    assert torch.equal(fused.hyper[:3], torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64))
     assert_same_run(a, b, 1e-10)
+
+
+@pytest.mark.compiler
+@pytest.mark.filterwarnings("error:the compiled loop of steps failed")
+@pytest.mark.parametrize("layout", ["rows", "batch"])
+def test_a_sweep_in_one_process_compiles_once(layout):
+    """Jobs of a sweep in one process (new controllers of the same shapes with other
+    eps, b, l1, Q1, R, chi, kappa and rates) run the graph the first job compiled: the
+    steps read these as tensors (``step.HYPER``, the rows layout's matrices) and the
+    loops of one shape share a code object (``graphs.shared_code``).  Each job equals its
+    generic loop (tolerance as in test_rows_layout_equals_the_generic_loop).  Dynamo's
+    count of the graphs it traced stays where the first job left it (a copy of the code
+    per loop, as before, would trace each job anew, from the disk cache or not)."""
+    from torch._dynamo.utils import counters
+
+    jobs = [
+        dict(eps=10.0, b=0.75, l1=[100.0, 5.0], Q=1.0, R=1.0, chi=0.1, alpha_c=0.13),
+        dict(eps=6.0, b=0.8, l1=[30.0, 2.0], Q=[[3.0, 0.5], [0.5, 2.0]], R=[0.5, 2.0],
+             chi=0.3, t0=4.0, alpha_c=2.0, alpha_a=0.5, eta=0.1),
+        dict(eps=20.0, b=0.9, l1=7.0, Q=50.0, R=0.2, chi=0.0, kappa=1.0, alpha_a=3.0),
+    ]  # fmt: skip
+    for i, job in enumerate(jobs):
+        a, b = _pair(batch=3, **job)
+        fused = FusedLoop(b, compile=True, layout=layout, chunk=5)
+        for _ in range(100):
+            a.step()
+        if i == 0:
+            fused.advance(100)  # compiles (or loads) the shape's graph
+            traced = counters["stats"]["unique_graphs"]
+        else:
+            with torch._dynamo.config.patch(error_on_recompile=True):
+                fused.advance(100)
+            assert counters["stats"]["unique_graphs"] == traced, f"job {i} traced a graph"
+        assert_same_run(a, b, 1e-10)
 
 
 def test_restart_is_a_new_run():
