@@ -11,22 +11,27 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 
-def critic_irl_rate(delta_phi: Tensor, residual: Tensor, alpha_c: float) -> Tensor:
+def critic_irl_rate(
+    delta_phi: Tensor, residual: Tensor, alpha_c: float, robots: int = 0, sq: Tensor | None = None
+) -> Tensor:
     r"""The critic flow (52)/(65), normalised gradient descent on ``Z_B = z_B^2 / 2`` (51):
 
     .. math::
         \dot w_c = -\alpha_c\,
         \frac{\Delta\varphi\, \hat z_B}{(1 + \Delta\varphi^T\Delta\varphi)^2}
 
-    ``delta_phi [B, l]``, ``residual`` ``z_B [B]``; returns ``[B, l]``.
+    ``delta_phi [B, l]``, ``residual`` ``z_B [B]``; returns ``[B, l]``.  ``robots=-1``:
+    the robots-innermost ``delta_phi [l, B]`` (then ``[l, B]``); ``sq [B]``:
+    ``Delta_phi^T Delta_phi`` where the caller has it (the rows step sums it row by row).
 
     Deviation from the paper (SPEC section 4): (52) prints
     ``+alpha_c Delta_phi Delta_phi^T z_B / ||1 + Delta_phi^T Delta_phi||^2``, a matrix
     times a scalar with the ascent sign; the text says gradient descent on (51), and
     ``dZ_B/dw_c = z_B Delta_phi``, which is the form above.
     """
-    norm = 1.0 + (delta_phi * delta_phi).sum(-1, keepdim=True)
-    return (-alpha_c) * delta_phi * (residual.unsqueeze(-1) / (norm * norm))
+    f = -1 if robots == 0 else 0  # the features' axis
+    norm = 1.0 + ((delta_phi * delta_phi).sum(f) if sq is None else sq)
+    return (-alpha_c) * delta_phi * (residual / (norm * norm)).unsqueeze(f)
 
 
 def critic_replay_rate(delta_phi: Tensor, target: Tensor, w_c: Tensor, alpha_c: float) -> Tensor:
@@ -87,13 +92,16 @@ def critic_replay_ls_rate(A: Tensor, c: Tensor, w_c: Tensor, gain: float) -> Ten
     return (torch.bmm(A, w_c.unsqueeze(-1)).squeeze(-1) + c) * (-gain)
 
 
-def apply_rate(p: Tensor, rate: Tensor, mask: Tensor | None, dt: float) -> None:
+def apply_rate(p: Tensor, rate: Tensor, mask: Tensor | None, dt: float, robots: int = 0) -> None:
     """One forward-Euler step of a law, in place: ``p += dt * rate`` where ``mask [B]``
     (bool) is True (all robots for ``None``); a frozen robot keeps its weights exactly,
-    even where its rate is not finite (a ``where``, not a product).  The laws' ``step``
-    and the fused step (:mod:`ftadp_torch.step`) both end in it."""
+    even where its rate is not finite (a ``where``, not a product).  ``robots``: the axis
+    of ``p`` and ``rate`` that holds the robots, ``0`` (``[B, l]``) or ``-1`` (the
+    robots-innermost ``[l, B]``).  The laws' ``step`` and the fused steps
+    (:mod:`ftadp_torch.step`, :mod:`ftadp_torch.rows`) all end in it."""
     if mask is not None:
-        rate = torch.where(mask.unsqueeze(-1), rate, torch.zeros_like(rate))
+        m = mask.unsqueeze(-1) if robots == 0 else mask
+        rate = torch.where(m, rate, torch.zeros_like(rate))
     p.add_(rate, alpha=dt)
 
 

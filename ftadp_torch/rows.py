@@ -7,10 +7,18 @@ The run's per-robot tensors are re-laid robots-innermost (:func:`robots_innermos
 same ``[B, ...]`` tensors to every reader, strided views of ``[..., B]`` stores) and
 :meth:`RowsLayout._step_rows` runs on the stores, every per-monomial quantity a static
 row ``[B]`` (the quadratic basis's two factors ``g_{a_j}``, ``g_{b_j}`` of ``phi_j``):
-the compiler then emits loops over the robots with the robots in the vector lanes. It is
-a second form of the equations of :class:`~ftadp_torch.step.Step` (same order, same
-buffers; equal to it and to the generic step to rounding, ``tests/test_fused.py``),
-written row by row for the compiler. On a CPU a call of :meth:`FusedLoop.advance
+the compiler then emits loops over the robots with the robots in the vector lanes. It
+takes from the one source of each what is layout-agnostic: the reference's own
+``forward``, the plant's ``f_rows``, the saturation penalty (9) of :mod:`~ftadp_torch.
+cost`, the history's Hermite weights, the critic law (65) and the actor law (68) by
+:mod:`~ftadp_torch.optim`'s :func:`critic_irl_rate`, :func:`actor_rate` and
+:func:`apply_rate`, the settings of ``hyper`` (:data:`~ftadp_torch.step.HYPER`).  What
+it still writes in its own form, row by row for the compiler, is the quadratic basis's
+products (``phi``, ``J_z^T w``, ``J_z v`` from the two factors, as
+:meth:`PolynomialBasis.products <ftadp_torch.bases.PolynomialBasis.products>` has them
+on ``[B, l]``), the argument of (62), the quadratic forms of (8) and the RK4 sums (same
+order, same buffers; equal to :class:`~ftadp_torch.step.Step` and to the generic step to
+rounding, ``tests/test_fused.py``).  On a CPU a call of :meth:`FusedLoop.advance
 <ftadp_torch.fused.FusedLoop.advance>` runs its ``k`` steps as one ``torch.while_loop``
 in one compiled graph (:meth:`~ftadp_torch.rows_loop.RowsLoop._loop_rows`, looped in the
 C++ wrapper): the cost of a call (~300 us on a slow CPU) is paid once per ``k`` steps,
@@ -40,7 +48,9 @@ from .bases import PolynomialBasis
 from .control import sig
 from .cost import saturation_cost
 from .metrics import add_step_cost, add_step_energy
+from .optim import actor_rate, apply_rate, critic_irl_rate
 from .sim import Simulator
+from .sim.history import hermite_weights
 from .sim.integrators import RK4
 from .step import _row, refusal, steps_of
 from .systems import SinusoidReference, WheeledMobileRobot
@@ -158,18 +168,11 @@ class RowsLayout:
         self.jb_l = [torch.nonzero(Sb[:, i]).flatten().tolist() for i in range(ctrl.n)]
         self.plant = self.sim.system
         self.has_q2 = bool(ctrl.Q2.any())
-        # the reference as numbers; the controller's matrices and gains as tensors (graph
-        # inputs: another loop of the same shapes with other values runs the same graph),
-        # each its own copy (views of one tensor would alias in the loop's inputs)
-        sref = ctrl.reference
+        # the controller's matrices and gains as tensors (graph inputs: another loop of the
+        # same shapes with other values runs the same graph), each its own copy (views of
+        # one tensor would alias in the loop's inputs)
         own = lambda t: t.detach().clone().contiguous()  # noqa: E731
         self._c = {
-            "ref": (
-                sref.offset[0].tolist(),
-                sref.amplitude[0].tolist(),
-                sref.phase[0].tolist(),
-                float(sref.frequency),
-            ),
             "Xi": own(ctrl.Xi_const[0]),
             "l1": own(ctrl.l1),
             "Q1": own(ctrl.Q1),
@@ -251,9 +254,8 @@ class RowsLayout:
         t = n.to(x.dtype) * dt + self.t_start
         alpha_c, alpha_a, eta, eps, kappa, disc, chi, p = hyp.unbind(0)  # (step.HYPER)
         # ---- the controller at t_n: Gamma (6)-(7), the features (48), the control (62)
-        off, amp, ph, fr = c["ref"]
         y = x[:nz].unbind(0)
-        xd = [off[i] + amp[i] * torch.sin(ph[i] + fr * t) for i in range(nz)]
+        xd = ctrl.reference(t)[0].unbind(0)  # the reference's own forward, 0-d each
         zr = [y[i] - xd[i] for i in range(nz)]  # z, rows [B]
         psi = torch.stack([*zr, *(xd[i].expand_as(zr[i]) for i in range(nz))])  # [2n, B]
         psi_b.index_copy_(0, (n % capp).reshape(1), psi.unsqueeze(0))
@@ -302,13 +304,14 @@ class RowsLayout:
             dphi_t = phi_t * disc - Go_a * Go_b
             dphi = dphi_t.unbind(0)
             z_B = integral * kappa + _rowsum([wc[j] * dphi[j] for j in range(L)])
-            norm = 1.0 + _rowsum([d * d for d in dphi])
-            coef = torch.where(active, z_B / (norm * norm) * (alpha_c * (-dt)), 0.0)
-            # the update as one [l, B] expression (the rows only feed the sums above); a
-            # frozen robot keeps its weights exactly, even when its state is not finite
-            w_c.add_(torch.where(active, dphi_t * coef, 0.0))
+            # (65) by the optimizers' own functions, one [l, B] update (the rows only feed
+            # the sums); a frozen robot keeps its weights exactly
+            sq = _rowsum([d * d for d in dphi])
+            rate = critic_irl_rate(dphi_t, z_B, alpha_c, robots=-1, sq=sq)
+            apply_rate(w_c, rate, active, dt, -1)
             # w_c^T phi with the updated weights, from the old ones (no re-read of w_c)
-            value = value + coef * _rowsum([d * p for d, p in zip(dphi, phi)])
+            dv = _rowsum([q * p for q, p in zip(rate.unbind(0), phi)])
+            value = value + torch.where(active, dv * dt, 0.0)
         else:
             z_B = None
         # ---- the input error (66) and the actor law (68)
@@ -320,10 +323,9 @@ class RowsLayout:
             xtv = torch.stack(_linear_rows(v, Xi))  # Xi^T v, [n, B]
             mm = small_matmul
             g_w = Pa_t * mm(xtv, self.SaT, 0) + Pb_t * mm(xtv, self.SbT, 0)  # (67), [l, B]
-            rate_a = g_w * (-eps)
-            rate_a = rate_a + eta * (w_a - w_c if ctrl.leak_to_critic else w_a)
-            rate_a = rate_a * (-alpha_a)
-            w_a.add_(torch.where(learns, rate_a, 0.0), alpha=dt)
+            # (68) by the optimizers' own functions: -eps g_w is actor_gradient's (67)
+            target = w_c if ctrl.leak_to_critic else None
+            apply_rate(w_a, actor_rate(g_w * (-eps), w_a, alpha_a, eta, target), learns, dt, -1)
         # ---- the plant over [t_n, t_n + dt] (RK4 on (104), the delayed state from history)
         pre = n < K
         j1 = n - K
@@ -336,7 +338,8 @@ class RowsLayout:
         hx.index_copy_(0, idx, x[:nz].unsqueeze(0))
         hf.index_copy_(0, idx, torch.stack(k1[:nz]).unsqueeze(0))
         i0, i1 = torch.clamp(j1, min=0) % cap, torch.clamp(j1 + 1, min=0) % cap
-        herm = (_row(hx, i0) + _row(hx, i1)) * 0.5 + (_row(hf, i0) - _row(hf, i1)) * (0.125 * dt)
+        h00, h10, h01, h11 = hermite_weights(0.5, dt)  # (the history's interpolant)
+        herm = _row(hx, i0) * h00 + _row(hf, i0) * h10 + _row(hx, i1) * h01 + _row(hf, i1) * h11
         dm = torch.where(pre, h0, herm).unbind(0)
         d4 = torch.where(n + 1 < K, h0, _row(hx, torch.clamp(j1 + 1, min=0) % cap)).unbind(0)
         hstep = 0.5 * dt

@@ -71,9 +71,8 @@ class RowsLoop:
         ``u [m, B]``, ``w [l, B]``.  The times (host) and the recorder's count are the
         caller's."""
         nz, every = self.ctrl.n, self._every
-        off, amp, ph, fr = self._c["ref"]
         t = c.to(x.dtype) * self.dt + self.t_start
-        xd = [off[i] + amp[i] * torch.sin(ph[i] + fr * t) for i in range(nz)]  # 0-d each
+        xd = self.ctrl.reference(t)[0].unbind(0)  # 0-d each
         err = torch.sqrt(_rowsum([(x[i] - xd[i]) * (x[i] - xd[i]) for i in range(nz)]))
         K = err_s.shape[0] - 1  # (the slots of a run's recorder never wrap: see _check_rec)
         s = torch.where(c % every == 0, (c // every) % K, K).reshape(1)

@@ -19,8 +19,9 @@ compiled (:class:`~ftadp_torch.fused.FusedLoop`'s batch layout).
 
 Its layout is the simulator's, ``[B, ...]``.  The robots-innermost layout of the CPU's
 compiled loop (:meth:`RowsLayout._step_rows <ftadp_torch.rows.RowsLayout._step_rows>`)
-is a second form of the same equations, written row by row for the compiler, for the
-case it allows (:data:`~ftadp_torch.fused.FusedLoop.ROWS_OPTIONS`).
+calls the same law, reference, plant and penalty functions and writes the basis's
+products, the argument of (62), the quadratic forms and the RK4 sums row by row for the
+compiler, for the case it allows (:data:`~ftadp_torch.rows.RowsLayout.ROWS_OPTIONS`).
 """
 
 from __future__ import annotations

@@ -783,11 +783,12 @@ def test_changed_rates_need_no_recompilation(layout):
 def test_a_sweep_in_one_process_compiles_once(layout):
     """Jobs of a sweep in one process (new controllers of the same shapes with other
     eps, b, l1, Q1, R, chi, kappa and rates) run the graph the first job compiled: the
-    steps read these as tensors (``step.HYPER``, the rows layout's matrices) and the
-    loops of one shape share a code object (``graphs.shared_code``).  Each job equals its
-    generic loop (tolerance as in test_rows_layout_equals_the_generic_loop).  Dynamo's
-    count of the graphs it traced stays where the first job left it (a copy of the code
-    per loop, as before, would trace each job anew, from the disk cache or not)."""
+    steps read these as tensors (``step.HYPER``, the controller's matrices) and the
+    loops of one shape share a code object (``graphs.shared_code``).  Each job equals
+    its generic loop (tolerance as in test_rows_layout_equals_the_generic_loop).
+    Dynamo's count of the graphs it traced stays where the first job left it (a copy of
+    the code per loop, as before, would trace each job anew, from the disk cache or
+    not)."""
     from torch._dynamo.utils import counters
 
     jobs = [
