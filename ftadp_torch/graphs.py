@@ -45,7 +45,8 @@ def own_code(fn: Callable) -> Callable:
     """``fn`` (a function or a bound method) with a code object of its own.  Dynamo keeps
     the graphs it compiled per code object and allows ``recompile_limit`` (8) of them: with
     one shared ``_step_rows``, the ninth loop of another shape in a process would fail to
-    compile.  A copy per :class:`FusedLoop` gives each its own graphs, freed with it."""
+    compile.  :func:`shared_code` gives the loops of one shape one copy (until it holds
+    :data:`SHARED_GRAPHS` graphs) and each other shape its own."""
     f = getattr(fn, "__func__", fn)
     g = types.FunctionType(
         f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__
@@ -58,6 +59,9 @@ def own_code(fn: Callable) -> Callable:
 #: graph that a loop's other constants (a plant's parameters, a delay) make anew always
 #: compiles
 SHARED_GRAPHS = 4
+#: the most shapes whose shared code objects are kept (the oldest is forgotten first: its
+#: graphs are freed with the last loop that runs them)
+SHARED_KEYS = 64
 _shared: dict[tuple, types.CodeType] = {}
 
 
@@ -91,6 +95,9 @@ def shared_code(fn: Callable, key: tuple) -> Callable:
     if held is None:
         return own_code(fn)
     if code is None or held >= SHARED_GRAPHS:
+        _shared.pop(k, None)
+        while len(_shared) >= SHARED_KEYS:
+            _shared.pop(next(iter(_shared)))
         code = _shared[k] = f.__code__.replace()
     g = types.FunctionType(code, f.__globals__, f.__name__, f.__defaults__, f.__closure__)
     return types.MethodType(g, fn.__self__) if hasattr(fn, "__func__") else g

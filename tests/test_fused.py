@@ -705,6 +705,24 @@ def test_shared_code_rotates_before_the_recompile_limit():
     assert traced[1] == traced[0]
 
 
+def test_shared_code_forgets_the_oldest_shape(monkeypatch):
+    """At most ``SHARED_KEYS`` shapes keep a shared code object: a new one forgets the
+    oldest (whose graphs then go with the last loop that runs them), and the others stay
+    shared."""
+    from ftadp_torch import graphs
+
+    def step(x):
+        return x + 1
+
+    monkeypatch.setattr(graphs, "SHARED_KEYS", 2)
+    monkeypatch.setattr(graphs, "_shared", {})
+    first = [graphs.shared_code(step, (k,)).__code__ for k in ("a", "b")]
+    assert graphs.shared_code(step, ("b",)).__code__ is first[1]
+    graphs.shared_code(step, ("c",))
+    assert [k for _, k in graphs._shared] == [("b",), ("c",)]
+    assert graphs.shared_code(step, ("a",)).__code__ is not first[0]
+
+
 def test_a_machine_without_a_compiler_warns_once_and_runs_the_eager_step(monkeypatch):
     """compiler_missing finds no C++ compiler when inductor's search list names none that
     exists (and no Python.h where the headers are missing); FusedLoop(compile=True) then

@@ -1,7 +1,7 @@
 # @package _global_
 # The default run: the paper's delayed WMR and reference, weighted so that tracking is the
 # optimal behaviour. Under the paper's Q1 = I, R = 1 the optimum barely tracks (holding the
-# speed up the slope costs more than the error: J* = 30.85, tail RMS of |z| 0.80); with
+# speed up the slope costs more than the error: J* = 30.87, tail RMS of |z| 0.77); with
 # Q1 = 1e4 the optimum's own tail RMS is 8.5e-4 (J* = 871.4, `ftadp-optimum`, see README).
 # The paper's Gamma (psi = [z, x_d] now and delayed) and initial weights that inject no
 # random feed-forward: the LQR of the ADP's own cost (zeros on every cross term).
