@@ -9,14 +9,17 @@ same ``[B, ...]`` tensors to every reader, strided views of ``[..., B]`` stores)
 row ``[B]`` (the quadratic basis's two factors ``g_{a_j}``, ``g_{b_j}`` of ``phi_j``):
 the compiler then emits loops over the robots with the robots in the vector lanes. It
 takes from the one source of each what is layout-agnostic: the reference's own
-``forward``, the plant's ``f_rows``, the saturation penalty (9) of :mod:`~ftadp_torch.
-cost`, the history's Hermite weights, the critic law (65) and the actor law (68) by
+``forward``, the plant half of the batch step (:meth:`PlantStep.integrate
+<ftadp_torch.step.PlantStep.integrate>` with ``dim=0``: RK4 over the plant's
+``f(dim=0)``, the delayed state from the history rings by the history's Hermite weights),
+the saturation penalty (9) of :mod:`~ftadp_torch.cost`, the critic law (65) and the
+actor law (68) by
 :mod:`~ftadp_torch.optim`'s :func:`critic_irl_rate`, :func:`actor_rate` and
 :func:`apply_rate`, the settings of ``hyper`` (:data:`~ftadp_torch.step.HYPER`).  What
 it still writes in its own form, row by row for the compiler, is the quadratic basis's
 products (``phi``, ``J_z^T w``, ``J_z v`` from the two factors, as
 :meth:`PolynomialBasis.products <ftadp_torch.bases.PolynomialBasis.products>` has them
-on ``[B, l]``), the argument of (62), the quadratic forms of (8) and the RK4 sums (same
+on ``[B, l]``), the argument of (62) and the quadratic forms of (8) (same
 order, same buffers; equal to :class:`~ftadp_torch.step.Step` and to the generic step to
 rounding, ``tests/test_fused.py``).  On a CPU a call of :meth:`FusedLoop.advance
 <ftadp_torch.fused.FusedLoop.advance>` runs its ``k`` steps as one ``torch.while_loop``
@@ -50,7 +53,6 @@ from .cost import saturation_cost
 from .metrics import add_step_cost, add_step_energy
 from .optim import actor_rate, apply_rate, critic_irl_rate
 from .sim import Simulator
-from .sim.history import hermite_weights
 from .sim.integrators import RK4
 from .step import _row, refusal, steps_of
 from .systems import SinusoidReference, WheeledMobileRobot
@@ -238,7 +240,8 @@ class RowsLayout:
         ``w_c [l, B]``, ...), written for the compiler: every per-monomial quantity is a
         static row ``[B]`` (``phi`` and ``dphi``, which several loops read, computed once
         as ``[l, B]`` and read as rows), every sum over the monomials a sum of rows, the
-        RK4 stages rows (:meth:`WheeledMobileRobot.f_rows`), and the entries of the
+        plant half :meth:`PlantStep.integrate <ftadp_torch.step.PlantStep.integrate>`
+        (``dim=0``: the robot's ``f`` evaluated row by row), and the entries of the
         controller's small matrices (``Xi``, ``Q``, ``R``, the gains: :attr:`_c`) and of
         ``hyp`` (:data:`~ftadp_torch.step.HYPER`) scalars in the expressions, so the step
         compiles to a few loops over the robots with the robots in the vector lanes and
@@ -249,8 +252,8 @@ class RowsLayout:
         is the constant history before the run (an argument, so a shard gets its
         columns)."""
         ctrl, dt, nz, c = self.ctrl, self.dt, self.ctrl.n, self._c
-        K, Kc, M = self.K, self.Kc, self.M
-        cap, capp, Mp = hx.shape[0], psi_b.shape[0], M + 1
+        Kc, M = self.Kc, self.M
+        capp, Mp = psi_b.shape[0], M + 1
         t = n.to(x.dtype) * dt + self.t_start
         alpha_c, alpha_a, eta, eps, kappa, disc, chi, p = hyp.unbind(0)  # (step.HYPER)
         # ---- the controller at t_n: Gamma (6)-(7), the features (48), the control (62)
@@ -326,30 +329,8 @@ class RowsLayout:
             # (68) by the optimizers' own functions: -eps g_w is actor_gradient's (67)
             target = w_c if ctrl.leak_to_critic else None
             apply_rate(w_a, actor_rate(g_w * (-eps), w_a, alpha_a, eta, target), learns, dt, -1)
-        # ---- the plant over [t_n, t_n + dt] (RK4 on (104), the delayed state from history)
-        pre = n < K
-        j1 = n - K
-        # (row by row: the stages stay in registers, only x_new is stored)
-        d1 = torch.where(pre, h0, _row(hx, torch.clamp(j1, min=0) % cap))
-        f = self.plant.f_rows
-        xr, ur = x.unbind(0), u.unbind(0)
-        k1 = f(t, xr, d1.unbind(0), ur)
-        idx = (n % cap).reshape(1)
-        hx.index_copy_(0, idx, x[:nz].unsqueeze(0))
-        hf.index_copy_(0, idx, torch.stack(k1[:nz]).unsqueeze(0))
-        i0, i1 = torch.clamp(j1, min=0) % cap, torch.clamp(j1 + 1, min=0) % cap
-        h00, h10, h01, h11 = hermite_weights(0.5, dt)  # (the history's interpolant)
-        herm = _row(hx, i0) * h00 + _row(hf, i0) * h10 + _row(hx, i1) * h01 + _row(hf, i1) * h11
-        dm = torch.where(pre, h0, herm).unbind(0)
-        d4 = torch.where(n + 1 < K, h0, _row(hx, torch.clamp(j1 + 1, min=0) % cap)).unbind(0)
-        hstep = 0.5 * dt
-        N = len(xr)
-        k2 = f(t, [xr[i] + hstep * k1[i] for i in range(N)], dm, ur)
-        k3 = f(t, [xr[i] + hstep * k2[i] for i in range(N)], dm, ur)
-        k4 = f(t, [xr[i] + dt * k3[i] for i in range(N)], d4, ur)
-        x_new = torch.stack(
-            [xr[i] + (dt / 6.0) * ((k2[i] + k3[i]) * 2.0 + k1[i] + k4[i]) for i in range(N)]
-        )
+        # ---- the plant over [t_n, t_n + dt]: the batch step's own (PlantStep.integrate)
+        x_new = self.step.integrate(n, t, x, u, hx, hf, h0, dim=0)
         if energy is not None:
             _accumulate(energy, u, r, t, chi, dt, 0)
             torch.maximum(max_u, u.abs().amax(0), out=max_u)

@@ -19,9 +19,10 @@ compiled (:class:`~ftadp_torch.fused.FusedLoop`'s batch layout).
 
 Its layout is the simulator's, ``[B, ...]``.  The robots-innermost layout of the CPU's
 compiled loop (:meth:`RowsLayout._step_rows <ftadp_torch.rows.RowsLayout._step_rows>`)
-calls the same law, reference, plant and penalty functions and writes the basis's
-products, the argument of (62), the quadratic forms and the RK4 sums row by row for the
-compiler, for the case it allows (:data:`~ftadp_torch.rows.RowsLayout.ROWS_OPTIONS`).
+calls the same law, reference, penalty and plant-half functions (:meth:`PlantStep.integrate`
+with ``dim=0``) and writes the basis's products, the argument of (62) and the quadratic
+forms row by row for the compiler, for the case it allows
+(:data:`~ftadp_torch.rows.RowsLayout.ROWS_OPTIONS`).
 """
 
 from __future__ import annotations
@@ -184,8 +185,9 @@ class PlantStep:
         self.rk4 = type(sim.integrator) is RK4
         self.hist0 = sim.buffer.history  # the constant history [B, n]
 
-    def _delayed(self, n: Tensor, c: float, hx: Tensor, hf: Tensor) -> Tensor:
-        """The controlled states at the stage time ``t_n + c dt - delay`` ``[B, n]``, as the
+    def _delayed(self, n: Tensor, c: float, hx: Tensor, hf: Tensor, hist: Tensor) -> Tensor:
+        """The controlled states at the stage time ``t_n + c dt - delay`` ``[B, n]`` (the
+        rings' layout: ``[n, B]`` for the rows step's, with ``hist`` the same), as the
         simulator's :class:`~ftadp_torch.sim.history.HistoryBuffer` gives them: before
         ``t_start`` the history; else the cubic Hermite interpolant between the stored
         points ``k`` and ``k + 1`` (values and rates) at the fraction ``theta``, a stored
@@ -197,31 +199,40 @@ class PlantStep:
         i0 = torch.clamp(k, min=0) % cap
         x0 = _row(hx, i0)
         if theta == 0.0:
-            return torch.where(k < 0, self.hist0, x0)
+            return torch.where(k < 0, hist, x0)
         i1 = torch.clamp(k + 1, min=0) % cap
         h00, h10, h01, h11 = hermite_weights(theta, self.dt)  # (constants of the graph)
         out = x0 * h00 + _row(hf, i0) * h10 + _row(hx, i1) * h01 + _row(hf, i1) * h11
-        return torch.where(k < 0, self.hist0, out)
+        return torch.where(k < 0, hist, out)
 
-    def integrate(self, n: Tensor, t: Tensor, x, u, hx, hf) -> Tensor:
+    def integrate(self, n: Tensor, t: Tensor, x, u, hx, hf, hist=None, dim: int = -1) -> Tensor:
         """RK4 (or Euler) over ``f``, the stages at their own times, the delayed state of
         each from :meth:`_delayed` (without a delay, the stage's own state); the step's
-        point and rate pushed into the rings after ``k1``, as the simulator does."""
-        f, dt, nz, lag = self.plant.f, self.dt, self.n, self.delay > 0
-        k1 = f(t, x, self._delayed(n, 0.0, hx, hf) if lag else x[:, :nz], u)
+        point and rate pushed into the rings after ``k1``, as the simulator does.
+        ``dim=0``: the robots-innermost tensors of the rows step (``x [N, B]``, ``u [m,
+        B]``, the rings ``[cap, n, B]``, ``hist [n, B]``, the plant's ``f(dim=0)``); the
+        constant history is ``hist`` (default: the simulator's)."""
+        dt, nz, lag = self.dt, self.n, self.delay > 0
+        hist = self.hist0 if hist is None else hist
+        if dim == -1:
+            f, ctl = self.plant.f, lambda v: v[:, :nz]
+        else:
+            f = lambda t, x, d, u: self.plant.f(t, x, d, u, dim=dim)  # noqa: E731
+            ctl = lambda v: v[:nz]  # noqa: E731
+        k1 = f(t, x, self._delayed(n, 0.0, hx, hf, hist) if lag else ctl(x), u)
         idx = (n % hx.shape[0]).reshape(1)
-        hx.index_copy_(0, idx, x[:, :nz].unsqueeze(0))
-        hf.index_copy_(0, idx, k1[:, :nz].unsqueeze(0))
+        hx.index_copy_(0, idx, ctl(x).unsqueeze(0))
+        hf.index_copy_(0, idx, ctl(k1).unsqueeze(0))
         if not self.rk4:
             return x + dt * k1
         h = 0.5 * dt
-        dm = self._delayed(n, 0.5, hx, hf) if lag else None
+        dm = self._delayed(n, 0.5, hx, hf, hist) if lag else None
         x2 = x + h * k1
-        k2 = f(t + h, x2, dm if lag else x2[:, :nz], u)
+        k2 = f(t + h, x2, dm if lag else ctl(x2), u)
         x3 = x + h * k2
-        k3 = f(t + h, x3, dm if lag else x3[:, :nz], u)
+        k3 = f(t + h, x3, dm if lag else ctl(x3), u)
         x4 = x + dt * k3
-        k4 = f(t + dt, x4, self._delayed(n, 1.0, hx, hf) if lag else x4[:, :nz], u)
+        k4 = f(t + dt, x4, self._delayed(n, 1.0, hx, hf, hist) if lag else ctl(x4), u)
         acc = (k2 + k3) * 2.0 + k1 + k4
         return x + (dt / 6.0) * acc
 
