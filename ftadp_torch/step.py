@@ -163,6 +163,17 @@ def plant_refusal(sim: Simulator) -> str:
     return ""
 
 
+def _axpy(x, h: float, k):
+    """``x + h k`` for tensors, or row by row for lists of rows."""
+    if isinstance(x, Tensor):
+        return x + h * k
+    return [a + h * b for a, b in zip(x, k)]
+
+
+def _stack_if(rows: bool, x):
+    return torch.stack(list(x)) if rows else x
+
+
 def _row(buf: Tensor, i: Tensor) -> Tensor:
     """``buf[i]`` for a 0-d index tensor, as a tensor op (no host read of ``i``)."""
     return buf.index_select(0, i.reshape(1)).squeeze(0)
@@ -210,31 +221,39 @@ class PlantStep:
         each from :meth:`_delayed` (without a delay, the stage's own state); the step's
         point and rate pushed into the rings after ``k1``, as the simulator does.
         ``dim=0``: the robots-innermost tensors of the rows step (``x [N, B]``, ``u [m,
-        B]``, the rings ``[cap, n, B]``, ``hist [n, B]``, the plant's ``f(dim=0)``); the
-        constant history is ``hist`` (default: the simulator's)."""
+        B]``, the rings ``[cap, n, B]``, ``hist [n, B]``), the stages then lists of rows
+        ``[B]`` through the plant's ``f_rows`` (a stacked ``[N, B]`` stage would be stored
+        and re-read: 5-7 % of a rows step at 256-4096 robots); the constant history is
+        ``hist`` (default: the simulator's)."""
         dt, nz, lag = self.dt, self.n, self.delay > 0
         hist = self.hist0 if hist is None else hist
-        if dim == -1:
-            f, ctl = self.plant.f, lambda v: v[:, :nz]
+        rows = dim == 0
+        if rows:
+            fr, ur = self.plant.f_rows, u.unbind(0)
+            f = lambda t, x, d, u: fr(t, x, d.unbind(0), ur)  # noqa: E731
+            ctl = lambda v: torch.stack(list(v[:nz]))  # noqa: E731
+            x = x.unbind(0)
         else:
-            f = lambda t, x, d, u: self.plant.f(t, x, d, u, dim=dim)  # noqa: E731
-            ctl = lambda v: v[:nz]  # noqa: E731
+            f, ctl = self.plant.f, lambda v: v[:, :nz]
         k1 = f(t, x, self._delayed(n, 0.0, hx, hf, hist) if lag else ctl(x), u)
         idx = (n % hx.shape[0]).reshape(1)
         hx.index_copy_(0, idx, ctl(x).unsqueeze(0))
         hf.index_copy_(0, idx, ctl(k1).unsqueeze(0))
         if not self.rk4:
-            return x + dt * k1
+            return _stack_if(rows, _axpy(x, dt, k1))
         h = 0.5 * dt
         dm = self._delayed(n, 0.5, hx, hf, hist) if lag else None
-        x2 = x + h * k1
+        x2 = _axpy(x, h, k1)
         k2 = f(t + h, x2, dm if lag else ctl(x2), u)
-        x3 = x + h * k2
+        x3 = _axpy(x, h, k2)
         k3 = f(t + h, x3, dm if lag else ctl(x3), u)
-        x4 = x + dt * k3
+        x4 = _axpy(x, dt, k3)
         k4 = f(t + dt, x4, self._delayed(n, 1.0, hx, hf, hist) if lag else ctl(x4), u)
-        acc = (k2 + k3) * 2.0 + k1 + k4
-        return x + (dt / 6.0) * acc
+        if rows:
+            acc = [(a + b) * 2.0 + c + d for a, b, c, d in zip(k2, k3, k1, k4)]
+        else:
+            acc = (k2 + k3) * 2.0 + k1 + k4
+        return _stack_if(rows, _axpy(x, dt / 6.0, acc))
 
 
 class Step(PlantStep):
