@@ -119,3 +119,51 @@ class Recorder:
         self.k = int(state["k"])
         for key, v in state["data"].items():
             self.data[key][: v.shape[0]].copy_(v)
+
+
+class LoopSamples:
+    """A loop's writing of its run's :class:`Recorder` (a mixin of
+    :class:`~ftadp_torch.fused.FusedLoop`: it reads the loop's ``sim`` and ``ctrl`` and
+    calls its ``advance``)."""
+
+    def _check_rec(self, rec: Recorder, k: int) -> None:
+        n, B = self.sim.n, self.sim.x.shape[0]
+        if rec.B != B or rec.device != self.sim.x.device or rec.dtype != self.sim.x.dtype:
+            raise ValueError(
+                f"the recorder holds {rec.B} robots of {rec.dtype} on {rec.device}; "
+                f"this run has {B} of {self.sim.x.dtype} on {self.sim.x.device}"
+            )
+        if rec.wraps:  # a scratch recorder: any step count
+            return
+        if rec.k != n // rec.every + 1:
+            raise ValueError(
+                f"the recorder has {rec.k} samples; after {n} steps, every {rec.every}, "
+                f"it should have {n // rec.every + 1}"
+            )
+        if (n + k) // rec.every >= rec.K:
+            raise ValueError(
+                f"{k} more steps reach step {n + k}, past the recorder's last slot "
+                f"({rec.K - 1} x {rec.every} steps)"
+            )
+
+    def _write_sample(self, rec: Recorder, c: int, x: torch.Tensor, u: torch.Tensor) -> None:
+        """:meth:`Recorder.write` of slot ``c // every`` after step count ``c``, from the
+        state ``x [B, N]`` and the last input ``u [B, m]``."""
+        sim, ctrl = self.sim, self.ctrl
+        t = sim.t_start + c * sim.dt
+        w = (ctrl.critic.weight, ctrl.actor.weight)
+        slot = c // rec.every
+        rec.write(slot % rec.K if rec.wraps else slot, t, x, ctrl.reference(t), u, *w, ctrl.n)
+
+    def _advance_in_pieces(self, k: int, energy, max_u, rec: Recorder):
+        """``k`` steps in pieces that end on the recorder's samples, each recorded after
+        its piece (:meth:`Recorder.record`)."""
+        sim, e = self.sim, rec.every
+        end, u = sim.n + k, None
+        while sim.n < end:
+            c = min(end, (sim.n // e + 1) * e)
+            u = self.advance(c - sim.n, energy, max_u)
+            if c % e == 0:
+                self._write_sample(rec, c, sim.x, u)
+                rec.k = rec.k if rec.wraps else c // e + 1
+        return u

@@ -170,10 +170,6 @@ def _axpy(x, h: float, k):
     return [a + h * b for a, b in zip(x, k)]
 
 
-def _stack_if(rows: bool, x):
-    return torch.stack(list(x)) if rows else x
-
-
 def _row(buf: Tensor, i: Tensor) -> Tensor:
     """``buf[i]`` for a 0-d index tensor, as a tensor op (no host read of ``i``)."""
     return buf.index_select(0, i.reshape(1)).squeeze(0)
@@ -240,20 +236,22 @@ class PlantStep:
         hx.index_copy_(0, idx, ctl(x).unsqueeze(0))
         hf.index_copy_(0, idx, ctl(k1).unsqueeze(0))
         if not self.rk4:
-            return _stack_if(rows, _axpy(x, dt, k1))
-        h = 0.5 * dt
-        dm = self._delayed(n, 0.5, hx, hf, hist) if lag else None
-        x2 = _axpy(x, h, k1)
-        k2 = f(t + h, x2, dm if lag else ctl(x2), u)
-        x3 = _axpy(x, h, k2)
-        k3 = f(t + h, x3, dm if lag else ctl(x3), u)
-        x4 = _axpy(x, dt, k3)
-        k4 = f(t + dt, x4, self._delayed(n, 1.0, hx, hf, hist) if lag else ctl(x4), u)
-        if rows:
-            acc = [(a + b) * 2.0 + c + d for a, b, c, d in zip(k2, k3, k1, k4)]
+            out = _axpy(x, dt, k1)
         else:
-            acc = (k2 + k3) * 2.0 + k1 + k4
-        return _stack_if(rows, _axpy(x, dt / 6.0, acc))
+            h = 0.5 * dt
+            dm = self._delayed(n, 0.5, hx, hf, hist) if lag else None
+            x2 = _axpy(x, h, k1)
+            k2 = f(t + h, x2, dm if lag else ctl(x2), u)
+            x3 = _axpy(x, h, k2)
+            k3 = f(t + h, x3, dm if lag else ctl(x3), u)
+            x4 = _axpy(x, dt, k3)
+            k4 = f(t + dt, x4, self._delayed(n, 1.0, hx, hf, hist) if lag else ctl(x4), u)
+            if rows:
+                acc = [(a + b) * 2.0 + c + d for a, b, c, d in zip(k2, k3, k1, k4)]
+            else:
+                acc = (k2 + k3) * 2.0 + k1 + k4
+            out = _axpy(x, dt / 6.0, acc)
+        return torch.stack(list(out)) if rows else out  # (the rows' new state [N, B])
 
 
 class Step(PlantStep):
