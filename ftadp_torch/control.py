@@ -9,6 +9,8 @@ import math
 import torch
 from torch import Tensor
 
+from .systems.base import small_matmul
+
 
 def sig(z: Tensor, p: float | Tensor) -> Tensor:
     r"""``sig(z)^p = sign(z) |z|^p`` elementwise, ``p > 0``.
@@ -24,13 +26,19 @@ def sig(z: Tensor, p: float | Tensor) -> Tensor:
     return torch.where(nz, torch.sign(z) * safe.pow(p), torch.zeros_like(z))
 
 
-def preactivation(Xi: Tensor, grad_z: Tensor, ft_term: Tensor, a_max: float) -> Tensor:
+def preactivation(
+    Xi: Tensor, grad_z: Tensor, ft_term: Tensor, a_max: float, robots: int = 0
+) -> Tensor:
     """The argument of tanh in the control (62), ``A = Xi (grad_z L + l1 sig(z)^{2b-1})``,
     clamped to ``[-a_max, a_max]`` (:func:`max_preactivation`): ``Xi [B or 1, m, n]``,
     ``grad_z`` and ``ft_term`` ``[..., B, n]`` (more leading axes broadcast); ``[..., B,
-    m]``.  The one source of (62)'s argument: the controller, the fused step and the
-    export call it."""
-    A = torch.matmul(Xi, (grad_z + ft_term).unsqueeze(-1)).squeeze(-1)
+    m]``.  ``robots=-1``: the robots-innermost ``grad_z`` and ``ft_term [n, B]`` of the
+    rows step, with ``Xi`` given as ``Xi^T [n, m]``; ``[m, B]``.  The one source of (62)'s
+    argument: the controller, the fused steps and the export call it."""
+    if robots == 0:
+        A = torch.matmul(Xi, (grad_z + ft_term).unsqueeze(-1)).squeeze(-1)
+    else:  # (summed row by row where compiled: small_matmul)
+        A = small_matmul(grad_z + ft_term, Xi, dim=0)
     return A.clamp_(-a_max, a_max)
 
 

@@ -12,14 +12,14 @@ takes from the one source of each what is layout-agnostic: the reference's own
 ``forward``, the plant half of the batch step (:meth:`PlantStep.integrate
 <ftadp_torch.step.PlantStep.integrate>` with ``dim=0``: RK4 over the plant's
 ``f(dim=0)``, the delayed state from the history rings by the history's Hermite weights),
-the saturation penalty (9) of :mod:`~ftadp_torch.cost`, the critic law (65) and the
-actor law (68) by
-:mod:`~ftadp_torch.optim`'s :func:`critic_irl_rate`, :func:`actor_rate` and
+the saturation penalty (9) of :mod:`~ftadp_torch.cost`, the argument of the control
+(62) (:func:`~ftadp_torch.control.preactivation`), the critic law (65) and the actor law
+(68) by :mod:`~ftadp_torch.optim`'s :func:`critic_irl_rate`, :func:`actor_rate` and
 :func:`apply_rate`, the settings of ``hyper`` (:data:`~ftadp_torch.step.HYPER`).  What
 it still writes in its own form, row by row for the compiler, is the quadratic basis's
 products (``phi``, ``J_z^T w``, ``J_z v`` from the two factors, as
 :meth:`PolynomialBasis.products <ftadp_torch.bases.PolynomialBasis.products>` has them
-on ``[B, l]``), the argument of (62) and the quadratic forms of (8) (same
+on ``[B, l]``) and the quadratic forms of (8) (same
 order, same buffers; equal to :class:`~ftadp_torch.step.Step` and to the generic step to
 rounding, ``tests/test_fused.py``).  On a CPU a call of :meth:`FusedLoop.advance
 <ftadp_torch.fused.FusedLoop.advance>` runs its ``k`` steps as one ``torch.while_loop``
@@ -48,6 +48,7 @@ import torch
 from torch import Tensor
 
 from .bases import PolynomialBasis
+from .control import preactivation as control_preactivation
 from .control import sig
 from .cost import saturation_cost
 from .metrics import add_step_cost, add_step_energy
@@ -176,7 +177,8 @@ class RowsLayout:
         own = lambda t: t.detach().clone().contiguous()  # noqa: E731
         self._c = {
             "Xi": own(ctrl.Xi_const[0]),
-            "l1": own(ctrl.l1),
+            "l1": own(ctrl.l1.reshape(-1, 1)),  # [n, 1]
+            "XiT": own(ctrl.Xi_const[0].T),  # [n, m]
             "Q1": own(ctrl.Q1),
             "Q2": own(ctrl.Q2),
             "R": own(torch.diagonal(ctrl.R)),
@@ -272,18 +274,16 @@ class RowsLayout:
         phi_t = Pa_t * Pb_t  # (48), [l, B]
         phi = phi_t.unbind(0)
         z = torch.stack(zr)  # [n, B]
-        ft = (sig(z, p) if self.step.finite_time else z).unbind(0)
-        Xi, l1 = c["Xi"], c["l1"]  # [m][n], [n]
+        ft = (sig(z, p) if self.step.finite_time else z) * c["l1"]  # [n, B]
+        Xi = c["Xi"]  # [m, n]
 
-        def preactivation(w: tuple[Tensor, ...]) -> Tensor:  # Xi (grad_z(w^T phi) + ft), [m, B]
+        def preactivation(w: tuple[Tensor, ...]) -> Tensor:  # (62)'s argument, [m, B]
             gz = [
                 _rowsum([w[j] * Pa[j] for j in self.ja_l[i]])
                 + _rowsum([w[j] * Pb[j] for j in self.jb_l[i]])
-                + ft[i] * l1[i]
                 for i in range(nz)
-            ]
-            rows = [_rowsum([Xi[k][i] * gz[i] for i in range(nz)]) for k in range(len(Xi))]
-            return torch.stack(rows).clamp(-ctrl.a_max, ctrl.a_max)
+            ]  # grad_z (w^T phi), rows
+            return control_preactivation(c["XiT"], torch.stack(gz), ft, ctrl.a_max, robots=-1)
 
         wc, wa = w_c.unbind(0), w_a.unbind(0)
         tanh_c, tanh_a = torch.tanh(preactivation(wc)), torch.tanh(preactivation(wa))

@@ -19,9 +19,9 @@ compiled (:class:`~ftadp_torch.fused.FusedLoop`'s batch layout).
 
 Its layout is the simulator's, ``[B, ...]``.  The robots-innermost layout of the CPU's
 compiled loop (:meth:`RowsLayout._step_rows <ftadp_torch.rows.RowsLayout._step_rows>`)
-calls the same law, reference, penalty and plant-half functions (:meth:`PlantStep.integrate`
-with ``dim=0``) and writes the basis's products, the argument of (62) and the quadratic
-forms row by row for the compiler, for the case it allows
+calls the same law, reference, control, penalty and plant-half functions
+(:meth:`PlantStep.integrate` with ``dim=0``) and writes the basis's products and the
+quadratic forms row by row for the compiler, for the case it allows
 (:data:`~ftadp_torch.rows.RowsLayout.ROWS_OPTIONS`).
 """
 
