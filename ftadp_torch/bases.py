@@ -11,6 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from .registry import Registry
+from .systems.base import rowsum, small_matmul
 
 BASES: Registry[type[Basis]] = Registry("basis")
 
@@ -122,29 +123,74 @@ class PolynomialBasis(Basis):
         phi = feats[0] if len(feats) == 1 else torch.cat(feats, dim=-1)
         return phi, J
 
-    def plan(self, zpos: Sequence[int], dtype: torch.dtype, device) -> tuple:
+    def plan(
+        self, zpos: Sequence[int], dtype: torch.dtype, device, cols: Sequence[int] | None = None
+    ) -> tuple:
+        """The constants of :meth:`products`.  ``cols``: the columns of a wider input that
+        hold the basis's inputs (the critic's selection from Gamma), folded into the
+        factors' indices so that :meth:`products` reads the wider input directly."""
         if not self.degree == self.min_degree == 2:
+            if cols is not None:
+                raise ValueError("a plan with cols needs the quadratic basis (degree 2)")
             return super().plan(zpos, dtype, device)
-        a, b = self.idx2[:, 0].to(device), self.idx2[:, 1].to(device)
-        z = torch.tensor(list(zpos), device=device)
-        Sa = (a.unsqueeze(1) == z).to(dtype)  # [l, n]: the first factor of phi_j is z_i
-        Sb = (b.unsqueeze(1) == z).to(dtype)
-        return (a, b, Sa, Sb, Sa.T.contiguous(), Sb.T.contiguous())
+        a, b = self.idx2[:, 0].tolist(), self.idx2[:, 1].tolist()
+        z = list(zpos)
+        # the monomials whose first (second) factor is z_i, for each i (the rows' sums)
+        ja = [[j for j, aj in enumerate(a) if aj == zi] for zi in z]
+        jb = [[j for j, bj in enumerate(b) if bj == zi] for zi in z]
+        Sa = torch.tensor([[float(aj == zi) for zi in z] for aj in a], dtype=dtype, device=device)
+        Sb = torch.tensor([[float(bj == zi) for zi in z] for bj in b], dtype=dtype, device=device)
+        if cols is not None:  # the factors' columns in the wider input
+            cols = [int(c) for c in cols]
+            a, b = [cols[i] for i in a], [cols[i] for i in b]
+        ia = torch.tensor(a, dtype=torch.long, device=device)
+        ib = torch.tensor(b, dtype=torch.long, device=device)
+        rows = (a, b, ja, jb)  # Python lists: static rows of a compiled graph
+        return (ia, ib, Sa, Sb, Sa.T.contiguous(), Sb.T.contiguous(), rows)
 
-    def products(self, g: Tensor, plan: tuple) -> tuple[Tensor, Callable, Callable]:
+    def products(
+        self, g: Tensor, plan: tuple, robots: int = 0
+    ) -> tuple[Tensor, Callable, Callable]:
         """The quadratic basis's closed forms from the two factors of each monomial,
         ``phi_j = g_{a_j} g_{b_j}`` (48): with ``Pa_j = g_{b_j}`` (``d phi_j / d g_{a_j}``)
         and ``Pb_j = g_{a_j}``, ``J_z^T w = (w Pa) S_a + (w Pb) S_b`` and ``J_z v = Pa
         (S_a v) + Pb (S_b v)`` (``S_a [l, n]``: one where ``a_j`` is ``z_i``).  Other
-        degrees: the Jacobian."""
+        degrees: the Jacobian.
+
+        ``robots=-1``: the robots-innermost form of the rows step, ``g [d, B]`` ->
+        ``phi [l, B]``, ``vjp(w [l, B]) [n, B]`` as sums of rows over each ``z_i``'s
+        monomials (static indices: one pointwise loop over the robots where compiled),
+        ``jvp(v [n, B]) [l, B]`` by :func:`~ftadp_torch.systems.base.small_matmul`."""
         if not self.degree == self.min_degree == 2:
+            if robots != 0:
+                raise ValueError("the robots-innermost products need the quadratic basis")
             return super().products(g, plan)
-        a, b, Sa, Sb, SaT, SbT = plan
-        Pa, Pb = g.index_select(-1, b), g.index_select(-1, a)
+        ia, ib, Sa, Sb, SaT, SbT, (a, b, ja, jb) = plan
+        if robots == 0:
+            Pa, Pb = g.index_select(-1, ib), g.index_select(-1, ia)
+            return (
+                Pb * Pa,
+                lambda w: (w * Pa) @ Sa + (w * Pb) @ Sb,
+                lambda v: Pa * (v @ SaT) + Pb * (v @ SbT),
+            )
+        rows = g.unbind(0)
+        Pa_r, Pb_r = [rows[j] for j in b], [rows[j] for j in a]
+        Pa, Pb = g.index_select(0, ib), g.index_select(0, ia)  # the same, [l, B]
+
+        def vjp(w: Tensor) -> Tensor:
+            wr = w.unbind(0)
+            return torch.stack(
+                [
+                    rowsum([wr[j] * Pa_r[j] for j in ja[i]])
+                    + rowsum([wr[j] * Pb_r[j] for j in jb[i]])
+                    for i in range(len(ja))
+                ]
+            )
+
         return (
-            Pb * Pa,
-            lambda w: (w * Pa) @ Sa + (w * Pb) @ Sb,
-            lambda v: Pa * (v @ SaT) + Pb * (v @ SbT),
+            Pa * Pb,
+            vjp,
+            lambda v: Pa * small_matmul(v, SaT, 0) + Pb * small_matmul(v, SbT, 0),
         )
 
     def weights_to_matrix(self, w: Tensor) -> Tensor:

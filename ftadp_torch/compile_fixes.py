@@ -295,10 +295,13 @@ def _loop_stack_wrapper(aref, EnterSubgraphLine, V):
 #: freeings a rows step); the subgraph reads it as a handle and ``reset()`` at its last
 #: use forgets it.  The borrowed handle outlives the subgraph: the outer carried values
 #: are replaced only after the body, and torch's ``while_loop`` refuses a body that
-#: returns an input (so none is moved into a carried value).  Anything else a subgraph
-#: might do with it fails to build (then the loop compiles one step per call); it cannot
-#: go wrong at run time.  An input held in a stack array gets its own handle, as torch
-#: does.
+#: returns an input (so none is moved into a carried value).  An input that is a view
+#: made for the call (``reinterpret_tensor_wrapper`` of an outer tensor: a transposed
+#: input, ``R.T``, read in the body) is a temporary handle: the subgraph takes it over
+#: (borrowing it would leave a dangling handle once the expression ends: the loop read
+#: freed memory and crashed, ``tests/test_compile_fixes.py``).  Anything else a subgraph
+#: might do with it fails to build (then the loop compiles one step per call).  An input
+#: held in a stack array gets its own handle, as torch does.
 _BORROW_NAME = "FtadpBorrowedHandle"
 _BORROW_TYPE = (
     "struct {name} {{ AtenTensorHandle h; operator AtenTensorHandle() const {{ return h; }} "
@@ -310,7 +313,10 @@ _BORROW_INPUT = (
     "<std::decay_t<decltype(_t)>>) {{ "
     "AtenTensorHandle h; AOTI_TORCH_ERROR_CODE_CHECK(aoti_torch_assign_tensors_out("
     "borrow_arrayref_tensor_as_tensor(_t), &h)); {inner}_owned = RAIIAtenTensorHandle(h); "
-    "return h; }} else {{ return _t.get(); }} }}({outer})}};"
+    "return h; }} else if constexpr (std::is_rvalue_reference_v<decltype(_t)> && "
+    "std::is_same_v<std::decay_t<decltype(_t)>, RAIIAtenTensorHandle>) {{ "
+    "{inner}_owned = std::move(_t); return {inner}_owned.get(); }} "
+    "else {{ return _t.get(); }} }}({outer})}};"
 )
 
 

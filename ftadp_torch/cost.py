@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from .ops import math_of
+from .systems.base import linear_rows, rowsum
 
 
 def _diag(R: Tensor | float, m: int, like: Tensor) -> Tensor:
@@ -58,9 +59,16 @@ def saturation_terms(x):
     return ops.log1p(x) * (1 + x) + ops.log1p(-x) * (1 - x)
 
 
-def quadratic(z: Tensor, Q: Tensor) -> Tensor:
-    """``z^T Q z`` for ``z [B, n]`` and ``Q [n, n]``; ``[B]``."""
-    return ((z @ Q) * z).sum(-1)
+def quadratic(z: Tensor, Q: Tensor, robots: int = 0) -> Tensor:
+    """``z^T Q z`` for ``z [B, n]`` and ``Q [n, n]``; ``[B]``.  ``robots=-1``: the
+    robots-innermost ``z`` (``[n, B]``, or its ``n`` rows ``[B]``), summed row by row
+    (:func:`~ftadp_torch.systems.base.linear_rows`: one pointwise loop over the robots
+    where compiled); ``[B]``.  The one source of the quadratic forms of (8)."""
+    if robots == 0:
+        return ((z @ Q) * z).sum(-1)
+    rows = z.unbind(0) if isinstance(z, Tensor) else z
+    Qz = linear_rows(rows, Q)  # (Q^T z)_j
+    return rowsum([Qz[j] * rows[j] for j in range(len(rows))])  # type: ignore[return-value]
 
 
 def utility(

@@ -10,6 +10,8 @@ import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
+from .systems.base import linear_rows, rowsum
+
 
 def critic_irl_rate(
     delta_phi: Tensor, residual: Tensor, alpha_c: float, robots: int = 0, sq: Tensor | None = None
@@ -112,6 +114,7 @@ def actor_gradient(
     R: Tensor,
     z_u: Tensor,
     eps: float,
+    robots: int = 0,
 ) -> Tensor:
     r"""``d(Z_u / 2)/d w_a`` of (67), ``[B, l]``, written out:
 
@@ -126,7 +129,18 @@ def actor_gradient(
     ``R [m, m]``, ``z_u [B, m]``.  This is (68)'s ``Xi' dphi_a/dGamma sech^2(.) z_u``
     with ``Xi' = R Xi`` (SPEC section 5), with the factor ``-eps`` that the paper drops
     (the derivative of ``-eps tanh``; it also fixes the sign, as in (52)).
+
+    ``robots=-1``: the robots-innermost form of the rows step, ``sech2`` and ``z_u [m,
+    B]``, ``Xi [m, n]``, ``Jz`` the product ``[n, B] -> [l, B]``; ``[l, B]``.  The small
+    products are sums of rows over the matrices' entries
+    (:func:`~ftadp_torch.systems.base.linear_rows`): pointwise loops over the robots
+    where compiled.
     """
+    if robots != 0:
+        zu, s2 = z_u.unbind(0), sech2.unbind(0)
+        m = len(zu)
+        v = [s2[k] * rowsum([R[k][i] * zu[i] for i in range(m)]) for k in range(m)]
+        return Jz(torch.stack(linear_rows(v, Xi))) * (-eps)  # J_z Xi^T (sech^2 R z_u)
     v = sech2 * (z_u @ R.T)  # [B, m]
     xi_t_v = torch.matmul(v.unsqueeze(1), Xi).squeeze(1)  # [B, n] = (Xi^T v)^T
     if callable(Jz):

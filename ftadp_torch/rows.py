@@ -13,15 +13,17 @@ takes from the one source of each what is layout-agnostic: the reference's own
 <ftadp_torch.step.PlantStep.integrate>` with ``dim=0``: RK4 over the plant's
 ``f(dim=0)``, the delayed state from the history rings by the history's Hermite weights),
 the saturation penalty (9) of :mod:`~ftadp_torch.cost`, the argument of the control
-(62) (:func:`~ftadp_torch.control.preactivation`), the critic law (65) and the actor law
-(68) by :mod:`~ftadp_torch.optim`'s :func:`critic_irl_rate`, :func:`actor_rate` and
+(62) (:func:`~ftadp_torch.control.preactivation`), the basis's products (``phi``,
+``J_z^T w``, ``J_z v``: :meth:`PolynomialBasis.products
+<ftadp_torch.bases.PolynomialBasis.products>` with ``robots=-1``, its rows form), the
+quadratic forms of (8) (:func:`~ftadp_torch.cost.quadratic`, ``robots=-1``), the
+critic law (65) and the actor law (67)-(68) by :mod:`~ftadp_torch.optim`'s
+:func:`critic_irl_rate`, :func:`actor_gradient`, :func:`actor_rate` and
 :func:`apply_rate`, the settings of ``hyper`` (:data:`~ftadp_torch.step.HYPER`).  What
-it still writes in its own form, row by row for the compiler, is the quadratic basis's
-products (``phi``, ``J_z^T w``, ``J_z v`` from the two factors, as
-:meth:`PolynomialBasis.products <ftadp_torch.bases.PolynomialBasis.products>` has them
-on ``[B, l]``) and the quadratic forms of (8) (same
-order, same buffers; equal to :class:`~ftadp_torch.step.Step` and to the generic step to
-rounding, ``tests/test_fused.py``).  On a CPU a call of :meth:`FusedLoop.advance
+is its own is the layout: the rows' stores, the sums of rows where the batch step sums
+an axis (``w^T phi``, the residual, ``|Delta_phi|^2``), the buffers and the order (equal
+to :class:`~ftadp_torch.step.Step` and to the generic step to rounding,
+``tests/test_fused.py``).  On a CPU a call of :meth:`FusedLoop.advance
 <ftadp_torch.fused.FusedLoop.advance>` runs its ``k`` steps as one ``torch.while_loop``
 in one compiled graph (:meth:`~ftadp_torch.rows_loop.RowsLoop._loop_rows`, looped in the
 C++ wrapper): the cost of a call (~300 us on a slow CPU) is paid once per ``k`` steps,
@@ -50,37 +52,14 @@ from torch import Tensor
 from .bases import PolynomialBasis
 from .control import preactivation as control_preactivation
 from .control import sig
-from .cost import saturation_cost
+from .cost import quadratic, saturation_cost
 from .metrics import add_step_cost, add_step_energy
-from .optim import actor_rate, apply_rate, critic_irl_rate
+from .optim import actor_gradient, actor_rate, apply_rate, critic_irl_rate
 from .sim import Simulator
 from .sim.integrators import RK4
 from .step import _row, refusal, steps_of
 from .systems import SinusoidReference, WheeledMobileRobot
-from .systems.base import small_matmul
-
-
-def _rowsum(terms: list[Tensor]) -> Tensor | float:
-    """``terms[0] + terms[1] + ...`` (``0.0`` for none): a sum over rows the compiler fuses
-    into one pointwise loop over the robots (a reduction over a ``[l, B]`` tensor makes it
-    write and re-read the whole tensor)."""
-    out: Tensor | float = 0.0
-    for i, q in enumerate(terms):
-        out = q if i == 0 else out + q
-    return out
-
-
-def _linear_rows(a: list[Tensor] | tuple[Tensor, ...], b: list[list[float]]) -> list[Tensor]:
-    """``b^T a`` on rows for a constant ``b [k][j]`` (numbers, or a small tensor whose
-    entries the graph reads): ``out_j = sum_i a_i b[i][j]`` (``a``: ``k`` rows ``[B]``;
-    ``j`` rows out)."""
-    return [_rowsum([a[i] * b[i][j] for i in range(len(a))]) for j in range(len(b[0]))]  # type: ignore[misc]
-
-
-def _quadratic_rows(z: list[Tensor] | tuple[Tensor, ...], Q: list[list[float]]) -> Tensor:
-    """``z^T Q z`` on rows ``z [n]`` of ``[B]``, ``Q`` numbers or a small tensor."""
-    Qz = _linear_rows(z, Q)
-    return _rowsum([Qz[j] * z[j] for j in range(len(z))])  # type: ignore[return-value]
+from .systems.base import rowsum
 
 
 def _perm_rows(t: Tensor, bdim: int) -> list[int]:
@@ -157,18 +136,10 @@ class RowsLayout:
         indices (static rows of the graph) and the controller's matrices (:attr:`_c`)."""
         ctrl, device = self.ctrl, self.sim.x.device
         basis: PolynomialBasis = ctrl.critic.basis  # type: ignore[assignment]
-        ia = torch.tensor([a for a, _ in basis.monomials], device=device)
-        ib = torch.tensor([b for _, b in basis.monomials], device=device)
-        z = torch.tensor(ctrl.critic.zpos.tolist(), device=device)
-        Sa = (ia.unsqueeze(1) == z).to(self.sim.x.dtype)  # [l, n]
-        Sb = (ib.unsqueeze(1) == z).to(self.sim.x.dtype)
-        cols = ctrl.critic.cols.to(device)
-        self.ca, self.cb = cols[ia], cols[ib]  # the Gamma columns of each factor
-        self.SaT, self.SbT = Sa.T.contiguous(), Sb.T.contiguous()
-        self.ca_l, self.cb_l = self.ca.tolist(), self.cb.tolist()
-        # for each z_i, the monomials whose first (second) factor is z_i
-        self.ja_l = [torch.nonzero(Sa[:, i]).flatten().tolist() for i in range(ctrl.n)]
-        self.jb_l = [torch.nonzero(Sb[:, i]).flatten().tolist() for i in range(ctrl.n)]
+        # the basis's own plan with the critic's Gamma columns folded in: its products
+        # read the rows of Gamma directly (robots=-1)
+        cols = ctrl.critic.cols.tolist()
+        self.plan_rows = basis.plan(ctrl.critic.zpos.tolist(), self.sim.x.dtype, device, cols)
         self.plant = self.sim.system
         self.has_q2 = bool(ctrl.Q2.any())
         # the controller's matrices and gains as tensors (graph inputs: another loop of the
@@ -182,7 +153,7 @@ class RowsLayout:
             "Q1": own(ctrl.Q1),
             "Q2": own(ctrl.Q2),
             "R": own(torch.diagonal(ctrl.R)),
-            "RT": own(ctrl.R.T),
+            "Rm": own(ctrl.R),
         }
 
     def _relayout(self) -> None:
@@ -267,68 +238,53 @@ class RowsLayout:
         psi_del = psi if Kc == 0 else _row(psi_b, torch.clamp(n - Kc, min=0) % capp)
         G = torch.cat((psi, psi_del), dim=0)  # [4n, B]
         g = G.unbind(0)
-        Pa = [g[j] for j in self.cb_l]  # d phi_j / d g_{a_j}
-        Pb = [g[j] for j in self.ca_l]  # d phi_j / d g_{b_j}
-        Pa_t, Pb_t = G.index_select(0, self.cb), G.index_select(0, self.ca)  # the same, [l, B]
-        L = len(Pa)
-        phi_t = Pa_t * Pb_t  # (48), [l, B]
+        basis, plan = ctrl.critic.basis, self.plan_rows
+        phi_t, vjp, jvp = basis.products(G, plan, robots=-1)  # (48), [l, B]: the basis's own
         phi = phi_t.unbind(0)
         z = torch.stack(zr)  # [n, B]
         ft = (sig(z, p) if self.step.finite_time else z) * c["l1"]  # [n, B]
-        Xi = c["Xi"]  # [m, n]
 
-        def preactivation(w: tuple[Tensor, ...]) -> Tensor:  # (62)'s argument, [m, B]
-            gz = [
-                _rowsum([w[j] * Pa[j] for j in self.ja_l[i]])
-                + _rowsum([w[j] * Pb[j] for j in self.jb_l[i]])
-                for i in range(nz)
-            ]  # grad_z (w^T phi), rows
-            return control_preactivation(c["XiT"], torch.stack(gz), ft, ctrl.a_max, robots=-1)
+        def preactivation(w: Tensor) -> Tensor:  # (62)'s argument, [m, B]
+            return control_preactivation(c["XiT"], vjp(w), ft, ctrl.a_max, robots=-1)
 
-        wc, wa = w_c.unbind(0), w_a.unbind(0)
-        tanh_c, tanh_a = torch.tanh(preactivation(wc)), torch.tanh(preactivation(wa))
+        wc = w_c.unbind(0)
+        tanh_c, tanh_a = torch.tanh(preactivation(w_c)), torch.tanh(preactivation(w_a))
         u = tanh_a * (-eps)  # [m, B]
         ur = u.unbind(0)
         U = [saturation_cost(ur[k].unsqueeze(-1), eps) * c["R"][k] for k in range(len(ur))]
-        r = _quadratic_rows(zr, c["Q1"]) + _rowsum(U)  # (9) per input, R diagonal
+        r = quadratic(zr, c["Q1"], robots=-1) + rowsum(U)  # (9) per input, R diagonal
         if self.has_q2:
-            r = r + _quadratic_rows(g[2 * nz : 3 * nz], c["Q2"])
+            r = r + quadratic(g[2 * nz : 3 * nz], c["Q2"], robots=-1)
         slot = (n % Mp).reshape(1)
         gam_b.index_copy_(0, slot, G.unsqueeze(0))
         r_b.index_copy_(0, slot, r.unsqueeze(0))
         learns = live > 0
         active = live * (n >= M).to(live.dtype) > 0  # (compares of numbers only, see above)
         # ---- the IRL residual (63) and the critic law (65)
-        value = _rowsum([q * p for q, p in zip(wc, phi)])  # w_c^T phi (before the update)
+        value = rowsum([q * f for q, f in zip(wc, phi)])  # w_c^T phi (before the update)
         if ctrl.learn_critic:
             integral = (_row(ctrl.window_table, n % Mp).unsqueeze(-1) * r_b).sum(0)  # [B]
-            Go = _row(gam_b, (n + 1) % Mp)  # Gamma one window back, [4n, B]
-            Go_a, Go_b = Go.index_select(0, self.ca), Go.index_select(0, self.cb)
-            dphi_t = phi_t * disc - Go_a * Go_b
+            phi_old = basis.products(_row(gam_b, (n + 1) % Mp), plan, robots=-1)[0]  # (47)
+            dphi_t = phi_t * disc - phi_old
             dphi = dphi_t.unbind(0)
-            z_B = integral * kappa + _rowsum([wc[j] * dphi[j] for j in range(L)])
+            z_B = integral * kappa + rowsum([wc[j] * dphi[j] for j in range(len(dphi))])
             # (65) by the optimizers' own functions, one [l, B] update (the rows only feed
             # the sums); a frozen robot keeps its weights exactly
-            sq = _rowsum([d * d for d in dphi])
+            sq = rowsum([d * d for d in dphi])
             rate = critic_irl_rate(dphi_t, z_B, alpha_c, robots=-1, sq=sq)
             apply_rate(w_c, rate, active, dt, -1)
             # w_c^T phi with the updated weights, from the old ones (no re-read of w_c)
-            dv = _rowsum([q * p for q, p in zip(rate.unbind(0), phi)])
+            dv = rowsum([q * f for q, f in zip(rate.unbind(0), phi)])
             value = value + torch.where(active, dv * dt, 0.0)
         else:
             z_B = None
-        # ---- the input error (66) and the actor law (68)
+        # ---- the input error (66) and the actor law (68), by the optimizers' functions
         z_u = u + tanh_c * eps
         if ctrl.learn_actor:
-            ta = tanh_a.unbind(0)
-            Rz = _linear_rows(z_u.unbind(0), c["RT"])  # R z_u
-            v = [(1 - ta[k] * ta[k]) * Rz[k] for k in range(len(ta))]
-            xtv = torch.stack(_linear_rows(v, Xi))  # Xi^T v, [n, B]
-            mm = small_matmul
-            g_w = Pa_t * mm(xtv, self.SaT, 0) + Pb_t * mm(xtv, self.SbT, 0)  # (67), [l, B]
-            # (68) by the optimizers' own functions: -eps g_w is actor_gradient's (67)
+            sech2 = 1 - tanh_a * tanh_a
+            g_w = actor_gradient(jvp, c["Xi"], sech2, c["Rm"], z_u, eps, robots=-1)  # (67)
             target = w_c if ctrl.leak_to_critic else None
-            apply_rate(w_a, actor_rate(g_w * (-eps), w_a, alpha_a, eta, target), learns, dt, -1)
+            apply_rate(w_a, actor_rate(g_w, w_a, alpha_a, eta, target), learns, dt, -1)
         # ---- the plant over [t_n, t_n + dt]: the batch step's own (PlantStep.integrate)
         x_new = self.step.integrate(n, t, x, u, hx, hf, h0, dim=0)
         if energy is not None:

@@ -17,8 +17,8 @@ from torch import Tensor
 from . import graphs
 from .compile_fixes import STACK_OPTIONS, stack_supported
 from .graphs import _compiling, shared_code
-from .rows import _rowsum
 from .samples import SERIES, Recorder
+from .systems.base import rowsum
 
 
 class RowsLoop:
@@ -73,7 +73,7 @@ class RowsLoop:
         nz, every = self.ctrl.n, self._every
         t = c.to(x.dtype) * self.dt + self.t_start
         xd = self.ctrl.reference(t)[0].unbind(0)  # 0-d each
-        err = torch.sqrt(_rowsum([(x[i] - xd[i]) * (x[i] - xd[i]) for i in range(nz)]))
+        err = torch.sqrt(rowsum([(x[i] - xd[i]) * (x[i] - xd[i]) for i in range(nz)]))
         K = err_s.shape[0] - 1  # (the slots of a run's recorder never wrap: see _check_rec)
         s = torch.where(c % every == 0, (c // every) % K, K).reshape(1)
         R = x_s.shape[1]

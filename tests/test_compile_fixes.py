@@ -214,3 +214,48 @@ def test_the_fixes_leave_an_older_torch_alone(monkeypatch):
     with loop_buffers_dropped(), loop_buffers_on_stack():
         assert PythonWrapperCodegen.memory_plan_reuse is plan
         assert common.device_codegens["cpu"] is own
+
+
+_VIEW_LOOP = """
+import warnings, torch
+from torch._higher_order_ops.while_loop import while_loop
+from ftadp_torch.compile_fixes import STACK_OPTIONS, loop_buffers_dropped, loop_buffers_on_stack
+
+def loop(n, stop, x, R):
+    def body(i, x):
+        r, b = x.unbind(0), R.T  # a view of an input, made for the loop's call
+        return i + 1, torch.stack([torch.tanh(r[0] * b[0][j] + r[1] * b[1][j]) for j in range(2)])
+    return while_loop(lambda i, x: i < stop, body, (n, x))
+
+gen = torch.Generator().manual_seed(0)
+x = torch.randn(2, 64, dtype=torch.float64, generator=gen)
+R = torch.randn(2, 2, dtype=torch.float64, generator=gen)
+n = torch.tensor(0)
+with torch._inductor.config.patch(force_disable_caches=True), torch.no_grad(), \\
+        warnings.catch_warnings(), loop_buffers_dropped(), loop_buffers_on_stack():
+    warnings.simplefilter("ignore")
+    fn = torch.compile(loop, fullgraph=True, options={"cpp_wrapper": True, **STACK_OPTIONS})
+    out = fn(n, n + 7, x, R)[1]
+ref = x.clone()
+for _ in range(7):
+    ref = torch.tanh(R @ ref)  # out_j = sum_i R.T[i][j] r_i = (R r)_j
+torch.testing.assert_close(out, ref, rtol=0, atol=1e-14)
+print("same")
+"""
+
+
+@applies
+def test_a_view_of_an_input_read_in_the_loop_on_the_stack_wrapper():
+    """A loop body that reads a transposed input (``R.T``: a view the wrapper makes for
+    the call, a temporary handle) under :func:`loop_buffers_on_stack` equals the eager
+    loop.  Borrowing that temporary left a dangling handle and the compiled loop read
+    freed memory (a segmentation fault): run in a subprocess, so a crash fails this test
+    rather than the session."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-c", _VIEW_LOOP], capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip().endswith("same")

@@ -283,3 +283,49 @@ def test_compiled_batch_layout_equals_the_generic_step(case):
         )
     assert loop.compile  # (not fallen back to the eager step)
     assert_same_run(a, b, TOL)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
+def test_rows_forms_equal_the_batch_forms(compiled):
+    """The robots-innermost forms the rows step calls (``robots=-1``) against the batch
+    forms on the transposed inputs: the quadratic basis's products with the critic's
+    columns folded into its plan (a wider Gamma read directly, against the selected
+    columns with the plain plan), the quadratic form of (8) and the actor's gradient
+    (67); eagerly and compiled (where ``small_matmul`` and the row sums unroll).  They
+    re-associate the same sums of a few terms: to 1e-14 of the largest entry."""
+    from ftadp_torch.cost import quadratic
+    from ftadp_torch.optim import actor_gradient
+
+    gen = torch.Generator().manual_seed(1)
+    f64 = dict(generator=gen, dtype=torch.float64)
+    B, D, m = 5, 8, 2
+    cols, zpos = [0, 1, 4, 5], [0, 1]  # [z, z_delayed] of an 8-column Gamma
+    basis = PolynomialBasis(len(cols), 2)
+    G = torch.randn(B, D, **f64)
+    l = basis.n_features
+    w, v = torch.randn(B, l, **f64), torch.randn(B, 2, **f64)
+    Q, R = torch.randn(2, 2, **f64), torch.tensor([[1.5, 0.2], [0.3, 0.7]], dtype=torch.float64)
+    Xi, sech2, z_u = torch.randn(m, 2, **f64), torch.rand(B, m, **f64), torch.randn(B, m, **f64)
+
+    plan = basis.plan(zpos, torch.float64, "cpu", cols)  # made once, outside the graph
+
+    def rows(G_rows, w_rows, v_rows, z_rows, sech2_rows, z_u_rows):
+        phi, vjp, jvp = basis.products(G_rows, plan, robots=-1)
+        grad = actor_gradient(jvp, Xi, sech2_rows, R, z_u_rows, 2.5, robots=-1)
+        return phi, vjp(w_rows), jvp(v_rows), quadratic(z_rows, Q, robots=-1), grad
+
+    fn = torch.compile(rows, fullgraph=True, dynamic=False) if compiled else rows
+    got = fn(G.T, w.T, v.T, v.T, sech2.T, z_u.T)
+    phi, vjp, jvp = basis.products(G[:, cols], basis.plan(zpos, torch.float64, "cpu"))
+    want = (
+        phi.T,
+        vjp(w).T,
+        jvp(v).T,
+        quadratic(v, Q),
+        actor_gradient(jvp, Xi.unsqueeze(0), sech2, R, z_u, 2.5).T,
+    )
+    for a, b in zip(got, want, strict=True):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-14 * float(b.abs().max()))
+    with pytest.raises(ValueError, match="quadratic basis"):
+        PolynomialBasis(4, 3, 1).plan(zpos, torch.float64, "cpu", cols)

@@ -143,3 +143,20 @@ def small_matmul(a: Tensor, b: Tensor, dim: int = -1) -> Tensor:
             out = out + a[..., i : i + 1] * b[i]
         return out
     return b.T @ a if dim == 0 else a @ b
+
+
+def rowsum(terms: Sequence[Tensor]) -> Tensor | float:
+    """``terms[0] + terms[1] + ...`` (``0.0`` for none): a sum over rows ``[B]`` that the
+    compiler fuses into one pointwise loop over the robots (a reduction over an ``[l, B]``
+    tensor makes it write and re-read the whole tensor).  The robots-innermost form of a
+    sum over a small axis (the rows step, :func:`linear_rows`)."""
+    out: Tensor | float = 0.0
+    for i, q in enumerate(terms):
+        out = q if i == 0 else out + q
+    return out
+
+
+def linear_rows(a: Sequence[Tensor], b) -> list[Tensor]:
+    """``b^T a`` on rows: ``out_j = sum_i a_i b[i][j]`` for ``a``, ``k`` rows ``[B]``, and a
+    small ``b [k, j]`` (numbers, or a tensor whose entries the graph reads); ``j`` rows."""
+    return [rowsum([a[i] * b[i][j] for i in range(len(a))]) for j in range(len(b[0]))]  # type: ignore[misc]
