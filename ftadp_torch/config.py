@@ -178,6 +178,14 @@ def validate(
                 "trainer.shards", shards, f"must divide trainer.batch_size={t.batch_size}"
             )
     _num("trainer.x0_spread", t.x0_spread, 0)
+    if isinstance(t.episodes, bool) or not isinstance(t.episodes, int) or t.episodes < 1:
+        raise ConfigError("trainer.episodes", t.episodes, "must be an integer >= 1")
+    if t.episodes > 1 and t.resume is not None:
+        raise ConfigError("trainer.episodes", t.episodes, "> 1 cannot resume (trainer.resume)")
+    if t.episodes > 1 and t.checkpoint_every:
+        raise ConfigError(
+            "trainer.episodes", t.episodes, "> 1 needs trainer.checkpoint_every=0 (at the end)"
+        )
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)
     vc = t.value_check

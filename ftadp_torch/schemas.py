@@ -151,6 +151,7 @@ class TrainerConfig:
     resume: str | None = None
     x0: list | None = None  # initial controlled state, None = zeros
     x0_spread: float = 0.0  # half-width of U(-s, s) added per robot
+    episodes: int = 1  # runs of t_final from x0 in one, the weights carried (learning curve)
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
     compile_min_steps: int = 30000  # auto compiles from this many steps (run + value check)

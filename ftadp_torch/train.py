@@ -129,7 +129,14 @@ def _train(cfg: DictConfig) -> dict:
     else:
         rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
     # (a config error here: before the run starts)
-    fused, backend = _backend(cfg, sim, run.steps - start, spec)
+    fused, backend = _backend(cfg, sim, (run.steps - start) * int(t_cfg.episodes), spec)
+    episodes = int(t_cfg.episodes)
+    episode_cost: list[float] = []  # the mean cost (8) of each episode before the last
+    if episodes > 1 and fused is None:
+        from .fused import FusedLoop
+
+        why = FusedLoop.supports(sim) or f"trainer.backend={t_cfg.backend}"
+        raise ConfigError("trainer.episodes", episodes, f"> 1 needs the fused loop, not: {why}")
     logger = make_logger(cfg, run_dir, start)
     if logger is not None and start == 0:
         write_hparams_start(logger, cfg)
@@ -141,7 +148,7 @@ def _train(cfg: DictConfig) -> dict:
     from tqdm import tqdm
 
     bar = tqdm(
-        total=run.steps,
+        total=run.steps * episodes,
         initial=start,
         unit="step",
         disable=not t_cfg.progress,
@@ -160,56 +167,63 @@ def _train(cfg: DictConfig) -> dict:
     chunk = math.gcd(log_every, ck_every or log_every)
     compile_s = 0.0
     try:
-        step = start
-        while step < run.steps:
-            if fused is None:
-                t_n = sim.t
-                u = sim.step()
-                M.add_step_energy(energy, u, dt)
-                if spec is not None:
-                    M.add_step_cost(acc[1], utility_of(ctrl, spec), t_n, spec.chi, dt)
-                torch.maximum(max_u, u.abs().amax(-1), out=max_u)
-                k = step + 1
-            else:
-                c = min(chunk - step % chunk, run.steps - step)
-                t_c = time.perf_counter()
-                if loop_t0 is None and backend == "compiled":
-                    bar.refresh()  # "compiling", shown before the call that compiles
-                u = fused.advance(c, acc, max_u, rec)
+        for episode in range(episodes):
+            if episode:  # the next episode: the run again from x0, the weights as they are
+                episode_cost.append(float(acc[1].mean()))
+                _next_episode(cfg, run, fused, rec, acc, max_u)
+            step = start if episode == 0 else 0
+            base = episode * run.steps  # the steps of the episodes before (logs, bar)
+            while step < run.steps:
+                if fused is None:
+                    t_n = sim.t
+                    u = sim.step()
+                    M.add_step_energy(energy, u, dt)
+                    if spec is not None:
+                        M.add_step_cost(acc[1], utility_of(ctrl, spec), t_n, spec.chi, dt)
+                    torch.maximum(max_u, u.abs().amax(-1), out=max_u)
+                    k = step + 1
+                else:
+                    c = min(chunk - step % chunk, run.steps - step)
+                    t_c = time.perf_counter()
+                    if loop_t0 is None and backend == "compiled":
+                        bar.refresh()  # "compiling", shown before the call that compiles
+                    u = fused.advance(c, acc, max_u, rec)
+                    if loop_t0 is None:
+                        compile_s = time.perf_counter() - t_c
+                        if backend == "compiled":
+                            bar.set_description_str(f"compiled ({compile_s:.1f} s to compile)")
+                    k = step + c
                 if loop_t0 is None:
-                    compile_s = time.perf_counter() - t_c
-                    if backend == "compiled":
-                        bar.set_description_str(f"compiled ({compile_s:.1f} s to compile)")
-                k = step + c
-            if loop_t0 is None:
-                loop_t0 = time.perf_counter()  # the first step/chunk (warm-up) is not timed
-            else:
-                loop_steps += k - step
-            step = k
-            if fused is None and k % rec_every == 0:
-                rec.record(sim.t, sim.x, ctrl.reference(sim.t), u, *weights_of(ctrl, sim.x), n)
-            if k % log_every == 0 or k == run.steps:
-                newly = _guard(sim, ctrl, diverged_at, thr, sim.t)
-                if newly and bool(torch.isfinite(diverged_at).all()):
-                    status = "diverged"
-                    break
-                err = log_step(logger, cfg, ctrl, sim, k, B, weights_of(ctrl, sim.x))
-                bar.set_postfix_str(f"|z|={err:.2e}", refresh=False)
-                bar.update(k - bar.n)
-            if ck_every and k % ck_every == 0 and k < run.steps:
-                save_checkpoint(
-                    run_dir,
-                    cfg,
-                    run,
-                    rec,
-                    k,
-                    acc,
-                    max_u,
-                    diverged_at,
-                    wall_before + _elapsed(loop_t0),
-                )
-            if stop.signal is not None:
-                raise Interrupted
+                    loop_t0 = time.perf_counter()  # the first step/chunk (warm-up) is not timed
+                else:
+                    loop_steps += k - step
+                step = k
+                if fused is None and k % rec_every == 0:
+                    rec.record(sim.t, sim.x, ctrl.reference(sim.t), u, *weights_of(ctrl, sim.x), n)
+                if k % log_every == 0 or k == run.steps:
+                    newly = _guard(sim, ctrl, diverged_at, thr, sim.t)
+                    if newly and bool(torch.isfinite(diverged_at).all()):
+                        status = "diverged"
+                        break
+                    err = log_step(logger, cfg, ctrl, sim, base + k, B, weights_of(ctrl, sim.x))
+                    bar.set_postfix_str(f"|z|={err:.2e}", refresh=False)
+                    bar.update(base + k - bar.n)
+                if ck_every and k % ck_every == 0 and k < run.steps:
+                    save_checkpoint(
+                        run_dir,
+                        cfg,
+                        run,
+                        rec,
+                        k,
+                        acc,
+                        max_u,
+                        diverged_at,
+                        wall_before + _elapsed(loop_t0),
+                    )
+                if stop.signal is not None:
+                    raise Interrupted
+            if status == "diverged":
+                break
     except Interrupted:
         status = "interrupted"
     finally:
@@ -246,6 +260,11 @@ def _train(cfg: DictConfig) -> dict:
         metrics.update(value_check(cfg, ctrl, build, fused, rec))
         metrics.update(optimum_metrics(cfg, run, metrics))
         metrics["status"] = status = judge(cfg, metrics, rec, status)
+    if episodes > 1:  # the learning curve: each episode's mean cost, the last one's too
+        metrics["episode_cost"] = episode_cost + [metrics.get("cost")]
+        if logger is not None:
+            for e, c in enumerate(metrics["episode_cost"]):
+                logger.add_scalar("episode/cost", c, e)
     metrics["backend"] = backend
     metrics["layout"] = fused.layout if fused is not None else "batch"
     metrics["shards"] = fused.shards if fused is not None else 1
@@ -275,6 +294,22 @@ def _train(cfg: DictConfig) -> dict:
         print(f"every robot diverged; the last good checkpoint is in {run_dir}", file=sys.stderr)
         raise SystemExit(3)
     return metrics
+
+
+def _next_episode(cfg: DictConfig, run, fused, rec: Recorder, acc, max_u) -> None:
+    """Start the next episode of ``trainer.episodes``: the run from its initial states
+    again (:meth:`FusedLoop.restart <ftadp_torch.fused.FusedLoop.restart>`: the same
+    tensors, so the compiled graph goes on), the weights as they are, the accumulators
+    and the recorder from zero, the first sample recorded."""
+    from .build import initial_states
+
+    sim, ctrl = run.sim, run.controller
+    n = run.plant.state_dim
+    fused.restart(initial_states(cfg.trainer, n, sim.batch, float(cfg.trainer.x0_spread)))
+    acc.zero_()
+    max_u.zero_()
+    rec.k = 0
+    rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
 
 
 def _backend(cfg: DictConfig, sim: Simulator, steps: int, spec=None):

@@ -229,3 +229,21 @@ def test_small_matmul_both_layouts_and_forms(monkeypatch):
         torch.testing.assert_close(small_matmul(a.T, b, dim=0).T, ref, rtol=0, atol=1e-14)
     with pytest.raises(ValueError, match="dim"):
         small_matmul(a, b, dim=1)
+
+
+def test_the_robot_constants_do_not_depend_on_the_default_dtype():
+    """The slope's gravity and normal load in double precision whatever the default dtype
+    (a 0-d tensor for ``sin(slope)`` took the default, float32 in a plain process: a
+    2e-12 difference in the state after one step, 2.5e-10 of a 0.3 s run's cost)."""
+    old = torch.get_default_dtype()
+    built = {}
+    try:
+        for dt in (torch.float32, torch.float64):
+            torch.set_default_dtype(dt)
+            built[dt] = dict(WheeledMobileRobot(slope=0.1, slope_direction=0.3).named_buffers())
+    finally:
+        torch.set_default_dtype(old)
+    a, b = built[torch.float32], built[torch.float64]
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key

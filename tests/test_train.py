@@ -152,6 +152,7 @@ def test_slurm_launcher_config_composes():
         ("controller.R=[[1,0.5],[0.5,1]]", "controller.R"),
         ("+controller.bogus=1", "controller"),
         ("trainer.compile_min_steps=-1", "trainer.compile_min_steps"),
+        ("trainer.episodes=0", "trainer.episodes"),
         # checked by the controller's constructor, named by the build
         ("controller.replay.keep=newest", "controller.replay.keep"),
         ("controller.n_lkf=0", "controller.n_lkf"),
@@ -735,3 +736,51 @@ def test_figure_image_is_the_saved_drawing(tmp_path):
     assert np.array_equal(img, np.asarray(other.canvas.buffer_rgba())[..., :3])
     fresh = figure_image(figure())  # never drawn: drawn at the figure's dpi (100)
     assert fresh.shape == (200, 300, 3) and fresh.std() > 0
+
+
+def test_episodes_restart_the_run_and_carry_the_weights(tmp_path):
+    """``trainer.episodes=3`` (0.3 s each, the fused loop): the first episode costs what a
+    run of one costs to the last digit (the same start); with learning off the three cost
+    the same (the restart puts the run where a new one starts); with learning on the
+    second costs what the loop itself gives when restarted with the first episode's
+    weights (``FusedLoop.restart``, built here), not the first's; the curve is in
+    metrics.json and TensorBoard (``episode/cost``); the outputs are the last episode's.
+    What cannot run episodes says so before the run: a loop the fused step refuses, a
+    resume, periodic checkpoints."""
+    from ftadp_torch.fused import FusedLoop
+
+    short = ["trainer.t_final=0.3", "trainer.backend=fused", "trainer.figures=false"]
+    ftadp_train(tmp_path / "one", *short)
+    ftadp_train(tmp_path / "three", *short, "trainer.episodes=3")
+    ftadp_train(tmp_path / "off", *short, "trainer.episodes=3", "learning=false")
+    one, three, off = (read_metrics(tmp_path / d) for d in ("one", "three", "off"))
+    curve = three["episode_cost"]
+    assert len(curve) == 3 and curve[0] == one["cost"] and curve[2] == three["cost"]
+    assert curve[1] != curve[0]
+    assert off["episode_cost"][0] == off["episode_cost"][1] == off["episode_cost"][2]
+    steps = tb_scalars(tmp_path / "three").Scalars("episode/cost")
+    assert [e.step for e in steps] == [0, 1, 2]
+    assert math.isclose(steps[1].value, curve[1], rel_tol=1e-6)  # (stored as float32)
+    traj = np.load(tmp_path / "three" / "trajectory.npz")
+    assert traj["t"][0] == 0.0 and math.isclose(traj["t"][-1], 0.3)
+    # the second episode by hand: the loop, its restart, the same accumulators
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = validate(compose("config", [PAPER, *short]))
+    torch.manual_seed(int(cfg.trainer.seed))  # (as the trainer seeds the initial draw)
+    run = build(cfg)
+    loop = FusedLoop(run.sim)
+    acc = torch.zeros(2, 1, dtype=torch.float64)
+    max_u = torch.zeros(1, dtype=torch.float64)
+    loop.advance(run.steps, acc, max_u)
+    assert float(acc[1, 0]) == curve[0]
+    loop.restart(torch.zeros(1, 2, dtype=torch.float64))  # the paper's x0: rest
+    acc.zero_()
+    loop.advance(run.steps, acc, max_u)
+    assert math.isclose(float(acc[1, 0]), curve[1], rel_tol=1e-12)
+    for extra, key in (
+        (["trainer.backend=eager"], "trainer.episodes"),
+        (["trainer.checkpoint_every=100"], "trainer.episodes"),
+        ([f"trainer.resume={tmp_path / 'one'}"], "trainer.episodes"),
+    ):
+        proc = ftadp_train(tmp_path / "bad", *short, "trainer.episodes=2", *extra, check=False)
+        assert proc.returncode == 2 and key in proc.stderr and "Traceback" not in proc.stderr

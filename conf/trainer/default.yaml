@@ -11,6 +11,7 @@ checkpoint_every: 0  # steps, 0 = only at the end
 resume: null         # a run directory to continue
 x0: null             # initial controlled state, null = zeros (units of the plant)
 x0_spread: 0.0       # each robot adds U(-s, s) per state
+episodes: 1          # runs of t_final from the same x0, the weights carried from one to the next (metrics episode_cost: the learning curve); the outputs are the last one's
 num_threads: null     # torch threads; null = 1 below 256 robots
 backend: auto         # auto (compiled where it pays, else fused where supported, else eager) | eager | fused | compiled
 compile_min_steps: 30000  # auto compiles (cpu, a C++ compiler) from this many steps of the run and its value check (~a cold compilation's time in eager steps)

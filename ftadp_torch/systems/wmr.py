@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -142,14 +143,15 @@ class WheeledMobileRobot(DelaySystem):
         # V v = [-m b_w' sin(b_w) v + m d_w omega^2, 0]: the two coefficients
         self.v_coeff = -m * bw_rate * float(sin_bw)
         self.omega2_coeff = m * float(com_offset)
-        grav = m * float(gravity) * float(torch.sin(torch.tensor(float(slope))))
-        grav *= float(torch.cos(torch.tensor(float(slope_direction))))
+        # (in double precision: a 0-d tensor would take the default dtype, float32)
+        grav = m * float(gravity) * math.sin(float(slope))
+        grav *= math.cos(float(slope_direction))
         self.register_buffer("G_vec", torch.tensor([grav, 0.0], dtype=f64))
         self.register_buffer(
             "F_R", torch.tensor([float(drawbar_resistance), float(yaw_resistance)], dtype=f64)
         )
         if normal_load is None:
-            load = m * float(gravity) * float(torch.cos(torch.tensor(float(slope)))) / 2.0
+            load = m * float(gravity) * math.cos(float(slope)) / 2.0
             normal_load = (load, load)
         pair = {
             "rolling_coeff": rolling_coeff,
