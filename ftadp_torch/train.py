@@ -166,6 +166,10 @@ def _train(cfg: DictConfig) -> dict:
     # writing the records as it goes (compile_chunk divides gcd(rec, log, checkpoint))
     chunk = math.gcd(log_every, ck_every or log_every)
     compile_s = 0.0
+
+    def checkpoint(k: int, wall: float) -> None:  # the run as it is at step k
+        save_checkpoint(run_dir, cfg, run, rec, k, acc, max_u, diverged_at, wall)
+
     try:
         for episode in range(episodes):
             if episode:  # the next episode: the run again from x0, the weights as they are
@@ -209,17 +213,7 @@ def _train(cfg: DictConfig) -> dict:
                     bar.set_postfix_str(f"|z|={err:.2e}", refresh=False)
                     bar.update(base + k - bar.n)
                 if ck_every and k % ck_every == 0 and k < run.steps:
-                    save_checkpoint(
-                        run_dir,
-                        cfg,
-                        run,
-                        rec,
-                        k,
-                        acc,
-                        max_u,
-                        diverged_at,
-                        wall_before + _elapsed(loop_t0),
-                    )
+                    checkpoint(k, wall_before + _elapsed(loop_t0))
                 if stop.signal is not None:
                     raise Interrupted
             if status == "diverged":
@@ -233,9 +227,7 @@ def _train(cfg: DictConfig) -> dict:
     k_done = sim.n
     loop_wall = _elapsed(loop_t0)
     if status != "diverged":
-        save_checkpoint(
-            run_dir, cfg, run, rec, k_done, acc, max_u, diverged_at, wall_before + loop_wall
-        )
+        checkpoint(k_done, wall_before + loop_wall)
     if bool(torch.isfinite(diverged_at).any()) and status == "ok":
         status = "partially_diverged"
     metrics = compute_metrics(
