@@ -3,7 +3,7 @@ at a time: the fused path of the baselines.
 
 A step is the baseline's own ``__call__`` at a tensor time (its law, written once in
 :mod:`ftadp_torch.baselines`) and the fused step's plant half
-(:class:`~ftadp_torch.step.PlantStep`: RK4 or Euler over the plant's ``f``, the delayed
+(:class:`~ftadp_torch.plant_step.PlantStep`: RK4 or Euler over the plant's ``f``, the delayed
 state from the history rings, off-grid delays, disturbances at the stages' own times).
 No Python branch on data and no host read inside a step, so ``compile=True`` hands a
 chunk of ``chunk`` steps to :func:`torch.compile` as one graph (the rest of a call runs
@@ -25,10 +25,10 @@ from torch import Tensor
 from .baselines import LQRController, PIController
 from .graphs import Chunks, signature
 from .metrics import add_step_cost, add_step_energy
+from .plant_step import PlantStep, plant_refusal
 from .run_metrics import CostSpec, utility_of, weights_of
 from .samples import Recorder
 from .sim import Simulator
-from .step import PlantStep, plant_refusal
 
 #: the baselines whose ``__call__`` runs at a tensor time (exact types)
 BASELINES = (PIController, LQRController)

@@ -34,9 +34,12 @@ class ExportedController(nn.Module):
         self.register_buffer("l1", controller.l1.detach().clone())
         self.register_buffer("cols", actor.cols.clone())
         plan = actor.basis.plan(actor.zpos.tolist(), dtype, actor.weight.device)
+        # the plan's tensors as buffers (they follow .to()), its static indices as they are
+        self.plan_static = {i: v for i, v in enumerate(plan) if not isinstance(v, Tensor)}
         self.n_plan = len(plan)
         for i, t in enumerate(plan):
-            self.register_buffer(f"plan{i}", t.clone())
+            if isinstance(t, Tensor):
+                self.register_buffer(f"plan{i}", t.clone())
         self.p = float(2 * controller.b - 1)
         self.eps = float(controller.eps)
         self.a_max = float(max_preactivation(dtype))
@@ -45,7 +48,10 @@ class ExportedController(nn.Module):
     def forward(self, x: Tensor, x_d: Tensor, psi_delayed: Tensor) -> Tensor:
         z = x - x_d
         G = torch.cat((z, x_d, psi_delayed), dim=-1).index_select(-1, self.cols)
-        plan = tuple(getattr(self, f"plan{i}") for i in range(self.n_plan))
+        plan = tuple(
+            self.plan_static[i] if i in self.plan_static else getattr(self, f"plan{i}")
+            for i in range(self.n_plan)
+        )
         _, vjp, _ = self.basis.products(G, plan)
         A = preactivation(
             self.Xi, vjp(self.w.expand(G.shape[0], -1)), sig(z, self.p) * self.l1, self.a_max

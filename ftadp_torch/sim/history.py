@@ -16,7 +16,7 @@ def hermite_weights(theta: float, dt: float) -> tuple[float, float, float, float
     ``x(t_k + theta dt) ~ h00 x_k + h10 x'_k + h01 x_{k+1} + h11 x'_{k+1}``, the rates'
     weights carrying ``dt``.  The one source of the interpolant the simulator's history
     look-ups use (:class:`HistoryBuffer`, the fused step's
-    :meth:`~ftadp_torch.step.PlantStep._delayed`)."""
+    :meth:`~ftadp_torch.plant_step.PlantStep._delayed`)."""
     th2, th3 = theta * theta, theta * theta * theta
     return (
         2 * th3 - 3 * th2 + 1,
