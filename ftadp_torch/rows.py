@@ -1,7 +1,8 @@
 r"""The robots-innermost layout of :class:`~ftadp_torch.fused.FusedLoop`: the CPU's
-compiled loop of steps, for the case it is written for (:data:`RowsLayout.ROWS_OPTIONS`,
-:meth:`RowsLayout.rows_supports`: the robot, the quadratic polynomial basis shared by
-critic and actor, whole-step delays, no disturbance, no probing, the sliding mode).
+compiled loop of steps, for the runs whose sums it writes as rows
+(:data:`RowsLayout.ROWS_OPTIONS`, :meth:`RowsLayout.rows_supports`: the quadratic
+polynomial basis shared by critic and actor, a constant input matrix, no probing; any
+plant, delay, disturbance, reference, integrator and mode the fused step takes).
 
 The run's per-robot tensors are re-laid robots-innermost (:func:`robots_innermost`: the
 same ``[B, ...]`` tensors to every reader, strided views of ``[..., B]`` stores) and the
@@ -38,11 +39,8 @@ from collections.abc import Callable
 from torch import Tensor
 
 from .bases import PolynomialBasis
-from .plant_step import steps_of
 from .sim import Simulator
-from .sim.integrators import RK4
 from .step import refusal
-from .systems import SinusoidReference, WheeledMobileRobot
 
 
 def _perm_rows(t: Tensor, bdim: int) -> list[int]:
@@ -64,11 +62,14 @@ class RowsLayout:
     """The robots-innermost layout's part of :class:`~ftadp_torch.fused.FusedLoop` (a
     mixin: it reads the loop's run, constants and options)."""
 
-    #: what the robots-innermost step narrows of the batch step's allow-list
+    #: what the robots-innermost form narrows of the step's allow-list
     #: (:data:`ftadp_torch.step.OPTIONS`, checked first): each option with the values it
-    #: has been shown (tests/test_fused.py) to run; another value runs the batch layout
+    #: has been shown (tests/test_fused.py, tests/test_step.py) to run; another value
+    #: runs the batch layout (probing: its noise and correction are written for
+    #: ``[B, m]``; a separate actor basis would need its own rows plan; a state-dependent
+    #: input matrix, its ``[B, m, n]`` Xi per step)
     ROWS_OPTIONS: dict[str, Callable] = {
-        "mode": lambda v: v == "sliding",
+        "mode": lambda v: v in ("sliding", "sampled"),
         "probing": lambda v: v is None,
         "share_basis": lambda v: v is True,
         "G_const": lambda v: v is not None,
@@ -86,16 +87,6 @@ class RowsLayout:
             if not check(getattr(ctrl, name)):
                 value = getattr(ctrl, name)
                 return f"the robots-innermost step does not implement {name}={value!r}"
-        if type(sim.system) is not WheeledMobileRobot or sim.system.disturbance is not None:
-            return "the plant is not the undisturbed WheeledMobileRobot"
-        if type(ctrl.reference) is not SinusoidReference:
-            return "the reference is not a SinusoidReference"
-        if type(sim.integrator) is not RK4:
-            return "the integrator is not rk4"
-        if steps_of(sim.delay, sim.dt) in (None, 0):
-            return "the plant's delay is not a positive whole number of steps"
-        if steps_of(ctrl.delay_estimate, sim.dt) is None:
-            return "the delay estimate is not a whole number of steps"
         b = ctrl.critic.basis
         if not (type(b) is PolynomialBasis and b.degree == b.min_degree == 2):
             return "the basis is not the quadratic polynomial one"

@@ -228,18 +228,45 @@ def test_the_rows_step_names_what_only_the_batch_step_takes():
     for kw, reason in (
         (dict(critic="rbf"), "quadratic polynomial"),
         (dict(critic="quadratic", actor="rbf"), "share_basis=False"),
-        (dict(mode="sampled"), "mode='sampled'"),
         (dict(probing=_probing()), "probing"),
-        (dict(plant="linear", inputs=("z",)), "WheeledMobileRobot"),
-        (dict(disturbance=True), "undisturbed"),
-        (dict(method="euler"), "rk4"),
-        (dict(delay=0.5004), "positive whole number"),
-        (dict(delay_estimate=0.3207), "delay estimate"),
+        (dict(plant="vl", critic="quadratic", inputs=("z",)), "G_const"),
     ):
         sim = _run(**kw)
         assert FusedLoop.supports(sim) == ""
         assert reason in FusedLoop.rows_supports(sim), (kw, FusedLoop.rows_supports(sim))
+        with pytest.raises(ValueError, match=reason):
+            FusedLoop(sim, compile=True, layout="rows")
     assert FusedLoop.rows_supports(_run()) == ""
+
+
+ROWS_CASES = {
+    "linear": dict(plant="linear", inputs=("z",)),
+    "linear-delayed": dict(plant="linear-delayed", delay_estimate=0.1),
+    "disturbance": dict(disturbance=True),
+    "euler": dict(method="euler"),
+    "off-grid-delay": dict(delay=0.5004, delay_estimate=0.3207),
+    "sampled": dict(mode="sampled"),
+    "whole-gamma": dict(inputs=("z", "xd", "z_delayed", "xd_delayed")),
+}
+
+
+@pytest.mark.compiler
+@pytest.mark.filterwarnings("error:the compiled loop of steps failed")  # not the fallback
+@pytest.mark.parametrize("case", sorted(ROWS_CASES))
+def test_compiled_rows_layout_equals_the_generic_step(case):
+    """The robots-innermost form of the same step (the CPU's compiled loop of steps) on
+    the plants, delays, disturbance, integrator and mode it takes beyond the default:
+    600 steps in two calls (277 and 323) equal the generic loop's to 1e-10."""
+    a, b = _run(**ROWS_CASES[case]), _run(**ROWS_CASES[case])
+    loop = FusedLoop(a, compile=True, layout="rows")
+    assert loop.layout == "rows" and loop.compile
+    with torch.no_grad():
+        for _ in range(600):
+            b.step()
+    e, m = torch.zeros(2, 2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+    loop.advance(277, e, m)
+    loop.advance(323, e, m)
+    assert_same_run(a, b, TOL)
 
 
 def test_vl_plant_value_after_learning_is_finite():
