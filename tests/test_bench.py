@@ -43,7 +43,7 @@ def test_bench_writes_its_table(tmp_path, capsys):
 
 def test_bench_times_the_other_workloads(tmp_path, capsys):
     """``--workloads``: the RBF and MLP bases and the linear plant, each on the eager and
-    the fused loop (the fused step takes all three; the robots-innermost one none)."""
+    the fused loop (the fused step takes all three, eagerly in the batch layout)."""
     out = tmp_path / "w.json"
     main(
         ["--sizes", "3", "--steps", "20", "--batch-steps", "10", "--json", str(out)]
