@@ -173,7 +173,7 @@ def _train(cfg: DictConfig) -> dict:
     try:
         for episode in range(episodes):
             if episode:  # the next episode: the run again from x0, the weights as they are
-                episode_cost.append(float(acc[1].mean()))
+                episode_cost.append(_mean_cost(acc, diverged_at))
                 _next_episode(cfg, run, fused, rec, acc, max_u)
             step = start if episode == 0 else 0
             base = episode * run.steps  # the steps of the episodes before (logs, bar)
@@ -256,7 +256,8 @@ def _train(cfg: DictConfig) -> dict:
         metrics["episode_cost"] = episode_cost + [metrics.get("cost")]
         if logger is not None:
             for e, c in enumerate(metrics["episode_cost"]):
-                logger.add_scalar("episode/cost", c, e)
+                if c is not None:
+                    logger.add_scalar("episode/cost", c, e)
     metrics["backend"] = backend
     metrics["layout"] = fused.layout if fused is not None else "batch"
     metrics["shards"] = fused.shards if fused is not None else 1
@@ -286,6 +287,13 @@ def _train(cfg: DictConfig) -> dict:
         print(f"every robot diverged; the last good checkpoint is in {run_dir}", file=sys.stderr)
         raise SystemExit(3)
     return metrics
+
+
+def _mean_cost(acc, diverged_at) -> float | None:
+    """An episode's realised cost (8), the mean over the robots that have not diverged
+    (as ``metrics.json``'s ``cost``); ``None`` if none is left."""
+    ok = ~torch.isfinite(diverged_at).to(acc.device)
+    return float(acc[1][ok].double().mean()) if bool(ok.any()) else None
 
 
 def _next_episode(cfg: DictConfig, run, fused, rec: Recorder, acc, max_u) -> None:
