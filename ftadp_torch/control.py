@@ -17,13 +17,20 @@ def sig(z: Tensor, p: float | Tensor) -> Tensor:
 
     For ``p < 1`` the derivative is infinite at ``z = 0``; the value there is 0 and the
     autograd gradient is taken as 0 (no NaN or inf reaches a weight or a gradient).
+
+    ``|z|^p`` is taken as ``exp(p log|z|)`` (equal to a few units in the last place:
+    relative error about ``|p log|z|| * 2^-52``): with ``p`` a tensor (the fused steps
+    read it from their ``hyper`` input), the compiled CPU kernel's vectorised ``pow``
+    made the whole robots-innermost step at 256 robots 9 % slower than ``sqrt`` for
+    ``p = 1/2``; ``exp`` and ``log`` run it as fast as ``sqrt`` (to 1 %; one process,
+    the variants interleaved).
     """
     if not isinstance(p, Tensor) and p == 1.0:
         return z
     a = z.abs()
     nz = a > 0
     safe = torch.where(nz, a, torch.ones_like(a))
-    return torch.where(nz, torch.sign(z) * safe.pow(p), torch.zeros_like(z))
+    return torch.where(nz, torch.sign(z) * torch.exp(p * torch.log(safe)), torch.zeros_like(z))
 
 
 def preactivation(

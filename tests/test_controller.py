@@ -25,6 +25,23 @@ def test_sig_finite_at_zero():
     assert torch.isfinite(g).all() and g[2] == 0
 
 
+def test_sig_equals_the_power_to_its_rounding():
+    """``sig(z, p)`` (taken as ``exp(p log|z|)``) against ``math.pow`` over thirty decades
+    of ``|z|`` either side of 1 and exponents in (0, 1], as a float and as a tensor.  The
+    bound: ``log`` and ``exp`` within an ulp each, so ``p log|z|`` carries an absolute
+    error of about ``|p log|z|| 2^-52`` (plus its own rounding), which ``exp`` turns into
+    a relative one; ``math.pow`` within an ulp: ``(|p ln|z|| + 5) 2^-52``."""
+    z = torch.cat([torch.logspace(-30, 30, 241, dtype=torch.float64), torch.tensor([0.7])])
+    z = torch.cat([z, -z])
+    for p in (0.5, 0.3, 0.8, 0.999, 1 / 3):
+        for pp in (p, torch.tensor(p, dtype=torch.float64)):
+            y = sig(z, pp)
+            ref = torch.tensor([math.copysign(math.pow(abs(v), p), v) for v in z.tolist()],
+                               dtype=torch.float64)  # fmt: skip
+            bound = (p * z.abs().log().abs() + 5) * 2.0**-52
+            assert ((y - ref).abs() / ref.abs() <= bound).all(), p
+
+
 def test_zero_error_and_huge_error_are_finite_and_bounded():
     plant, ctrl = wmr_controller(batch=3)
     ctrl.reset(3, 0.0)
