@@ -49,18 +49,20 @@ class ProbingNoise(nn.Module):
     def active(self, t: float) -> bool:
         return self.amplitude > 0 and t < self.t_off
 
-    def forward(self, t: float | Tensor) -> Tensor:
-        """The noise ``[B, m]`` at ``t`` (s; a float, or a 0-d tensor in a compiled step)."""
+    def forward(self, t: float | Tensor, phases: Tensor | None = None) -> Tensor:
+        """The noise ``[B, m]`` at ``t`` (s; a float, or a 0-d tensor in a compiled step),
+        of the robots whose ``phases [B, m, K]`` are given (``None``: all of them)."""
         amp = self.amplitude / math.sqrt(self.freqs.numel())
         if self.decay:
             fade = torch.exp if isinstance(t, Tensor) else math.exp
             amp = amp * fade(-t / self.decay)
-        return amp * torch.sin(self.phases + self.freqs * t).sum(-1)
+        ph = self.phases if phases is None else phases
+        return amp * torch.sin(ph + self.freqs * t).sum(-1)
 
-    def at(self, t: Tensor) -> Tensor:
+    def at(self, t: Tensor, phases: Tensor | None = None) -> Tensor:
         """:meth:`forward` where the noise is :meth:`active`, zeros elsewhere, at a 0-d
         tensor time ``t`` (no host read: the fused step's form)."""
-        e = self.forward(t)
+        e = self.forward(t, phases)
         if not self.amplitude > 0:
             return torch.zeros_like(e)
         return torch.where(t < self.t_off, e, torch.zeros_like(e))

@@ -182,7 +182,8 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         self._live: tuple[Tensor, int, Tensor] | None = None
         # the rows of the state and the step's outputs in the loop's tensor (_outs_of)
         N, m, nz = x.shape[1], ctrl.m, ctrl.n
-        self._out_rows = (N, m, nz, 1, 1, m, 1)
+        # (and, with probing noise, the applied input's utility: else it is r)
+        self._out_rows = (N, m, nz, 1, 1, m, 1) + ((1,) if self.step.probing else ())
         if layout == "rows":
             self._relayout()
         if isinstance(call_steps, bool) or not isinstance(call_steps, int) or call_steps < 1:

@@ -1,28 +1,31 @@
 r"""The robots-innermost layout of :class:`~ftadp_torch.fused.FusedLoop`: the CPU's
 compiled loop of steps, for the runs whose sums it writes as rows
 (:data:`RowsLayout.ROWS_OPTIONS`, :meth:`RowsLayout.rows_supports`: the quadratic
-polynomial basis shared by critic and actor, a constant input matrix, no probing; any
-plant, delay, disturbance, reference, integrator and mode the fused step takes).
+polynomial, RBF and MLP bases, shared by critic and actor or not, a constant input
+matrix; any probing noise, plant, delay, disturbance, reference, integrator and mode the
+fused step takes).
 
 The run's per-robot tensors are re-laid robots-innermost (:func:`robots_innermost`: the
 same ``[B, ...]`` tensors to every reader, strided views of ``[..., B]`` stores) and the
 step runs on the stores: :class:`~ftadp_torch.step.Step` itself, in its robots-innermost
-form (:meth:`RowsLayout._step_rows` calls it with the constant history ``hist``).  Every
+form (:meth:`RowsLayout._step_rows` calls it with the constant history ``hist``). Every
 per-monomial quantity there is a static row ``[B]`` (the quadratic basis's two factors
 ``g_{a_j}``, ``g_{b_j}`` of ``phi_j``, :meth:`PolynomialBasis.products
-<ftadp_torch.bases.PolynomialBasis.products>` with ``robots=-1``) and every sum over the
-features a sum of rows, so the compiler emits loops over the robots with the robots in
-the vector lanes; equal to the batch layout and to the generic step to rounding
-(``tests/test_fused.py``).  On a CPU a call of :meth:`FusedLoop.advance
-<ftadp_torch.fused.FusedLoop.advance>` runs its ``k`` steps as one ``torch.while_loop``
-in one compiled graph (:meth:`~ftadp_torch.rows_loop.RowsLoop._loop_rows`, looped in the
-C++ wrapper): the cost of a call (~300 us on a slow CPU) is paid once per ``k`` steps,
-the graph compiles as fast as one step (an unrolled graph of ``k`` steps compiles for
-minutes), and the loop carries the step index alone (the state and the step's outputs
-are written in place: a carried value is a new tensor per step), so one robot's step
-costs a few microseconds. On a GPU the loop's condition would be read on the host at
-every step, so there each step is one graph (no host-device sync). A large batch runs in
-shards (:mod:`ftadp_torch.shards`). The loop also writes the run's decimated samples
+<ftadp_torch.bases.PolynomialBasis.products>` with ``robots=-1``; the RBF and MLP bases'
+closed forms with the robots as the columns of each centre's or layer's product) and
+every sum over the features a sum of rows, so the compiler emits loops over the robots
+with the robots in the vector lanes; equal to the batch layout and to the generic step
+to rounding (``tests/test_fused.py``, ``tests/test_step.py``). On a CPU a call of
+:meth:`FusedLoop.advance <ftadp_torch.fused.FusedLoop.advance>` runs its ``k`` steps as
+one ``torch.while_loop`` in one compiled graph
+(:meth:`~ftadp_torch.rows_loop.RowsLoop._loop_rows`, looped in the C++ wrapper): the
+cost of a call (~300 us on a slow CPU) is paid once per ``k`` steps, the graph compiles
+as fast as one step (an unrolled graph of ``k`` steps compiles for minutes), and the
+loop carries the step index alone (the state and the step's outputs are written in
+place: a carried value is a new tensor per step), so one robot's step costs a few
+microseconds. On a GPU the loop's condition would be read on the host at every step, so
+there each step is one graph (no host-device sync). A large batch runs in shards
+(:mod:`ftadp_torch.shards`). The loop also writes the run's decimated samples
 (:meth:`~ftadp_torch.rows_loop.RowsLoop._sample_rows`).
 
 Tried on the rows loop, no faster (a 2-core AMD EPYC): glibc ``mallopt`` and a larger
@@ -65,13 +68,10 @@ class RowsLayout:
     #: what the robots-innermost form narrows of the step's allow-list
     #: (:data:`ftadp_torch.step.OPTIONS`, checked first): each option with the values it
     #: has been shown (tests/test_fused.py, tests/test_step.py) to run; another value
-    #: runs the batch layout (probing: its noise and correction are written for
-    #: ``[B, m]``; a separate actor basis would need its own rows plan; a state-dependent
-    #: input matrix, its ``[B, m, n]`` Xi per step)
+    #: runs the batch layout (a state-dependent input matrix: its ``[B, m, n]`` Xi per
+    #: step)
     ROWS_OPTIONS: dict[str, Callable] = {
         "mode": lambda v: v in ("sliding", "sampled"),
-        "probing": lambda v: v is None,
-        "share_basis": lambda v: v is True,
         "G_const": lambda v: v is not None,
     }
 
@@ -87,9 +87,9 @@ class RowsLayout:
             if not check(getattr(ctrl, name)):
                 value = getattr(ctrl, name)
                 return f"the robots-innermost step does not implement {name}={value!r}"
-        b = ctrl.critic.basis
-        if not (type(b) is PolynomialBasis and b.degree == b.min_degree == 2):
-            return "the basis is not the quadratic polynomial one"
+        for b in (ctrl.critic.basis, ctrl.actor.basis):
+            if type(b) is PolynomialBasis and not b.degree == b.min_degree == 2:
+                return "a polynomial basis of another degree than 2 (its Jacobian is [B, l, d])"
         return ""
 
     def _rows_constants(self) -> None:
@@ -108,6 +108,8 @@ class RowsLayout:
         ctrl.psi_buf.values = robots_innermost(ctrl.psi_buf.values, 1)
         ctrl.gamma_buf.values = robots_innermost(ctrl.gamma_buf.values, 1)
         ctrl.r_buf.values = robots_innermost(ctrl.r_buf.values, 1)
+        if ctrl.q_buf is not None:
+            ctrl.q_buf.values = robots_innermost(ctrl.q_buf.values, 1)
         for p in (ctrl.critic.weight, ctrl.actor.weight):  # the optimisers keep the Parameter
             p.data = robots_innermost(p.data, 0)
 
@@ -121,6 +123,8 @@ class RowsLayout:
             ctrl.r_buf.values,
             ctrl.critic.weight,
             ctrl.actor.weight,
+            *(() if ctrl.q_buf is None else (ctrl.q_buf.values,)),
+            *(() if self.step.probing is None else (self.step.probing.phases,)),
         )
 
     def _rows_args(self) -> tuple:
@@ -140,22 +144,28 @@ class RowsLayout:
                 T(ctrl.psi_buf.values),
                 T(ctrl.gamma_buf.values),
                 ctrl.r_buf.values[..., 0],
+                None if ctrl.q_buf is None else T(ctrl.q_buf.values),
                 ctrl.critic.weight.T,
                 ctrl.actor.weight.T,
+                # the probing noise's phases [B, m, K], per robot as they are
+                None if self.step.probing is None else self.step.probing.phases,
             )
             run = self._run_tensors()
             self._rows_key = tuple((id(t), t.data_ptr(), t.stride()) for t in run)
         return self._rows_bufs
 
     def _step_rows(
-        self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, hyp
-    ):
+        self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, ph, live, energy, max_u,
+        h0, hyp,
+    ):  # fmt: skip
         """The step on the robots-innermost stores (``x [N, B]``, ``hx [cap, n, B]``,
-        ``w_c [l, B]``, ...): :class:`~ftadp_torch.step.Step` itself in its rows form
-        (``hist=h0``, the constant history ``[n, B]`` or ``[n, 1]``, an argument so that a
-        shard gets its columns; ``live [B]`` the learning mask as numbers).  Returns the
-        step's outputs with the robots last and the next step index."""
+        ``w_c [l, B]``, the probing correction's ring ``q_b [M + 1, l, B]`` or ``None``,
+        ...): :class:`~ftadp_torch.step.Step` itself in its rows form (``hist=h0``, the
+        constant history ``[n, B]`` or ``[n, 1]``, and ``ph``, the probing noise's phases
+        ``[B, m, K]`` or ``None``, arguments so that a shard gets its robots'; ``live
+        [B]`` the learning mask as numbers).  Returns the step's outputs with the robots
+        last, the next step index and the applied input's utility."""
         out = self.step(
-            n, x, hx, hf, psi_b, gam_b, r_b, None, w_c, w_a, live, energy, max_u, hyp, h0
+            n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, live, energy, max_u, hyp, h0, ph
         )
-        return (*out[:7], n + 1)
+        return (*out[:7], n + 1, out[7])

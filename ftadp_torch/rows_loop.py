@@ -25,8 +25,9 @@ class RowsLoop:
     """The loop-of-steps part of :class:`~ftadp_torch.fused.FusedLoop` (a mixin)."""
 
     def _loop_rows(
-        self, n, stop, flat, hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, hyp, smp
-    ):
+        self, n, stop, flat, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, ph, live, energy, max_u,
+        h0, hyp, smp,
+    ):  # fmt: skip
         """:meth:`_step_rows` from step ``n`` to ``stop`` (0-d int64 tensors) as one
         ``torch.while_loop``, the buffers and weights updated in place: one compiled call
         runs any number of steps (a call costs 250-420 us on a slow CPU before any work;
@@ -46,14 +47,16 @@ class RowsLoop:
             return i < stop
 
         def body(i):
-            x1, u, z, r, z_B, z_u, value, i1 = self._step_rows(
-                i, flat[:N], hx, hf, psi_b, gam_b, r_b, w_c, w_a, live, energy, max_u, h0, hyp
-            )
+            x1, u, z, r, z_B, z_u, value, i1, r_app = self._step_rows(
+                i, flat[:N], hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, ph, live, energy, max_u,
+                h0, hyp,
+            )  # fmt: skip
             if smp is not None:
                 self._sample_rows(i1, x1, u, w_c, w_a, *smp)
             row = lambda v: v.unsqueeze(0)  # noqa: E731
             z_B = torch.zeros_like(r) if z_B is None else z_B
-            flat.copy_(torch.cat((x1, u, z, row(r), row(z_B), z_u, row(value))))
+            probed = (row(r_app),) if len(self._out_rows) > 7 else ()
+            flat.copy_(torch.cat((x1, u, z, row(r), row(z_B), z_u, row(value), *probed)))
             return (i1,)
 
         return graphs.while_loop(cond, body, (n,))[0]
@@ -90,10 +93,12 @@ class RowsLoop:
     def _outs_of(self, flat: Tensor) -> tuple[Tensor, ...]:
         """The state and the last step's outputs of a call of the loop
         (:meth:`_loop_rows`) as rows of one tensor ``flat [N + 2 m + n + 3, B]``:
-        ``(x [N, B], u [m, B], z [n, B], r [B], z_B [B], z_u [m, B], value [B])``, each
-        contiguous (one allocation, and one ``cat`` joins the shards' outputs)."""
-        x, u, z, r, z_B, z_u, value = flat.split_with_sizes(self._out_rows)
-        return x, u, z, r[0], z_B[0], z_u, value[0]
+        ``(x [N, B], u [m, B], z [n, B], r [B], z_B [B], z_u [m, B], value [B],
+        r_applied [B])``, each contiguous (one allocation, and one ``cat`` joins the
+        shards' outputs); with probing noise ``flat`` has a last row, the applied input's
+        utility, else that is ``r``."""
+        x, u, z, r, z_B, z_u, value, *r_app = flat.split_with_sizes(self._out_rows)
+        return x, u, z, r[0], z_B[0], z_u, value[0], (r_app or [r])[0][0]
 
     def _flat_of(self, B: int) -> Tensor:
         """A new ``[N + 2 m + n + 3, B]`` tensor for :meth:`_outs_of`."""
@@ -165,17 +170,17 @@ class RowsLoop:
             self._pending = None
             break
         if self._rows_loop:
-            n, x, u, z, r, z_B, z_u, value = out
+            n, x, u, z, r, z_B, z_u, value, r_app = out
         else:
             c = sim.n + 1  # the step count after the step just run
             for j in range(k):
                 if j:
-                    out = fn(out[-1], out[0], *bufs, live, energy, max_u, h0, self.hyper)
+                    out = fn(out[7], out[0], *bufs, live, energy, max_u, h0, self.hyper)
                 if rec is not None and (c + j) % rec.every == 0:
                     self._write_sample(rec, c + j, out[0].T, out[1].T)
-            x, u, z, r, z_B, z_u, value, n = out
+            x, u, z, r, z_B, z_u, value, n, r_app = out
         self._n_dev = n
         if not self.ctrl.learn_critic:
             z_B = None
         t = lambda a: None if a is None else a.T  # noqa: E731
-        return x.T, u.T, z.T, r, z_B, t(z_u), value, r  # (no probing: r is the applied one)
+        return x.T, u.T, z.T, r, z_B, t(z_u), value, r_app

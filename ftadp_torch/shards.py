@@ -152,7 +152,8 @@ class Shards:
         id is never another tensor's).
 
         The arrays that every step rewrites or reads whole (the weights, the window of
-        rewards, the accumulators: ``(2 l + M + 3) B`` numbers) are the shard's own
+        rewards, the probing correction's window, the accumulators: ``(2 l + M + 3) B``
+        numbers, ``(M + 1) l B`` more with the correction) are the shard's own
         contiguous copies (``mine``) instead of columns (``cols``, in the same order):
         :meth:`_run_shards` copies them in before the call and back after it.
         A row of columns ends where the next shard's begins, and two cores writing the
@@ -167,14 +168,17 @@ class Shards:
         if self._shard_key != key:
             B = live.shape[0]
             b, h0 = B // self.shards, self.hist0_rows
-            hx, hf, psi_b, gam_b, r_b, w_c, w_a = bufs
+            hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, ph = bufs
             self._shard_views = []
             for i in range(self.shards):
                 s = slice(i * b, (i + 1) * b)
                 own: list[tuple[Tensor, Tensor]] = []
                 args = (
                     *(t[..., s] for t in (hx, hf, psi_b, gam_b)),
-                    *(_own_copy(t[..., s], own) for t in (r_b, w_c, w_a)),
+                    _own_copy(r_b[..., s], own),
+                    None if q_b is None else _own_copy(q_b[..., s], own),
+                    *(_own_copy(t[..., s], own) for t in (w_c, w_a)),
+                    None if ph is None else ph[s],  # (the probing phases [B, m, K])
                     live[s],
                     None if energy is None else _own_copy(energy[..., s], own),
                     None if max_u is None else _own_copy(max_u[s], own),

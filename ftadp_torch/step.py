@@ -43,7 +43,7 @@ from .metrics import add_step_cost, add_step_energy
 from .optim import actor_gradient, actor_rate, apply_rate, critic_irl_rate
 from .plant_step import PlantStep, _row, lag_of, plant_refusal, steps_of
 from .sim import Simulator
-from .systems.base import rowsum
+from .systems.base import rowsum, small_matmul
 
 #: the allow-list: each controller option (:attr:`FTADPController.OPTIONS`) the step
 #: implements, with the values it is shown (``tests/test_step.py``) to run; an option
@@ -163,10 +163,14 @@ class Step(PlantStep):
         values runs the same graph; views of one tensor would alias in a loop's inputs)."""
         ctrl, x = self.ctrl, self.sim.x
         own = lambda t: t.detach().clone().contiguous()  # noqa: E731
-        basis, net = ctrl.critic.basis, ctrl.critic
-        plan = basis.plan(net.zpos.tolist(), x.dtype, x.device, net.cols.tolist())
+        plans = []
+        for net, (basis, cols, plan) in zip((ctrl.critic, ctrl.actor), self.nets):
+            if isinstance(basis, PolynomialBasis):  # the columns in the factors' indices
+                plan = basis.plan(net.zpos.tolist(), x.dtype, x.device, net.cols.tolist())
+                cols = None
+            plans.append((cols, plan))
         self.rows_c = {
-            "plan": plan,
+            "plans": plans,
             "Xi": own(ctrl.Xi_const[0]),  # [m, n]
             "XiT": own(ctrl.Xi_const[0].T),  # [n, m]
             "l1": own(ctrl.l1.reshape(-1, 1)),  # [n, 1]
@@ -175,6 +179,8 @@ class Step(PlantStep):
             "R": own(torch.diagonal(ctrl.R)),
             "Rm": own(ctrl.R),
         }
+        if self.correct:  # G_hat^T [m, n] (the constant input matrix; rows_supports)
+            self.rows_c["GhT"] = own(ctrl.G_const.reshape(ctrl.G_const.shape[-2:]).T)
 
     def phi(self, which: int, G: Tensor) -> Tensor:
         """The features alone (48), ``[B, l]``, at a Gamma ``[B, 4n]``."""
@@ -187,8 +193,10 @@ class Step(PlantStep):
         ``G [4n, B]`` through the plan of :attr:`rows_c` (the Gamma columns folded in)."""
         basis, cols, plan = self.nets[which]
         if rows:
-            return basis.products(G, self.rows_c["plan"], robots=-1)
-        return basis.products(G if cols is None else G.index_select(-1, cols), plan)
+            cols, plan = self.rows_c["plans"][which]
+        ax = 0 if rows else -1
+        g = G if cols is None else G.index_select(ax, cols)
+        return basis.products(g, plan, robots=-1) if rows else basis.products(g, plan)
 
     def __call__(
         self,
@@ -207,6 +215,7 @@ class Step(PlantStep):
         max_u,
         hyper,
         hist: Tensor | None = None,
+        phases: Tensor | None = None,
     ) -> tuple:
         """The step at grid index ``n``: ``x [B, N]`` the state, ``hx``/``hf [cap, B,
         n]`` the plant's history rings, ``psi_b``, ``gam_b``, ``r_b [M + 1, B]`` and
@@ -224,7 +233,8 @@ class Step(PlantStep):
         with the robots last (``x [N, B]``, the rings ``[cap, n, B]``, the weights ``[l,
         B]``, the outputs likewise), ``mask`` as numbers (1 learns, 0 frozen: a compare
         of numbers vectorises where bools are read byte by byte), the matrices from
-        :attr:`rows_c`; the sums over the features and states are sums of rows
+        :attr:`rows_c`, the probing noise of the robots whose ``phases [B, m, K]`` are
+        given (a shard's); the sums over the features and states are sums of rows
         (:func:`~ftadp_torch.systems.base.rowsum`), so the step compiles to a few loops
         over the robots with the robots in the vector lanes."""
         ctrl, dt, nz = self.ctrl, self.dt, self.n
@@ -252,8 +262,9 @@ class Step(PlantStep):
         if rows:
             Xi = c["Xi"]
             ft = ft * c["l1"]
-            pre = lambda w: preactivation(c["XiT"], vjp_c(w), ft, ctrl.a_max, robots=-1)  # noqa: E731
-            A_c, A_a, jvp_a = pre(w_c), pre(w_a), jvp_c
+            pre = lambda vjp, w: preactivation(c["XiT"], vjp(w), ft, ctrl.a_max, robots=-1)  # noqa: E731
+            _, vjp_a, jvp_a = (phi, vjp_c, jvp_c) if self.share else self.features(1, G, True)
+            A_c, A_a = pre(vjp_c, w_c), pre(vjp_a, w_a)
         else:
             Xi = (
                 self.Xi
@@ -273,28 +284,35 @@ class Step(PlantStep):
         u_hat = tanh_a * (-eps)
         u = u_hat
         if self.probing is not None:  # zero where the noise is off: then u = u_hat exactly
-            pre = (A_a - self.probing.at(t) / eps).clamp(-ctrl.a_max, ctrl.a_max)
+            e = self.probing.at(t, phases)  # [B, m]
+            pre = (A_a - (e.T if rows else e) / eps).clamp(-ctrl.a_max, ctrl.a_max)
             u = torch.tanh(pre) * (-eps)
         # ---- the utility (8)-(9)
-        if rows:
-            ur = u_hat.unbind(0)  # (9) per input, R diagonal
-            U = [saturation_cost(ur[k].unsqueeze(-1), eps) * c["R"][k] for k in range(len(ur))]
+        if rows:  # (9) per input, R diagonal
+            U = lambda v: rowsum(  # noqa: E731
+                [saturation_cost(vk.unsqueeze(-1), eps) * c["R"][k] for k, vk in enumerate(v)]
+            )
             q = quadratic(zr, c["Q1"], robots=-1)
             if ctrl.has_q2:
                 q = q + quadratic(G.unbind(0)[2 * nz : 3 * nz], c["Q2"], robots=-1)
-            r = q + rowsum(U)
         else:
+            U = lambda v: saturation_cost(v, eps, ctrl.R)  # noqa: E731
             q = quadratic(z, ctrl.Q1)
             if ctrl.has_q2:
                 q = q + quadratic(G[:, 2 * nz : 3 * nz], ctrl.Q2)
-            r = q + saturation_cost(u_hat, eps, ctrl.R)
-        r_applied = r if self.probing is None else q + saturation_cost(u, eps, ctrl.R)
+        r = q + U(u_hat)
+        r_applied = r if self.probing is None else q + U(u)
         slot = (n % Mp).reshape(1)
         gam_b.index_copy_(0, slot, G.unsqueeze(0))
         r_b.index_copy_(0, slot, r.unsqueeze(0))
-        if self.correct:  # dphi/dz G_hat (u - u_hat), [B, l]
-            Gh = self.G_hat if self.G_hat is not None else ctrl.nominal.input_matrix(t, x[:, :nz])
-            Ge = torch.matmul(Gh, (u - u_hat).unsqueeze(-1)).squeeze(-1)
+        if self.correct:  # dphi/dz G_hat (u - u_hat), [B, l] ([l, B])
+            if rows:
+                Ge = small_matmul(u - u_hat, c["GhT"], 0)  # [n, B]
+            else:
+                Gh = self.G_hat
+                if Gh is None:
+                    Gh = ctrl.nominal.input_matrix(t, x[:, :nz])
+                Ge = torch.matmul(Gh, (u - u_hat).unsqueeze(-1)).squeeze(-1)
             q_b.index_copy_(0, slot, jvp_c(Ge).unsqueeze(0))
         if rows:  # (compares of numbers only, see above)
             learns, active = mask > 0, mask * (n >= M).to(mask.dtype) > 0
@@ -311,7 +329,9 @@ class Step(PlantStep):
             G_old = _row(gam_b, (n + 1) % Mp)  # Gamma one window back
             phi_old = self.features(0, G_old, True)[0] if rows else self.phi(0, G_old)  # (47)
             dphi = phi * disc - phi_old
-            if self.correct:
+            if self.correct and rows:  # (a shard's ring is columns: summed, not reshaped)
+                dphi = dphi - (row.reshape(-1, 1, 1) * q_b).sum(0)
+            elif self.correct:
                 dphi = dphi - (row.unsqueeze(0) @ q_b.reshape(Mp, -1)).reshape_as(dphi)
             z_B = integral * kappa + _dot(w_c, dphi, rows)
             sq = _dot(dphi, dphi, rows) if rows else None  # (rows: summed row by row)

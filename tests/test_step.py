@@ -226,9 +226,8 @@ def test_the_rows_step_names_what_only_the_batch_step_takes():
     """Runs the batch step takes but the robots-innermost one does not: the reason, and
     ``layout='rows'`` refused with it."""
     for kw, reason in (
-        (dict(critic="rbf"), "quadratic polynomial"),
-        (dict(critic="quadratic", actor="rbf"), "share_basis=False"),
-        (dict(probing=_probing()), "probing"),
+        (dict(critic="cubic"), "another degree than 2"),
+        (dict(critic="rbf", actor="cubic"), "another degree than 2"),
         (dict(plant="vl", critic="quadratic", inputs=("z",)), "G_const"),
     ):
         sim = _run(**kw)
@@ -247,6 +246,16 @@ ROWS_CASES = {
     "off-grid-delay": dict(delay=0.5004, delay_estimate=0.3207),
     "sampled": dict(mode="sampled"),
     "whole-gamma": dict(inputs=("z", "xd", "z_delayed", "xd_delayed")),
+    "rbf": dict(critic="rbf"),
+    "mlp": dict(critic="mlp"),
+    "separate-actor": dict(critic="quadratic", actor="rbf"),
+    "mlp-critic-quadratic-actor": dict(critic="mlp", actor="quadratic"),
+    "whole-gamma-rbf": dict(critic="rbf", inputs=("z", "xd", "z_delayed", "xd_delayed")),
+    "linear-delayed-mlp": dict(plant="linear-delayed", critic="mlp", delay_estimate=0.1),
+    "probing": dict(probing="noise"),
+    "probing-no-correction": dict(probing="noise", probing_correction=False),
+    "probing-rbf-mlp-sampled": dict(critic="rbf", actor="mlp", probing="noise", mode="sampled"),
+    "probing-two-shards": dict(batch=4, probing="noise", shards=2),
 }
 
 
@@ -255,15 +264,22 @@ ROWS_CASES = {
 @pytest.mark.parametrize("case", sorted(ROWS_CASES))
 def test_compiled_rows_layout_equals_the_generic_step(case):
     """The robots-innermost form of the same step (the CPU's compiled loop of steps) on
-    the plants, delays, disturbance, integrator and mode it takes beyond the default:
-    600 steps in two calls (277 and 323) equal the generic loop's to 1e-10."""
-    a, b = _run(**ROWS_CASES[case]), _run(**ROWS_CASES[case])
-    loop = FusedLoop(a, compile=True, layout="rows")
-    assert loop.layout == "rows" and loop.compile
+    the bases, plants, delays, disturbance, probing noise (with its correction, and in
+    two shards: each its robots' phases and correction window), integrator and mode it
+    takes beyond the default: 600 steps in two calls (277 and 323) equal the generic
+    loop's to 1e-10."""
+    kw = dict(ROWS_CASES[case])
+    shards = kw.pop("shards", None)
+    if kw.get("probing") == "noise":
+        kw["probing"] = _probing()
+    a, b = _run(**kw), _run(**kw)
+    loop = FusedLoop(a, compile=True, layout="rows", shards=shards)
+    assert loop.layout == "rows" and loop.compile and loop.shards == (shards or 1)
     with torch.no_grad():
         for _ in range(600):
             b.step()
-    e, m = torch.zeros(2, 2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+    B = a.x.shape[0]
+    e, m = torch.zeros(2, B, dtype=torch.float64), torch.zeros(B, dtype=torch.float64)
     loop.advance(277, e, m)
     loop.advance(323, e, m)
     assert_same_run(a, b, TOL)
@@ -356,3 +372,29 @@ def test_rows_forms_equal_the_batch_forms(compiled):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-14 * float(b.abs().max()))
     with pytest.raises(ValueError, match="quadratic basis"):
         PolynomialBasis(4, 3, 1).plan(zpos, torch.float64, "cpu", cols)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
+@pytest.mark.parametrize("kind", ["rbf", "mlp"])
+def test_rbf_and_mlp_rows_forms_equal_the_batch_forms(kind, compiled):
+    """The RBF and MLP bases' robots-innermost products (``robots=-1``, ``g [d, B]``)
+    against their batch forms on the transposed inputs, eagerly and compiled: the same
+    sums in another association (a matmul's blocking): to 1e-14 of the largest entry."""
+    gen = torch.Generator().manual_seed(2)
+    f64 = dict(generator=gen, dtype=torch.float64)
+    B, d, zpos = 7, 6, [2, 0]
+    basis = _basis(kind, d)
+    g = torch.randn(B, d, **f64)
+    w, v = torch.randn(B, basis.n_features, **f64), torch.randn(B, 2, **f64)
+    plan = basis.plan(zpos, torch.float64, "cpu")
+
+    def rows(g_rows, w_rows, v_rows):
+        phi, vjp, jvp = basis.products(g_rows, plan, robots=-1)
+        return phi, vjp(w_rows), jvp(v_rows)
+
+    fn = torch.compile(rows, fullgraph=True, dynamic=False) if compiled else rows
+    got = fn(g.T, w.T, v.T)
+    phi, vjp, jvp = basis.products(g, plan)
+    for a, b in zip(got, (phi.T, vjp(w).T, jvp(v).T), strict=True):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-14 * float(b.abs().max()))
