@@ -501,12 +501,10 @@ def test_layout_choice_and_errors(monkeypatch):
 
 
 def test_supports_names_what_it_cannot_run():
-    """What the batch step takes and the robots-innermost one does not is named by
-    ``rows_supports`` (the rest of both layouts' refusals: ``tests/test_step.py``)."""
-    (sim, _) = _pair(batch=1, probing=noise())
-    assert FusedLoop.supports(sim) == "" and "probing" in FusedLoop.rows_supports(sim)
-    # an off-grid delay and the sampled mode: both layouts (tests/test_step.py)
-    for kw in (dict(delay=0.3305), dict(mode="sampled")):
+    """Both layouts take probing noise, an off-grid delay and the sampled mode (what the
+    batch step takes and the robots-innermost one does not is named by ``rows_supports``:
+    ``tests/test_step.py``), and both refuse a replay stack by name."""
+    for kw in (dict(probing=noise()), dict(delay=0.3305), dict(mode="sampled")):
         (sim, _) = _pair(batch=1, **kw)
         assert FusedLoop.supports(sim) == "" and FusedLoop.rows_supports(sim) == ""
     (sim, _) = _pair(batch=1, replay_size=3)

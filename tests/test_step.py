@@ -307,15 +307,15 @@ def test_vl_plant_value_after_learning_is_finite():
     ids=["robot-rbf-mlp-disturbed-probed-offgrid-sampled", "linear-mlp"],
 )  # fmt: skip
 def test_compiled_batch_layout_equals_the_generic_step(case):
-    """The same step compiled (the batch layout's graphs of 5 steps) on two runs that
-    only it takes: a critic and an actor on two bases, a disturbance, probing noise,
-    delays off the grid and the sampled mode on the robot; the delayed linear plant
-    with an MLP basis.  600 steps equal the generic loop's to 1e-10."""
+    """The same step compiled in the batch layout (graphs of 5 steps; the GPU's form) on
+    two runs: a critic and an actor on two bases, a disturbance, probing noise, delays
+    off the grid and the sampled mode on the robot; the delayed linear plant with an MLP
+    basis.  600 steps equal the generic loop's to 1e-10."""
     kw = dict(case)
     if kw.get("probing") == "noise":
         kw["probing"] = _probing()
     a, b = _run(**kw), _run(**kw)
-    loop = FusedLoop(a, compile=True, chunk=5)
+    loop = FusedLoop(a, compile=True, chunk=5, layout="batch")
     assert loop.layout == "batch" and loop.compile
     with torch.no_grad():
         for _ in range(600):
