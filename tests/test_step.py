@@ -9,6 +9,7 @@ by rounding alone; with ``b = 1`` (no ``sig(z)^(2b-1)`` chattering band, see
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -398,3 +399,35 @@ def test_rbf_and_mlp_rows_forms_equal_the_batch_forms(kind, compiled):
     for a, b in zip(got, (phi.T, vjp(w).T, jvp(v).T), strict=True):
         assert a.shape == b.shape
         torch.testing.assert_close(a, b, rtol=0, atol=1e-14 * float(b.abs().max()))
+
+
+@pytest.mark.compiler
+@pytest.mark.filterwarnings("error:the compiled loop of steps failed")
+def test_rows_run_with_probing_resumes_from_its_state():
+    """A robots-innermost run in two shards with probing noise and its correction, saved
+    after 300 steps as a checkpoint holds it (the simulator's and controller's states,
+    the controller's rings, the correction's window among them, re-laid robots-innermost
+    in the run) and loaded into a new pair stepped by a new rows loop, as
+    ``restore_checkpoint`` does: its next 300 steps equal the first run's, bit for bit
+    (the same graph on the same numbers)."""
+    kw = dict(batch=4, probing=_probing())
+    a = _run(**kw)
+    la = FusedLoop(a, compile=True, layout="rows", shards=2)
+    la.advance(300)
+    saved = copy.deepcopy(
+        (a.state_dict(), a.controller.state_dict(), a.controller.buffers_state(), a.controller.last)
+    )
+    la.advance(300)
+    b = _run(**kw)
+    b.controller.load_state_dict(saved[1])
+    b.controller.load_buffers_state(saved[2])
+    b.controller.last = saved[3]
+    b.load_state_dict(saved[0])
+    lb = FusedLoop(b, compile=True, layout="rows", shards=2)
+    lb.advance(300)
+    assert b.n == a.n == 600
+    assert torch.equal(a.x, b.x)
+    for p, q in ((a.controller.critic.weight, b.controller.critic.weight),
+                 (a.controller.actor.weight, b.controller.actor.weight),
+                 (a.controller.q_buf.values, b.controller.q_buf.values)):  # fmt: skip
+        assert torch.equal(p, q)
