@@ -42,6 +42,9 @@ def test_the_wheel_holds_every_config(wheel):
         f"ftadp_torch/conf/{p.relative_to(ROOT / 'conf')}" for p in (ROOT / "conf").rglob("*.yaml")
     }
     assert confs and confs <= names, sorted(confs - names)
+    # every module, also of a subpackage (the packages are listed in pyproject.toml)
+    mods = {f"ftadp_torch/{p.relative_to(PACKAGE).as_posix()}" for p in PACKAGE.rglob("*.py")}
+    assert "ftadp_torch/bases/rbf.py" in mods and mods <= names, sorted(mods - names)
     meta = (
         zipfile.ZipFile(wheel)
         .read(next(n for n in names if n.endswith(".dist-info/METADATA")))
