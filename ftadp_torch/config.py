@@ -186,6 +186,13 @@ def validate(
         raise ConfigError(
             "trainer.episodes", t.episodes, "> 1 needs trainer.checkpoint_every=0 (at the end)"
         )
+    _num("trainer.episode_spread", t.episode_spread, 0)
+    if t.episode_spread > 0 and t.episodes < 3:
+        raise ConfigError(
+            "trainer.episode_spread",
+            t.episode_spread,
+            "> 0 needs trainer.episodes >= 3 (the first and the last start at x0)",
+        )
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)
     vc = t.value_check

@@ -20,6 +20,7 @@ from .build import build
 from .checkpoints import CHECKPOINT, check_resumable, restore_checkpoint, save_checkpoint
 from .config import ConfigError, validate
 from .controller import FTADPController
+from .episodes import mean_cost, next_episode
 from .io import save_json, save_npz
 from .run_metrics import (
     compute_metrics,
@@ -173,8 +174,8 @@ def _train(cfg: DictConfig) -> dict:
     try:
         for episode in range(episodes):
             if episode:  # the next episode: the run again from x0, the weights as they are
-                episode_cost.append(_mean_cost(acc, diverged_at))
-                _next_episode(cfg, run, fused, rec, acc, max_u)
+                episode_cost.append(mean_cost(acc, diverged_at))
+                next_episode(cfg, run, fused, rec, acc, max_u, episode < episodes - 1, episode)
             step = start if episode == 0 else 0
             base = episode * run.steps  # the steps of the episodes before (logs, bar)
             while step < run.steps:
@@ -287,29 +288,6 @@ def _train(cfg: DictConfig) -> dict:
         print(f"every robot diverged; the last good checkpoint is in {run_dir}", file=sys.stderr)
         raise SystemExit(3)
     return metrics
-
-
-def _mean_cost(acc, diverged_at) -> float | None:
-    """An episode's realised cost (8), the mean over the robots that have not diverged
-    (as ``metrics.json``'s ``cost``); ``None`` if none is left."""
-    ok = ~torch.isfinite(diverged_at).to(acc.device)
-    return float(acc[1][ok].double().mean()) if bool(ok.any()) else None
-
-
-def _next_episode(cfg: DictConfig, run, fused, rec: Recorder, acc, max_u) -> None:
-    """Start the next episode of ``trainer.episodes``: the run from its initial states
-    again (:meth:`FusedLoop.restart <ftadp_torch.fused.FusedLoop.restart>`: the same
-    tensors, so the compiled graph goes on), the weights as they are, the accumulators
-    and the recorder from zero, the first sample recorded."""
-    from .build import initial_states
-
-    sim, ctrl = run.sim, run.controller
-    n = run.plant.state_dim
-    fused.restart(initial_states(cfg.trainer, n, sim.batch, float(cfg.trainer.x0_spread)))
-    acc.zero_()
-    max_u.zero_()
-    rec.k = 0
-    rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
 
 
 def _backend(cfg: DictConfig, sim: Simulator, steps: int, spec=None):

@@ -153,6 +153,8 @@ def test_slurm_launcher_config_composes():
         ("+controller.bogus=1", "controller"),
         ("trainer.compile_min_steps=-1", "trainer.compile_min_steps"),
         ("trainer.episodes=0", "trainer.episodes"),
+        ("trainer.episode_spread=-0.1", "trainer.episode_spread"),
+        ("trainer.episode_spread=0.1", "trainer.episode_spread"),  # with one episode
         # checked by the controller's constructor, named by the build
         ("controller.replay.keep=newest", "controller.replay.keep"),
         ("controller.n_lkf=0", "controller.n_lkf"),
@@ -784,3 +786,21 @@ def test_episodes_restart_the_run_and_carry_the_weights(tmp_path):
     ):
         proc = ftadp_train(tmp_path / "bad", *short, "trainer.episodes=2", *extra, check=False)
         assert proc.returncode == 2 and key in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_exploring_starts_move_the_middle_episodes_only(tmp_path):
+    """``trainer.episode_spread=0.3`` with learning off (the policy fixed, so an episode's
+    cost is a function of its start alone): the first and the last episode start at the
+    run's x0 and cost what the run without spread costs, to the last digit; the middle
+    one starts elsewhere and costs otherwise; the draw is seeded (a second run: the same
+    curve)."""
+    short = ["trainer.t_final=0.3", "trainer.backend=fused", "trainer.figures=false",
+             "logger=none", "learning=false", "trainer.episodes=3"]  # fmt: skip
+    ftadp_train(tmp_path / "plain", *short)
+    ftadp_train(tmp_path / "spread", *short, "trainer.episode_spread=0.3")
+    ftadp_train(tmp_path / "again", *short, "trainer.episode_spread=0.3")
+    plain, spread, again = (read_metrics(tmp_path / d)["episode_cost"] for d in
+                            ("plain", "spread", "again"))  # fmt: skip
+    assert spread[0] == plain[0] == spread[2] and spread[2] == plain[2]
+    assert spread[1] != plain[1]
+    assert again == spread
