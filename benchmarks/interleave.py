@@ -47,12 +47,14 @@ def export(rev: str, name: str, into: Path) -> None:
     (into / "_x" / "ftadp_torch").rename(into / name)
 
 
-def worker(names: list[str], batch: int, rounds: int, calls: int, workload: str) -> None:
+def worker(
+    names: list[str], batch: int, rounds: int, calls: int, workload: str, threads: int
+) -> None:
     """Build each name's compiled loop, warm it, then time ``calls`` calls of 100 steps
     per loop, ``rounds`` times, alternating the order; print the walls as JSON."""
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)  # (the loops' shards: one worker per thread)
     loops = {}
     for nm in names:
         bench = importlib.import_module(nm + ".bench")
@@ -82,11 +84,12 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=30)
     p.add_argument("--calls", type=int, default=None, help="calls of 100 steps per block")
     p.add_argument("--workload", default="wmr")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (the loops' workers)")
     p.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     a = p.parse_args()
     calls = a.calls or max(2, 5000 // a.batch)
     if a.worker:
-        worker(a.worker, a.batch, a.rounds, calls, a.workload)
+        worker(a.worker, a.batch, a.rounds, calls, a.workload, a.threads)
         return
     with tempfile.TemporaryDirectory() as tmp:
         export(a.a, "ftadp_rev_a", Path(tmp))
@@ -96,7 +99,7 @@ def main() -> None:
         for order in (["ftadp_rev_a", "ftadp_rev_b"], ["ftadp_rev_b", "ftadp_rev_a"]):
             cmd = [sys.executable, __file__, a.a, a.b, "--batch", str(a.batch), "--rounds",
                    str(a.rounds), "--calls", str(calls), "--workload", a.workload,
-                   "--worker", *order]  # fmt: skip
+                   "--threads", str(a.threads), "--worker", *order]  # fmt: skip
             out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
             res = json.loads(out.stdout.strip().splitlines()[-1])
             w = res["walls"]
@@ -108,7 +111,7 @@ def main() -> None:
                       " robot-steps/s")  # fmt: skip
             ratios.append(statistics.median(w["ftadp_rev_a"]) / statistics.median(w["ftadp_rev_b"]))
         g = math.sqrt(ratios[0] * ratios[1])
-        print(f"{a.b} against {a.a}, {a.batch} robots, one thread: medians' ratio "
+        print(f"{a.b} against {a.a}, {a.batch} robots, {a.threads} thread(s): medians' ratio "
               f"{ratios[0]:.3f} and {ratios[1]:.3f} by order, geometric mean {g:.3f} "
               f"({100 * (g - 1):+.1f} %)")  # fmt: skip
 
