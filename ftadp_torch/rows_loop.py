@@ -55,7 +55,7 @@ class RowsLoop:
                 self._sample_rows(i1, x1, u, w_c, w_a, *smp)
             row = lambda v: v.unsqueeze(0)  # noqa: E731
             z_B = torch.zeros_like(r) if z_B is None else z_B
-            probed = (row(r_app),) if len(self._out_rows) > 7 else ()
+            probed = () if self.step.probing is None else (row(r_app),)  # (_out_rows)
             flat.copy_(torch.cat((x1, u, z, row(r), row(z_B), z_u, row(value), *probed)))
             return (i1,)
 
