@@ -274,4 +274,5 @@ def _controller(cfg, nominal, reference, critic, actor, probing) -> FTADPControl
         replay_gain=c.replay.gain,
         replay_actor_waits=c.replay.actor_waits,
         replay_rcond=c.replay.rcond,
+        ft_value=c.ft_value,
     )

@@ -1,6 +1,6 @@
-"""The pure functions of the control (62): ``sig(z)^p``, the clamped argument of tanh
-and its bound.  The one source of each: the controller, the fused steps and the export
-call them."""
+"""The pure functions of the control (62): ``sig(z)^p``, the value whose gradient the
+finite-time term is, the clamped argument of tanh and its bound.  The one source of
+each: the controller, the fused steps and the export call them."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import math
 import torch
 from torch import Tensor
 
-from .systems.base import small_matmul
+from .systems.base import rowsum, small_matmul
 
 
 def sig(z: Tensor, p: float | Tensor) -> Tensor:
@@ -31,6 +31,22 @@ def sig(z: Tensor, p: float | Tensor) -> Tensor:
     nz = a > 0
     safe = torch.where(nz, a, torch.ones_like(a))
     return torch.where(nz, torch.sign(z) * torch.exp(p * torch.log(safe)), torch.zeros_like(z))
+
+
+def finite_time_value(z: Tensor, ft: Tensor, p: float | Tensor, robots: int = 0) -> Tensor:
+    r"""``V_ft(z) = sum_i l1_i |z_i|^{2b} / (2b)``, the value whose gradient ``grad_z V_ft =
+    l1 sig(z)^{2b-1}`` is the finite-time term of the control (62) (SPEC section 5: passed
+    through Xi, that term acts as the gradient of a ``|z|^{2b}`` value term), in the
+    critic's units (those of ``L_hat``, the value scaled by kappa).
+
+    ``z`` and ``ft = l1 sig(z)^p`` (``p = 2b - 1``, as the step has it) ``[B, n]``, or
+    robots-innermost ``[n, B]`` with ``robots=-1``; returns ``[B]``.  Since
+    ``|z|^{2b} = z sig(z)^{2b-1}``, ``V_ft = sum_i z_i ft_i / (p + 1)`` needs no second
+    power.  An extension beyond the paper (``FTADPController(ft_value=True)``), which
+    adds no such term to the critic's value."""
+    if robots == 0:
+        return (z * ft).sum(-1) / (p + 1)
+    return rowsum([a * b for a, b in zip(z.unbind(0), ft.unbind(0))]) / (p + 1)
 
 
 def preactivation(

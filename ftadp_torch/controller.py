@@ -9,7 +9,19 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from .control import max_preactivation, preactivation, sig  # noqa: F401 (re-exported)
+from .control import (  # noqa: F401 (re-exported)
+    finite_time_value,
+    max_preactivation,
+    preactivation,
+    sig,
+)
+from .controller_args import (
+    check_ft_value,
+    check_l1,
+    check_options,
+    check_scalars,
+    check_weights,
+)
 from .controller_state import BuffersState, Diagnostics
 from .cost import quadratic, resolve_kappa, saturation_cost, window_weights
 from .excitation import ProbingNoise
@@ -22,7 +34,7 @@ from .optim import (
 )
 from .replay import ReplayMixin
 from .sim.history import HistoryBuffer
-from .systems.base import DelaySystem, as_matrix
+from .systems.base import DelaySystem
 from .systems.references import Reference
 
 
@@ -58,6 +70,14 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
        equation of u_hat), so the excitation biases nothing; with ``e = 0`` it is (63).
     5. The input error (66) ``z_u = u_hat - u_1``, ``u_1 = -eps tanh(A(w_c))`` (61), and
        the actor law (68).
+       ``ft_value=True`` (an extension beyond the paper): the critic's value is
+       ``L_hat = w_c^T phi + V_ft(z)`` with ``V_ft`` the value whose gradient the
+       finite-time term is (:func:`~ftadp_torch.control.finite_time_value`), and the
+       residual gains ``e^{-chi T} V_ft(z(t)) - V_ft(z(t - T))``.  The control (62) is
+       then the greedy input of the value the critic evaluates: with the paper's form the
+       critic learns the whole value of the policy and the control adds the finite-time
+       term's gradient on top, so policy evaluation and improvement disagree by that term
+       and their fixed point is not the optimum of the policy class.
     6. Experience replay, off-policy (an extension beyond the paper, ``replay_size > 0``):
        a stack of recorded windows re-evaluated for the current actor, whose law (65)
        the critic adds (:class:`~ftadp_torch.replay.ReplayMixin`).
@@ -86,6 +106,7 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
         "has_q2",
         "share_basis",
         "G_const",
+        "ft_value",
     )
 
     def __init__(
@@ -125,46 +146,25 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
         replay_gain: float = 10.0,
         replay_actor_waits: bool = False,
         replay_rcond: float = 1e-6,
+        ft_value: bool = False,
     ):
         super().__init__()
         n, m = nominal.state_dim, nominal.input_dim
-        if reference.dim != n:
-            raise ValueError(f"reference has {reference.dim} states, the plant {n}")
-        if not eps > 0:
-            raise ValueError(f"eps must be > 0, got {eps}")
-        if not 0.5 < b <= 1.0:
-            raise ValueError(f"b must be in (1/2, 1], got {b}")
-        if mode not in ("sliding", "sampled"):
-            raise ValueError(f"mode must be 'sliding' or 'sampled', got {mode!r}")
-        if not dt > 0:
-            raise ValueError(f"dt must be > 0, got {dt}")
-        steps = round(window / dt)
-        if steps < 1 or abs(steps * dt - window) > 1e-9 * max(1.0, window):
-            raise ValueError(f"window T={window} must be a positive multiple of dt={dt} (s)")
+        steps = check_scalars(n, reference.dim, eps, b, mode, dt, window)
         self.nominal, self.reference, self.critic, self.actor = nominal, reference, critic, actor
         self.n, self.m, self.dt = n, m, float(dt)
         self.eps, self.b, self.chi = float(eps), float(b), float(chi)
-        l1_t = torch.as_tensor(l1, dtype=torch.float64).reshape(-1)
-        if l1_t.numel() not in (1, n) or bool((l1_t < 0).any()):
-            raise ValueError(f"l1 must be >= 0, a scalar or one value per state ({n}), got {l1}")
-        self.register_buffer("l1", l1_t.expand(n).clone())
+        self.register_buffer("l1", check_l1(l1, n))
         self.kappa = resolve_kappa(float(chi), float(t0), kappa)
         self.window_steps, self.window = steps, steps * float(dt)
         self.delay_estimate = float(nominal.delay if delay_estimate is None else delay_estimate)
-        if self.delay_estimate < 0:
-            raise ValueError(f"delay_estimate must be >= 0, got {delay_estimate}")
-        if isinstance(n_lkf, bool) or int(n_lkf) != n_lkf or n_lkf < 1:
-            raise ValueError(f"n_lkf must be an integer >= 1, got {n_lkf}")
-        if not float(Q3) >= 0:
-            raise ValueError(f"Q3 must be >= 0, got {Q3}")
+        check_options(self.delay_estimate, n_lkf, Q3, actor_leak_target)
         self.mode, self.probing, self.n_lkf, self.Q3 = mode, probing, int(n_lkf), float(Q3)
         self.learn_critic, self.learn_actor = bool(learn_critic), bool(learn_actor)
-        if actor_leak_target not in ("zero", "critic"):
-            raise ValueError(
-                f"actor_leak_target must be 'zero' or 'critic', got {actor_leak_target!r}"
-            )
         self.leak_to_critic = actor_leak_target == "critic"
         self.probing_correction = bool(probing_correction)
+        check_ft_value(bool(ft_value), replay_size, probing, self.probing_correction)
+        self.ft_value = bool(ft_value)
         self._init_replay(
             replay_size,
             replay_every,
@@ -175,20 +175,7 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
             replay_rcond,
             dt,
         )
-        R_m = as_matrix(R, m, m, "R")
-        if not torch.equal(R_m, torch.diag(torch.diagonal(R_m))) or bool(
-            (torch.diagonal(R_m) <= 0).any()
-        ):
-            raise ValueError(
-                "R must be diagonal with positive entries (the closed form of (9) is per "
-                f"input), got {R_m.tolist()}"
-            )
-        Q1, Q2 = as_matrix(Q, n, n, "Q"), as_matrix(Q_delay, n, n, "Q_delay")
-        for name, M_ in (("Q", Q1), ("Q_delay", Q2)):
-            if not torch.allclose(M_, M_.T) or float(torch.linalg.eigvalsh(M_).min()) < -1e-12:
-                raise ValueError(
-                    f"{name} must be symmetric positive semidefinite, got {M_.tolist()}"
-                )
+        Q1, Q2, R_m = check_weights(Q, Q_delay, R, n, m)
         self.register_buffer("R", R_m)
         self.register_buffer("Rinv", torch.linalg.inv(R_m))
         self.register_buffer("Q1", Q1)
@@ -306,6 +293,7 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
         grad_c = torch.bmm(w_c.unsqueeze(1), Jz_c).squeeze(1)
         grad_a = torch.bmm(w_a.unsqueeze(1), Jz_a).squeeze(1)
         ft = sig(z, 2 * self.b - 1) * self.l1
+        v_ft = finite_time_value(z, ft, 2 * self.b - 1) if self.ft_value else None
         A_a = self.preactivation(Xi, grad_a, ft)
         A_c = self.preactivation(Xi, grad_c, ft)
         tanh_a = torch.tanh(A_a)
@@ -346,8 +334,12 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
                     self.window_table[slot], self.q_buf.values.reshape(M + 1, -1)
                 ).reshape_as(delta_phi)
             z_B = integral * self.kappa + (w_c * delta_phi).sum(-1)
+            dV_ft = None
+            if self.ft_value:  # the finite-time value's share of the window (see 4.)
+                dV_ft = v_ft * self.discount_T - self.ft_value_at(self.gamma_buf.lag(M))
+                z_B = z_B + dV_ft
             if self.basis_opt is not None:
-                self._train_basis(G, self.gamma_buf.lag(M), integral)
+                self._train_basis(G, self.gamma_buf.lag(M), integral, dV_ft)
             replay = None
             if self.replay_size:
                 if (self.count - M) % self.replay_every == 0:
@@ -372,14 +364,26 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
             self.last["z_u"] = z_u
         self.last["u"], self.last["r"], self.last["z"] = u, r, z
         self.last["value"] = (w_c * phi_c).sum(-1)
+        if v_ft is not None:
+            self.last["value"] = self.last["value"] + v_ft
         self.count += 1
         return u
 
-    def _train_basis(self, G_now: Tensor, G_old: Tensor, integral: Tensor) -> None:
+    def ft_value_at(self, G: Tensor) -> Tensor:
+        """``V_ft(z)`` at the ``z`` block of Gamma ``[B, 4n]``, ``[B]``
+        (:func:`~ftadp_torch.control.finite_time_value`)."""
+        z, p = G[:, : self.n], 2 * self.b - 1
+        return finite_time_value(z, sig(z, p) * self.l1, p)
+
+    def _train_basis(
+        self, G_now: Tensor, G_old: Tensor, integral: Tensor, dV_ft: Tensor | None = None
+    ) -> None:
         """One step of the basis optimizer on the batch mean of ``Z_B = z_B^2 / 2`` (51)."""
         with torch.enable_grad():
             dphi = self.critic.features(G_now) * self.discount_T - self.critic.features(G_old)
             z_B = integral * self.kappa + (self.critic.weight.detach() * dphi).sum(-1)
+            if dV_ft is not None:
+                z_B = z_B + dV_ft
             loss = 0.5 * (z_B * z_B).mean()
             self.basis_opt.zero_grad()
             loss.backward()

@@ -59,6 +59,7 @@ class ControllerConfig:
     mode: str = "sliding"
     actor_leak_target: str = "zero"
     probing_correction: bool = True
+    ft_value: bool = False
     n_lkf: int = 10
     Q3: float = 1.0
     learn_critic: bool = True

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from .bases import MLPBasis, PolynomialBasis, RBFBasis
-from .control import preactivation, sig
+from .control import finite_time_value, preactivation, sig
 from .controller import FTADPController
 from .cost import quadratic, saturation_cost
 from .excitation import ProbingNoise
@@ -60,6 +60,7 @@ OPTIONS: dict[str, Callable] = {
     "has_q2": lambda v: True,
     "share_basis": lambda v: True,
     "G_const": lambda v: True,
+    "ft_value": lambda v: True,
 }
 #: the bases whose closed-form products the step takes (exact types: a subclass may
 #: change a formula); a trainable one only without a basis optimizer (then it is fixed)
@@ -138,6 +139,7 @@ class Step(PlantStep):
         #: b < 1: the finite-time term sig(z)^(2b-1) (its exponent from ``hyper``); b = 1
         #: leaves out sig (a bool the graph is specialised on, not b's value)
         self.finite_time = ctrl.b != 1.0
+        self.ft_value = ctrl.ft_value  # the finite-time value in L_hat (FTADPController)
         dtype, device = x.dtype, x.device
         self.nets = []
         for net in (ctrl.critic, ctrl.actor):
@@ -280,6 +282,7 @@ class Step(PlantStep):
                 _, vjp_a, jvp_a = self.features(1, G)
                 A_c = ctrl.preactivation(Xi, vjp_c(w_c), ft)
                 A_a = ctrl.preactivation(Xi, vjp_a(w_a), ft)
+        v_ft = finite_time_value(z, ft, p, robots=ax) if self.ft_value else None
         tanh_c, tanh_a = torch.tanh(A_c), torch.tanh(A_a)
         u_hat = tanh_a * (-eps)
         u = u_hat
@@ -334,6 +337,11 @@ class Step(PlantStep):
             elif self.correct:
                 dphi = dphi - (row.unsqueeze(0) @ q_b.reshape(Mp, -1)).reshape_as(dphi)
             z_B = integral * kappa + _dot(w_c, dphi, rows)
+            if v_ft is not None:  # the finite-time value's share of the window
+                z_old = G_old[:nz] if rows else G_old[:, :nz]
+                ft_old = sig(z_old, p) if self.finite_time else z_old
+                ft_old = ft_old * (c["l1"] if rows else ctrl.l1)
+                z_B = z_B + v_ft * disc - finite_time_value(z_old, ft_old, p, robots=ax)
             sq = _dot(dphi, dphi, rows) if rows else None  # (rows: summed row by row)
             rate = critic_irl_rate(dphi, z_B, alpha_c, robots=ax, sq=sq)
             apply_rate(w_c, rate, active, self.dt_c, ax)
@@ -353,6 +361,8 @@ class Step(PlantStep):
             apply_rate(w_a, actor_rate(g_w, w_a, alpha_a, eta, target), learns, dt, ax)
         if not rows:
             value = (w_c * phi).sum(-1)  # with the updated weights
+        if v_ft is not None:
+            value = value + v_ft
         # ---- the plant over [t_n, t_n + dt] (Simulator.step)
         x_new = self.integrate(n, t, x, u, hx, hf, hist, dim=0 if rows else -1)
         if energy is not None:

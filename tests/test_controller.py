@@ -198,7 +198,8 @@ def _trainable_mlp_run(batch=2, steps=60):
     ctrl.set_basis_optimizer(torch.optim.Adam(basis.parameters(), lr=1e-2))
     captured, real = [], ctrl._train_basis
 
-    def spy(G_now, G_old, integral):
+    def spy(G_now, G_old, integral, dV_ft=None):
+        assert dV_ft is None  # (ft_value off)
         before = [p.detach().clone() for p in basis.parameters()]
         w_c = ctrl.critic.weight.detach().clone()
         real(G_now, G_old, integral)

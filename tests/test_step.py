@@ -144,6 +144,9 @@ CASES = {
     "off-grid-delay-mlp": dict(critic="mlp", delay=0.0017, delay_estimate=0.0004),
     "frozen-critic": dict(critic="rbf", learn_critic=False),
     "frozen-actor": dict(critic="mlp", learn_actor=False),
+    "ft-value": dict(ft_value=True, b=0.75),
+    "ft-value-linear-b1": dict(plant="linear", inputs=("z",), ft_value=True),
+    "ft-value-rbf-sampled": dict(critic="rbf", ft_value=True, b=0.8, mode="sampled"),
 }
 
 
@@ -257,6 +260,11 @@ ROWS_CASES = {
     "probing-no-correction": dict(probing="noise", probing_correction=False),
     "probing-rbf-mlp-sampled": dict(critic="rbf", actor="mlp", probing="noise", mode="sampled"),
     "probing-two-shards": dict(batch=4, probing="noise", shards=2),
+    "ft-value": dict(ft_value=True, b=0.75),
+    "ft-value-mlp-linear-b1": dict(plant="linear-delayed", critic="mlp", ft_value=True),
+    "ft-value-probing-no-correction": dict(
+        critic="rbf", actor="quadratic", ft_value=True, probing="noise", probing_correction=False
+    ),
 }
 
 

@@ -17,6 +17,7 @@ eta: 0.0              # actor leakage, 1/s
 mode: sliding         # sliding (law every dt) | sampled (once per window)
 actor_leak_target: zero   # zero (paper) | critic
 probing_correction: true  # the noise term of the IRL residual (see FTADPController)
+ft_value: false       # true: the finite-time term's value l1 |z|^(2b)/(2b) is part of the critic's L_hat and its residual (63), so (62) is greedy for the value the critic learns (beyond the paper)
 n_lkf: 10             # pieces of the Lyapunov-Krasovskii functional (70)
 Q3: 1.0
 learn_critic: ${learning}
