@@ -200,13 +200,15 @@ def compute_metrics(
 
 def judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
     """The run's status after its figures: ``unstable`` where the error of a robot that
-    did not diverge grew (its maximum over the last tenth of the run above ten times that
-    over the first tenth and above 1), ``critic_indefinite`` where a check of SPEC section
-    9 learned a value that is not positive definite (the optimum's is)."""
+    did not diverge grew (its maximum over the last tenth of the run above ten times its
+    initial error and above 1: a run that oscillates at a hundred times its initial error
+    from its first second on grew too, though not within the run),
+    ``critic_indefinite`` where a check of SPEC section 9 learned a value that is not
+    positive definite (the optimum's is)."""
     err = torch.from_numpy(rec.numpy()["err"]).to(torch.float64)
     K = err.shape[0]
     if K >= 10:
-        head = err[: max(1, K // 10)].amax(0)
+        head = err[0]
         tail = err[K - max(1, K // 10) :].amax(0)
         fin = torch.isfinite(tail)
         gone = metrics.get("per_robot", {}).get("diverged_at")

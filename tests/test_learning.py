@@ -152,6 +152,12 @@ def test_a_growing_state_is_not_ok():
     rec = lambda e: SimpleNamespace(numpy=lambda: {"err": e})  # noqa: E731
     assert judge(None, {}, rec(grows), "ok") == "unstable"
     assert judge(None, {}, rec(settles), "ok") == "ok"
+    # large from the first tenth on (no growth within the run), a hundred times the start
+    big = np.concatenate(([1.3], 300 + 80 * np.sin(t[1:])))[:, None]
+    assert judge(None, {}, rec(big), "ok") == "unstable"
+    # an overshoot to three times the initial error that settles is not
+    over = (1.3 + 3 * np.sin(t) * np.exp(-t))[:, None]
+    assert judge(None, {}, rec(over), "ok") == "ok"
     # a NaN (a diverged robot, out of the means already) is not judged here
     assert judge(None, {}, rec(np.full((101, 1), np.nan)), "ok") == "ok"
     # a SPEC section 9 check whose learned value is indefinite
