@@ -1,6 +1,6 @@
-"""The command lines over :func:`~ftadp_torch.train.train`: ``ftadp-train`` and
-``ftadp-optimum``, thin ``@hydra.main`` wrappers on the configs shipped in the package
-(``pkg://ftadp_torch.conf``).
+"""The command lines over :func:`~ftadp_torch.train.train`: ``ftadp-train``,
+``ftadp-optimum`` and ``ftadp-class-optimum``, thin ``@hydra.main`` wrappers on the
+configs shipped in the package (``pkg://ftadp_torch.conf``).
 
 Exit codes: 2 a bad value (one line naming the key) or a missing optional package (one
 line naming the extra), 3 a run whose every robot diverged.  In a multirun (``-m``) a
@@ -166,6 +166,44 @@ def optimum_main() -> None:
         save_npz(run_dir / "optimum.npz", t=sol.t, x=sol.x, u=sol.u)
         print(json.dumps(out, indent=1))
         return sol.cost
+
+    _main()
+
+
+def class_optimum_main() -> None:
+    """``ftadp-class-optimum [overrides]``: the lowest cost of the actor's policy class on
+    the run that ``ftadp-train`` with the same overrides would make
+    (:mod:`ftadp_torch.class_optimum`, settings ``trainer.class_optimum``), printed and
+    written to ``class_optimum.json`` in the run directory."""
+    import hydra
+
+    from .class_optimum import search
+    from .config import validate
+    from .train import run_dir_of
+
+    @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
+    def _main(cfg: DictConfig) -> float:
+        try:
+            cfg = validate(cfg)
+            co = cfg.trainer.class_optimum
+            res = search(
+                cfg,
+                population=co.population,
+                generations=co.generations,
+                elite=co.elite,
+                scale=co.scale,
+                seed=co.seed,
+                progress=bool(cfg.trainer.progress),
+            )
+        except ConfigError as e:
+            print(str(e), file=sys.stderr)
+            raise SystemExit(2) from None
+        out = res.summary()
+        run_dir = run_dir_of(cfg)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_json(run_dir / "class_optimum.json", out)
+        print(json.dumps({k: v for k, v in out.items() if k != "weights"}, indent=1))
+        return res.cost
 
     _main()
 

@@ -203,6 +203,13 @@ def validate(
     _num("trainer.optimum.h", t.optimum.h, dt, None)
     if t.optimum.enabled and not t.optimum.starts:
         raise ConfigError("trainer.optimum.starts", [], "must list at least one guess gain")
+    co = t.class_optimum
+    pop = co.population
+    if isinstance(pop, bool) or not isinstance(pop, int) or pop < 2:
+        raise ConfigError("trainer.class_optimum.population", pop, "must be an integer >= 2")
+    _num("trainer.class_optimum.elite", co.elite, 1, pop - 1)
+    _num("trainer.class_optimum.generations", co.generations, 1)
+    _num("trainer.class_optimum.scale", co.scale, 0, None, lo_open=True)
     if state_dim is not None and t.x0 is not None and len(t.x0) != state_dim:
         raise ConfigError(
             "trainer.x0", list(t.x0), f"must have {state_dim} values (the plant's state)"

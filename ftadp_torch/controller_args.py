@@ -78,11 +78,11 @@ def check_ft_value(ft_value: bool, replay_size: int, probing, probing_correction
         return
     if replay_size:
         raise ValueError(
-            "ft_value=True is not implemented with replay (the stack's targets hold no "
+            "ft_value (true) is not implemented with replay (the stack's targets hold no "
             "finite-time value); set replay_size=0"
         )
     if probing is not None and probing.amplitude > 0 and probing_correction:
         raise ValueError(
-            "ft_value=True is not implemented with the probing correction (its regressor "
+            "ft_value (true) is not implemented with the probing correction (its regressor "
             "has no finite-time term); set probing_correction=False or probing off"
         )

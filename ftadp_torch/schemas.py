@@ -138,6 +138,15 @@ class OptimumConfig:
 
 
 @dataclass
+class ClassOptimumConfig:  # ftadp-class-optimum: the cross-entropy search of the actor's weights
+    population: int = 128  # weight vectors per generation (the robots of one batch)
+    generations: int = 15
+    elite: int = 16  # the cheapest, whose mean and spread the next generation is drawn from
+    scale: float = 0.3  # first spread, relative to max(|w|, 1) of each initial weight
+    seed: int = 0
+
+
+@dataclass
 class TrainerConfig:
     t_final: float = 15.0  # s
     dt: float = 1e-3  # s
@@ -168,6 +177,7 @@ class TrainerConfig:
     objective: str = "cost"  # the metric a sweep's task returns (OBJECTIVES)
     value_check: ValueCheckConfig = field(default_factory=ValueCheckConfig)
     optimum: OptimumConfig = field(default_factory=OptimumConfig)
+    class_optimum: ClassOptimumConfig = field(default_factory=ClassOptimumConfig)
 
 
 @dataclass

@@ -108,7 +108,7 @@ def test_the_residual_vanishes_at_the_riccati_value_less_the_finite_time_value()
 
 
 def test_ft_value_names_what_it_does_not_implement():
-    with pytest.raises(ValueError, match="ft_value=True is not implemented with replay"):
+    with pytest.raises(ValueError, match=r"ft_value \(true\) is not implemented with replay"):
         _linear(0.01, True, replay_size=10)
     noise = ProbingNoise(amplitude=1.0, seed=0)
     with pytest.raises(ValueError, match="probing correction"):

@@ -159,10 +159,13 @@ def test_slurm_launcher_config_composes():
         ("controller.replay.keep=newest", "controller.replay.keep"),
         ("controller.n_lkf=0", "controller.n_lkf"),
         ("controller.window=0.0015", "controller.window"),
+        ("controller.ft_value=true controller.replay.size=5", "controller.ft_value"),
+        ("trainer.class_optimum.elite=128", "trainer.class_optimum.elite"),
+        ("trainer.class_optimum.population=1", "trainer.class_optimum.population"),
     ],
 )
 def test_bad_value_is_one_line_exit_2(tmp_path, override, key):
-    proc = ftadp_train(tmp_path / "bad", override, "trainer.t_final=0.1", check=False)
+    proc = ftadp_train(tmp_path / "bad", *override.split(), "trainer.t_final=0.1", check=False)
     assert proc.returncode == 2, proc.stderr
     lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and key in lines[0], proc.stderr

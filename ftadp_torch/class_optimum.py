@@ -1,0 +1,184 @@
+r"""The best cost that the ADP's policy class reaches on a run: a yardstick between the
+learned cost and ``J*``.
+
+The control (62) with the actor's weights held constant, ``u = -eps tanh(Xi (grad_z
+w_a^T phi(Gamma) + l1 sig(z)^{2b-1}))``, is a family of policies indexed by ``w_a``.
+The lowest realised cost (8)-(9) of that family from the run's initial state,
+
+.. math:: J_{class} = \min_{w_a} J(w_a) \ge J^*,
+
+splits the gap of a learning run, ``cost - J*``, into the share that no learning law of
+this basis can close (``J_class - J*``: the basis, the finite-time term, the saturation)
+and the share that the laws leave (``cost - J_class``).
+
+It is found by the cross-entropy method (Rubinstein and Kroese 2004; the policy search
+of Mannor, Rubinstein and Gat 2003), a direct search that needs only costs: each
+generation draws ``population`` weight vectors from a Gaussian, runs them as the robots
+of one batch (learning off, the run's fused or compiled loop, one compilation for every
+generation), and refits the Gaussian's mean and per-weight spread to the ``elite``
+cheapest.  Only the weights that can move the control are searched: those of the
+features whose input-weighted gradient ``Xi J_z`` is not identically zero (checked at
+random Gammas); the others stay at their initial values.  The first candidate of each
+generation is the current mean, so the search's own starting cost is measured, equal
+to the run's ``cost`` with learning off.  It is a search, not a proof: ``J_class`` is an upper bound
+of the class's true minimum (a better point may lie elsewhere).  An extension beyond
+the paper, which reports no such figure.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .config import ConfigError, is_adp
+
+#: the share of the elite's spread in the next generation's (the rest is the last
+#: spread's): the plain method (1) collapses on a narrow valley before reaching its floor
+#: (the linear plant of the tests stalled 16 % above the optimum); a smoothed spread is the
+#: usual remedy (Rubinstein and Kroese, section 4.7)
+SMOOTH = 0.5
+
+
+@dataclass
+class ClassOptimum:
+    """The search's result: ``cost`` the lowest cost found, ``weights`` its actor
+    weights ``[l]``, ``initial_cost`` the cost of the run's own initial weights,
+    ``history`` the best cost after each generation, ``searched`` the indices of the
+    weights searched."""
+
+    cost: float
+    weights: list[float]
+    initial_cost: float
+    history: list[float] = field(default_factory=list)
+    searched: list[int] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        return {
+            "class_optimum": self.cost,
+            "initial_cost": self.initial_cost,
+            "history": self.history,
+            "searched_features": self.searched,
+            "weights": self.weights,
+        }
+
+
+def search_config(cfg: DictConfig, population: int) -> DictConfig:
+    """The run's config as the search runs it: ``population`` robots from ``trainer.x0``
+    (no spread), learning, probing and replay off, one episode."""
+    if not is_adp(cfg):
+        target = cfg.controller.get("_target_")
+        raise ConfigError("controller", target, "the search needs the FT-ADP controller")
+    c = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    t, ctl = c.trainer, c.controller
+    t.batch_size, t.x0_spread, t.episodes, t.resume = int(population), 0.0, 1, None
+    ctl.learn_critic = ctl.learn_actor = False
+    ctl.probing.amplitude = 0.0
+    ctl.replay.size = 0
+    return c
+
+
+def acting_features(ctrl, samples: int = 64) -> torch.Tensor:
+    """Indices of the actor's features whose gradient moves the control: ``Xi J_z`` (the
+    input-weighted ``z`` Jacobian of (62), the nominal input matrix at the origin) is not
+    zero at ``samples`` random Gammas ``N(0, 1)^{4n}`` (seeded).  A feature of an
+    unactuated direction (the linear plant's ``x_1^2``) cannot change the input."""
+    w = ctrl.actor.weight
+    gen = torch.Generator().manual_seed(0)
+    G = torch.randn(samples, 4 * ctrl.n, generator=gen, dtype=torch.float64)
+    G = G.to(dtype=w.dtype, device=w.device)
+    _, J = ctrl.actor.features_and_jacobian(G)
+    Jz = ctrl.actor.z_jacobian(J)  # [samples, l, n]
+    x = torch.zeros(1, ctrl.n, dtype=w.dtype, device=w.device)
+    Xi = ctrl._xi(ctrl.nominal.input_matrix(0.0, x))[0]  # [m, n]
+    moves = torch.einsum("mn,sln->slm", Xi, Jz).abs().sum((0, 2))
+    return (moves > 1e-12 * moves.max()).nonzero().flatten().cpu()
+
+
+def search(
+    cfg: DictConfig,
+    population: int = 128,
+    generations: int = 15,
+    elite: int = 16,
+    scale: float = 0.3,
+    seed: int = 0,
+    progress: bool = False,
+) -> ClassOptimum:
+    """The cross-entropy search of the module docstring on the (validated) run config
+    ``cfg``.  ``scale``: the first generation's spread of each searched weight, relative
+    to ``max(|w|, 1)`` of its initial value; then the elite's own spread."""
+    from .build import build
+    from .fused import FusedLoop
+    from .toolchain import compiler_missing
+
+    if not (population >= 2 and 1 <= elite < population and generations >= 1 and scale > 0):
+        raise ConfigError(
+            "class_optimum",
+            dict(population=population, elite=elite, generations=generations, scale=scale),
+            "needs population >= 2, 1 <= elite < population, generations >= 1, scale > 0",
+        )
+    run = build(search_config(cfg, population))
+    sim, ctrl = run.sim, run.controller
+    why = FusedLoop.supports(sim)
+    if why:
+        raise ConfigError("controller", None, f"the search runs on the fused loop: {why}")
+    device = sim.x.device
+    want = cfg.trainer.backend
+    compiled = want in ("auto", "compiled") and compiler_missing(device.type) is None
+    if want == "compiled" and not compiled:
+        raise ConfigError("trainer.backend", want, compiler_missing(device.type))
+    loop = FusedLoop(sim, compile=compiled, call_steps=run.steps)
+    w = ctrl.actor.weight
+    w0 = w[0].detach().clone()
+    act = acting_features(ctrl).to(device)
+    mean = w0[act].clone()
+    spread = mean.abs().clamp(min=1.0) * scale
+    gen = torch.Generator(device=device).manual_seed(int(seed))
+    acc = torch.zeros(2, population, dtype=w.dtype, device=device)
+    max_u = torch.zeros(population, dtype=w.dtype, device=device)
+
+    def costs(W: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            w.copy_(W)
+            loop.restart(run.x0)
+            acc.zero_()
+            loop.advance(run.steps, acc, max_u)
+            c = acc[1].double().cpu()
+        return torch.where(torch.isfinite(c), c, torch.full_like(c, math.inf))
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=generations, desc="class optimum", unit="gen")
+    best, best_w, history, initial = math.inf, w0, [], math.nan
+    for g in range(generations):
+        W = w0.expand(population, -1).clone()
+        noise = torch.randn(population, act.numel(), generator=gen, dtype=W.dtype, device=device)
+        noise[0] = 0.0  # the current mean itself
+        W[:, act] = mean + noise * spread
+        c = costs(W)
+        if g == 0:
+            initial = float(c[0])
+        order = torch.argsort(c)
+        if float(c[order[0]]) < best:
+            best, best_w = float(c[order[0]]), W[int(order[0])].clone()
+        top = W[order[:elite].to(device)][:, act]
+        mean = top.mean(0)
+        fit = top.std(0) if elite > 1 else spread / 2
+        spread = (SMOOTH * fit + (1 - SMOOTH) * spread).clamp(min=1e-12)
+        history.append(best)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(best=f"{best:.6g}")
+    if bar is not None:
+        bar.close()
+    return ClassOptimum(
+        cost=best,
+        weights=best_w.double().cpu().tolist(),
+        initial_cost=initial,
+        history=history,
+        searched=act.cpu().tolist(),
+    )
