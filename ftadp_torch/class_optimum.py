@@ -65,15 +65,17 @@ class ClassOptimum:
         }
 
 
-def search_config(cfg: DictConfig, population: int) -> DictConfig:
-    """The run's config as the search runs it: ``population`` robots from ``trainer.x0``
-    (no spread), learning, probing and replay off, one episode."""
+def search_config(cfg: DictConfig, population: int, x0: list | None = None) -> DictConfig:
+    """The run's config as the search runs it: ``population`` robots from ``x0`` (default
+    ``trainer.x0``; no spread), learning, probing and replay off, one episode."""
     if not is_adp(cfg):
         target = cfg.controller.get("_target_")
         raise ConfigError("controller", target, "the search needs the FT-ADP controller")
     c = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     t, ctl = c.trainer, c.controller
     t.batch_size, t.x0_spread, t.episodes, t.resume = int(population), 0.0, 1, None
+    if x0 is not None:
+        t.x0 = [float(v) for v in x0]
     ctl.learn_critic = ctl.learn_actor = False
     ctl.probing.amplitude = 0.0
     ctl.replay.size = 0
@@ -105,6 +107,7 @@ def search(
     scale: float = 0.3,
     seed: int = 0,
     progress: bool = False,
+    x0: list | None = None,
 ) -> ClassOptimum:
     """The cross-entropy search of the module docstring on the (validated) run config
     ``cfg``.  ``scale``: the first generation's spread of each searched weight, relative
@@ -119,7 +122,7 @@ def search(
             dict(population=population, elite=elite, generations=generations, scale=scale),
             "needs population >= 2, 1 <= elite < population, generations >= 1, scale > 0",
         )
-    run = build(search_config(cfg, population))
+    run = build(search_config(cfg, population, x0))
     sim, ctrl = run.sim, run.controller
     why = FusedLoop.supports(sim)
     if why:
@@ -182,3 +185,24 @@ def search(
         history=history,
         searched=act.cpu().tolist(),
     )
+
+
+def class_metrics(cfg: DictConfig, x0: list, metrics: dict) -> dict:
+    """``class_optimum`` (the search's cost from robot 0's initial state ``x0``, settings
+    ``trainer.class_optimum``) and ``class_gap`` ``(cost - J_class) / J_class`` of robot 0,
+    where ``trainer.class_optimum.enabled`` and the run has a cost; else ``{}``."""
+    co = cfg.trainer.class_optimum
+    if not co.enabled or not is_adp(cfg) or metrics.get("cost") is None:
+        return {}
+    res = search(
+        cfg,
+        population=co.population,
+        generations=co.generations,
+        elite=co.elite,
+        scale=co.scale,
+        seed=co.seed,
+        x0=x0,
+    )
+    cost0 = metrics["per_robot"]["cost"][0]
+    gap = None if cost0 is None or not math.isfinite(res.cost) else (cost0 - res.cost) / res.cost
+    return {"class_optimum": res.cost, "class_gap": gap, "class_search": res.summary()}

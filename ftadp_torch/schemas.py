@@ -139,6 +139,7 @@ class OptimumConfig:
 
 @dataclass
 class ClassOptimumConfig:  # ftadp-class-optimum: the cross-entropy search of the actor's weights
+    enabled: bool = False  # also after each run: metrics class_optimum, class_gap
     population: int = 128  # weight vectors per generation (the robots of one batch)
     generations: int = 15
     elite: int = 16  # the cheapest, whose mean and spread the next generation is drawn from

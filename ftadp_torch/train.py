@@ -18,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 from . import metrics as M
 from .build import build
 from .checkpoints import CHECKPOINT, check_resumable, restore_checkpoint, save_checkpoint
+from .class_optimum import class_metrics
 from .config import ConfigError, validate
 from .controller import FTADPController
 from .episodes import mean_cost, next_episode
@@ -252,6 +253,7 @@ def _train(cfg: DictConfig) -> dict:
     if status in ("ok", "partially_diverged"):
         metrics.update(value_check(cfg, ctrl, build, fused, rec))
         metrics.update(optimum_metrics(cfg, run, metrics))
+        metrics.update(class_metrics(cfg, run.x0[0].tolist(), metrics))
         metrics["status"] = status = judge(cfg, metrics, rec, status)
     if episodes > 1:  # the learning curve: each episode's mean cost, the last one's too
         metrics["episode_cost"] = episode_cost + [metrics.get("cost")]

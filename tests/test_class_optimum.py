@@ -86,6 +86,13 @@ def test_the_search_starts_at_the_run_cost(tmp_path):
     assert got["initial_cost"] == pytest.approx(want, rel=1e-12)
     assert got["class_optimum"] <= got["initial_cost"]
     assert len(got["history"]) == 2 and len(got["weights"]) == 3
+    # the same search after a run (trainer.class_optimum.enabled): its cost and the gap
+    again = tmp_path / "again"
+    ftadp_train(again, *LINEAR, "learning=false", "trainer.class_optimum.enabled=true",
+                *(f"trainer.class_optimum.{s}" for s in sizes))  # fmt: skip
+    m = json.loads((again / "metrics.json").read_text())
+    assert m["class_optimum"] == got["class_optimum"]
+    assert m["class_gap"] == pytest.approx((want - got["class_optimum"]) / got["class_optimum"])
 
 
 def test_the_search_names_a_bad_setting():

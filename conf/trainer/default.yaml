@@ -34,6 +34,7 @@ optimum:              # J*, the numerical optimum of the run (CasADi, pip instal
   h: 0.01             # s, the interval of the piecewise-constant input
   starts: [0.0, 5.0, 50.0]  # gains of the initial guesses (the best solution is kept)
 class_optimum:        # ftadp-class-optimum: the lowest cost of the actor's policy class, by a cross-entropy search
+  enabled: false      # also after each run of the ADP: metrics class_optimum, class_gap
   population: 128     # weight vectors per generation (the robots of one batch)
   generations: 15
   elite: 16           # the cheapest, whose mean and per-weight spread draw the next generation
