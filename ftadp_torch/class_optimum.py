@@ -187,22 +187,28 @@ def search(
     )
 
 
-def class_metrics(cfg: DictConfig, x0: list, metrics: dict) -> dict:
-    """``class_optimum`` (the search's cost from robot 0's initial state ``x0``, settings
-    ``trainer.class_optimum``) and ``class_gap`` ``(cost - J_class) / J_class`` of robot 0,
-    where ``trainer.class_optimum.enabled`` and the run has a cost; else ``{}``."""
+def search_run(cfg: DictConfig, x0: list | None = None, progress: bool = False) -> ClassOptimum:
+    """:func:`search` with the run config's own settings, ``trainer.class_optimum``."""
     co = cfg.trainer.class_optimum
-    if not co.enabled or not is_adp(cfg) or metrics.get("cost") is None:
-        return {}
-    res = search(
+    return search(
         cfg,
         population=co.population,
         generations=co.generations,
         elite=co.elite,
         scale=co.scale,
         seed=co.seed,
+        progress=progress,
         x0=x0,
     )
+
+
+def class_metrics(cfg: DictConfig, x0: list, metrics: dict) -> dict:
+    """``class_optimum`` (the search's cost from robot 0's initial state ``x0``, settings
+    ``trainer.class_optimum``) and ``class_gap`` ``(cost - J_class) / J_class`` of robot 0,
+    where ``trainer.class_optimum.enabled`` and the run has a cost; else ``{}``."""
+    if not cfg.trainer.class_optimum.enabled or not is_adp(cfg) or metrics.get("cost") is None:
+        return {}
+    res = search_run(cfg, x0=x0)
     cost0 = metrics["per_robot"]["cost"][0]
     gap = None if cost0 is None or not math.isfinite(res.cost) else (cost0 - res.cost) / res.cost
     return {"class_optimum": res.cost, "class_gap": gap, "class_search": res.summary()}

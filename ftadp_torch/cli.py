@@ -177,7 +177,7 @@ def class_optimum_main() -> None:
     written to ``class_optimum.json`` in the run directory."""
     import hydra
 
-    from .class_optimum import search
+    from .class_optimum import search_run
     from .config import validate
     from .train import run_dir_of
 
@@ -185,16 +185,7 @@ def class_optimum_main() -> None:
     def _main(cfg: DictConfig) -> float:
         try:
             cfg = validate(cfg)
-            co = cfg.trainer.class_optimum
-            res = search(
-                cfg,
-                population=co.population,
-                generations=co.generations,
-                elite=co.elite,
-                scale=co.scale,
-                seed=co.seed,
-                progress=bool(cfg.trainer.progress),
-            )
+            res = search_run(cfg, progress=bool(cfg.trainer.progress))
         except ConfigError as e:
             print(str(e), file=sys.stderr)
             raise SystemExit(2) from None

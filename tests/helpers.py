@@ -10,7 +10,16 @@ from ftadp_torch.bases import PolynomialBasis
 from ftadp_torch.bench import CFG
 from ftadp_torch.controller import FTADPController, ProbingNoise
 from ftadp_torch.networks import Actor, Critic
-from ftadp_torch.systems import SinusoidReference, WheeledMobileRobot
+from ftadp_torch.systems import (
+    ConstantReference,
+    LinearSystem,
+    SinusoidReference,
+    WheeledMobileRobot,
+)
+
+#: the linear plant of SPEC section 9's LQR check, ``x' = A x + B u``
+LQR_A = [[0.0, 1.0], [-1.0, -2.0]]
+LQR_B = [[0.0], [1.0]]
 
 
 def wmr_controller(batch=1, seed=0, delay=0.5, **kw):
@@ -25,6 +34,37 @@ def wmr_controller(batch=1, seed=0, delay=0.5, **kw):
         WheeledMobileRobot(delay=delay), SinusoidReference(), critic, actor, **args
     )
     return plant, ctrl
+
+
+def linear_controller(dt: float, seed: int = 0, **kw):
+    """``(plant, controller)`` of the LQR check: the linear plant, regulation, a quadratic
+    basis on z, b = 1, eps = 100 (the penalty (9) is ``u^T R u`` to O(u^2 / eps^2)),
+    chi = 0, kappa = 1, T = 0.5 s, no delay; ``kw`` sets the rest (rates, l1, probing)."""
+    plant = LinearSystem(LQR_A, LQR_B)
+    basis = PolynomialBasis(2, 2)
+    critic = Critic(basis, 2, inputs=("z",), seed=seed)
+    actor = Actor(basis, 2, inputs=("z",), seed=seed + 100)
+    args = dict(eps=100.0, b=1.0, l1=0.0, chi=0.0, kappa=1.0, window=0.5, delay_estimate=0.0)
+    args.update(kw)
+    ctrl = FTADPController(plant, ConstantReference([0.0, 0.0]), critic, actor, dt=dt, **args)
+    return plant, ctrl
+
+
+def window_residual(plant, ctrl, dt: float, x0, t_end: float, t_skip: float = 0.0) -> float:
+    """``sum |z_B| / sum (window reward)`` of (63) over a run of ``t_end`` s from the
+    constant history ``x0 [1, n]`` with the controller as it is, the steps from
+    ``t_skip`` on (each step once the window has filled)."""
+    from ftadp_torch.sim import Simulator
+
+    sim = Simulator(plant, dt, history=torch.as_tensor(x0), controller=ctrl)
+    residual, reward = 0.0, 0.0
+    for k in range(round(t_end / dt)):
+        sim.step()
+        if k >= round(t_skip / dt) and "z_B" in ctrl.last:
+            slot = (ctrl.r_buf.count - 1) % (ctrl.window_steps + 1)
+            reward += (ctrl.window_table[slot] @ ctrl.r_buf.values[..., 0]).item()
+            residual += ctrl.last["z_B"].abs().item()
+    return residual / reward
 
 
 def noise(amplitude=1.0, decay=None, seed=0):

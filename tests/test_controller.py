@@ -3,15 +3,13 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import wmr_controller
+from helpers import LQR_A, LQR_B, linear_controller, window_residual, wmr_controller
 from scipy.linalg import solve_continuous_are
 
-from ftadp_torch.bases import PolynomialBasis
-from ftadp_torch.controller import FTADPController, ProbingNoise, sig
+from ftadp_torch.controller import ProbingNoise, sig
 from ftadp_torch.cost import saturation_cost
-from ftadp_torch.networks import Actor, Critic
+from ftadp_torch.networks import Critic
 from ftadp_torch.sim import Simulator, simulate
-from ftadp_torch.systems import ConstantReference, LinearSystem
 
 
 def test_sig_finite_at_zero():
@@ -101,33 +99,17 @@ def test_residual_and_window_bookkeeping_by_hand():
 def lqr_setup(
     alpha_c=500.0, alpha_a=20.0, amplitude=2.0, decay=30.0, seed=0, dt=0.01, correction=True
 ):
-    A = np.array([[0.0, 1.0], [-1.0, -2.0]])
-    Bm = np.array([[0.0], [1.0]])
-    plant = LinearSystem(A, Bm)
-    basis = PolynomialBasis(2, 2)
-    critic = Critic(basis, 2, inputs=("z",), seed=seed)
-    actor = Actor(basis, 2, inputs=("z",), seed=seed + 100)
-    ctrl = FTADPController(
-        plant,
-        ConstantReference([0.0, 0.0]),
-        critic,
-        actor,
-        dt=dt,
-        eps=100.0,
-        b=1.0,
-        l1=0.0,
-        chi=0.0,
-        kappa=1.0,
-        window=0.5,
+    plant, ctrl = linear_controller(
+        dt,
+        seed,
         alpha_c=alpha_c,
         alpha_a=alpha_a,
         eta=1.0,
         actor_leak_target="critic",
-        delay_estimate=0.0,
         probing_correction=correction,
         probing=ProbingNoise(amplitude=amplitude, decay=decay, seed=seed),
     )
-    P = solve_continuous_are(A, Bm, np.eye(2), np.eye(1))
+    P = solve_continuous_are(np.array(LQR_A), np.array(LQR_B), np.eye(2), np.eye(1))
     return plant, ctrl, torch.tensor([P[0, 0], 2 * P[0, 1], P[1, 1]])
 
 
@@ -138,15 +120,7 @@ def mean_relative_residual(dt, correction):
     )
     ctrl.critic.weight.data[:] = w_star
     ctrl.actor.weight.data[:] = w_star
-    sim = Simulator(plant, dt, history=torch.tensor([[1.0, -1.0]]), controller=ctrl)
-    residual, reward = 0.0, 0.0
-    for k in range(round(15 / dt)):
-        sim.step()
-        if k >= round(2 / dt):
-            slot = (ctrl.r_buf.count - 1) % (ctrl.window_steps + 1)
-            reward += (ctrl.window_table[slot] @ ctrl.r_buf.values[..., 0]).item()
-            residual += ctrl.last["z_B"].abs().item()
-    return residual / reward
+    return window_residual(plant, ctrl, dt, [[1.0, -1.0]], 15.0, t_skip=2.0)
 
 
 def test_probing_correction_leaves_the_true_value_unbiased():

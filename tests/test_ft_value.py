@@ -4,14 +4,11 @@ control (62) is greedy for the value the critic evaluates (FTADPController, item
 import numpy as np
 import pytest
 import torch
+from helpers import LQR_A, LQR_B, linear_controller, window_residual
 from scipy.linalg import solve_continuous_are
 
-from ftadp_torch.bases import PolynomialBasis
 from ftadp_torch.control import finite_time_value, sig
-from ftadp_torch.controller import FTADPController, ProbingNoise
-from ftadp_torch.networks import Actor, Critic
-from ftadp_torch.sim import Simulator
-from ftadp_torch.systems import ConstantReference, LinearSystem
+from ftadp_torch.controller import ProbingNoise
 
 
 @pytest.mark.parametrize("b", [0.6, 0.75, 1.0])
@@ -34,37 +31,14 @@ def test_finite_time_value_is_the_potential_of_the_finite_time_term(b):
     assert float(finite_time_value(zero, sig(zero, p) * l1, p)) == 0.0
 
 
-A = np.array([[0.0, 1.0], [-1.0, -2.0]])
-BM = np.array([[0.0], [1.0]])
+A, BM = np.array(LQR_A), np.array(LQR_B)
 L1 = 0.6
 
 
 def _linear(dt: float, ft_value: bool, **kw):
-    """The linear plant with the finite-time term at b = 1 (``l1 z``), eps large (the
-    penalty (9) is ``u^T R u`` to O(u^2 / eps^2)), chi = 0, kappa = 1, learning off."""
-    plant = LinearSystem(A, BM)
-    basis = PolynomialBasis(2, 2)
-    critic = Critic(basis, 2, inputs=("z",), seed=0)
-    actor = Actor(basis, 2, inputs=("z",), seed=1)
-    ctrl = FTADPController(
-        plant,
-        ConstantReference([0.0, 0.0]),
-        critic,
-        actor,
-        dt=dt,
-        eps=100.0,
-        b=1.0,
-        l1=L1,
-        chi=0.0,
-        kappa=1.0,
-        window=0.5,
-        alpha_c=0.0,
-        alpha_a=0.0,
-        delay_estimate=0.0,
-        ft_value=ft_value,
-        **kw,
-    )
-    return plant, ctrl
+    """The LQR check's plant and controller with the finite-time term at b = 1 (``l1 z``),
+    learning off."""
+    return linear_controller(dt, alpha_c=0.0, alpha_a=0.0, l1=L1, ft_value=ft_value, **kw)
 
 
 def _relative_residual(dt: float, ft_value: bool) -> float:
@@ -76,31 +50,27 @@ def _relative_residual(dt: float, ft_value: bool) -> float:
     w = torch.tensor([P[0, 0] - L1 / 2, 2 * P[0, 1], P[1, 1] - L1 / 2])
     ctrl.critic.weight.data[:] = w
     ctrl.actor.weight.data[:] = w
-    sim = Simulator(plant, dt, history=torch.tensor([[1.0, -1.0]]), controller=ctrl)
-    residual, reward = 0.0, 0.0
-    for _ in range(round(8 / dt)):
-        sim.step()
-        if "z_B" in ctrl.last:
-            slot = (ctrl.r_buf.count - 1) % (ctrl.window_steps + 1)
-            reward += (ctrl.window_table[slot] @ ctrl.r_buf.values[..., 0]).item()
-            residual += ctrl.last["z_B"].abs().item()
+    # from off the line x_1 = -x_2 (an eigenvector of A on which the LQR input is zero)
+    ratio = window_residual(plant, ctrl, dt, [[1.0, 0.5]], 8.0)
     # the critic's value is w^T phi + l1 |z|^2 / 2 = z^T P z where ft_value holds
-    z = ctrl.last["z"]  # the step's error, before its plant step
+    z = ctrl.last["z"]  # the last step's error, before its plant step
     want = (z @ torch.tensor(P) * z).sum(-1)
-    got = ctrl.last["value"]
-    return residual / reward, float((got - want).abs() / want.abs())
+    return ratio, float((ctrl.last["value"] - want).abs() / want.abs())
 
 
 def test_the_residual_vanishes_at_the_riccati_value_less_the_finite_time_value():
     """With ``ft_value`` the IRL residual (63) of ``L_w = z^T P z - l1 |z|^2 / 2`` (P the
-    CARE solution) vanishes up to the discretisation's error, of second order in dt here
-    (no probing noise: halving dt quarters it), and ``L_hat`` is ``z^T P z``. Without it the same
-    weights leave the residual of the missing ``l1 |z|^2 / 2``, a fraction of the reward
+    CARE solution) vanishes up to the discretisation's error, first order in dt (the
+    input is held over each step: halving dt halves it; its size, about ``lambda dt / 2``
+    with the closed loop's rates ``lambda`` of 1-2 /s, bounds it by 1e-2 at dt = 0.01;
+    measured 6.5e-4), and
+    ``L_hat`` is ``z^T P z``. Without it
+    the same weights leave the residual of the missing ``l1 |z|^2 / 2``, a fraction of the reward
     itself (``l1 / 2`` against P's entries of 0.4-1.1)."""
     coarse, v_coarse = _relative_residual(0.01, True)
     fine, _ = _relative_residual(0.005, True)
-    assert coarse < 1e-3, coarse
-    assert 0.2 < fine / coarse < 0.3, (coarse, fine)
+    assert coarse < 1e-2, coarse
+    assert 0.4 < fine / coarse < 0.6, (coarse, fine)
     assert v_coarse < 1e-12, v_coarse  # the value the critic reports
     paper, v_paper = _relative_residual(0.01, False)
     assert paper > 0.2, paper
