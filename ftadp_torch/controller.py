@@ -68,16 +68,17 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
        ``Delta_phi <- Delta_phi - int e^{-chi(tau - t + T)} (dphi_c/dz) G_hat e dtau``.
        Then ``z_B = 0`` holds exactly for the value of the actor's policy (the Lyapunov
        equation of u_hat), so the excitation biases nothing; with ``e = 0`` it is (63).
-    5. The input error (66) ``z_u = u_hat - u_1``, ``u_1 = -eps tanh(A(w_c))`` (61), and
-       the actor law (68).
        ``ft_value=True`` (an extension beyond the paper): the critic's value is
        ``L_hat = w_c^T phi + V_ft(z)`` with ``V_ft`` the value whose gradient the
        finite-time term is (:func:`~ftadp_torch.control.finite_time_value`), and the
        residual gains ``e^{-chi T} V_ft(z(t)) - V_ft(z(t - T))``.  The control (62) is
-       then the greedy input of the value the critic evaluates: with the paper's form the
+       then the greedy input of the value the critic evaluates.  In the paper's form the
        critic learns the whole value of the policy and the control adds the finite-time
-       term's gradient on top, so policy evaluation and improvement disagree by that term
-       and their fixed point is not the optimum of the policy class.
+       term's gradient on top, so evaluation and improvement disagree by that term: for
+       ``l1 > 0``, even with exact evaluation, their fixed point does not solve the
+       optimality condition (13) of the cost.
+    5. The input error (66) ``z_u = u_hat - u_1``, ``u_1 = -eps tanh(A(w_c))`` (61), and
+       the actor law (68).
     6. Experience replay, off-policy (an extension beyond the paper, ``replay_size > 0``):
        a stack of recorded windows re-evaluated for the current actor, whose law (65)
        the critic adds (:class:`~ftadp_torch.replay.ReplayMixin`).
