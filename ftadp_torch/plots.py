@@ -144,7 +144,8 @@ def learning_figure(metrics: dict):
     """The measures of learning of a run (``metrics.json``): the final critic's value
     ``L_hat / kappa`` against the Monte Carlo cost-to-go of its frozen policy at the
     check's initial states (on the diagonal where the critic knows its policy's value),
-    and the realised cost against ``J*`` with the gaps; None without a value check."""
+    and the realised cost against ``J_class`` and ``J*`` (where computed) with the gaps;
+    None without a value check."""
     vc = metrics.get("value_check")
     if not vc:
         return None
@@ -161,11 +162,19 @@ def learning_figure(metrics: dict):
     ax.set_title(f"value_error = {err:.3g}" if err is not None else "value_error: n/a")
     ax.set_xlabel("Monte Carlo cost-to-go of the frozen policy")
     ax.set_ylabel("critic L_hat / kappa")
-    bars = [("cost", metrics.get("cost")), ("J*", metrics.get("optimal_cost"))]
-    bars = [(k, v) for k, v in bars if v is not None]
-    bx.bar([k for k, _ in bars], [v for _, v in bars], color=["C0", "C2"][: len(bars)])
+    bars = [
+        ("cost", metrics.get("cost"), "C0"),
+        ("J_class", metrics.get("class_optimum"), "C1"),
+        ("J*", metrics.get("optimal_cost"), "C2"),
+    ]
+    bars = [(k, v, c) for k, v, c in bars if v is not None]
+    bx.bar([k for k, _, _ in bars], [v for _, v, _ in bars], color=[c for _, _, c in bars])
+    finite = [v for _, v, _ in bars if np.isfinite(v) and v > 0]
+    if finite:  # room above the bars for the text
+        bx.set_ylim(0, 1.4 * max(finite))
     lines = []
-    for key in ("optimality_gap", "actor_critic_gap", "critic_drift", "actor_drift"):
+    keys = ("optimality_gap", "class_gap", "actor_critic_gap", "critic_drift", "actor_drift")
+    for key in keys:
         v = metrics.get(key)
         if v is not None:
             lines.append(f"{key} = {v:.3g}")

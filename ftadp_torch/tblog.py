@@ -52,6 +52,7 @@ FINAL_METRICS = (
     "control_energy",
     "max_abs_u",
     "optimality_gap",
+    "class_gap",
     "value_error",
     "actor_critic_gap",
     "critic_drift",
