@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from .config import ConfigError, is_adp
+from .config import ConfigError, check_class_optimum, is_adp
 
 #: the share of the elite's spread in the next generation's (the rest is the last
 #: spread's): the plain method (1) collapses on a narrow valley before reaching its floor
@@ -56,10 +56,12 @@ class ClassOptimum:
     searched: list[int] = field(default_factory=list)
 
     def summary(self) -> dict:
+        """The JSON form (a search in which every candidate diverged: ``None`` costs)."""
+        finite = lambda v: v if math.isfinite(v) else None  # noqa: E731
         return {
-            "class_optimum": self.cost,
-            "initial_cost": self.initial_cost,
-            "history": self.history,
+            "class_optimum": finite(self.cost),
+            "initial_cost": finite(self.initial_cost),
+            "history": [finite(v) for v in self.history],
             "searched_features": self.searched,
             "weights": self.weights,
         }
@@ -116,12 +118,7 @@ def search(
     from .fused import FusedLoop
     from .toolchain import compiler_missing
 
-    if not (population >= 2 and 1 <= elite < population and generations >= 1 and scale > 0):
-        raise ConfigError(
-            "class_optimum",
-            dict(population=population, elite=elite, generations=generations, scale=scale),
-            "needs population >= 2, 1 <= elite < population, generations >= 1, scale > 0",
-        )
+    check_class_optimum(population, elite, generations, scale)
     run = build(search_config(cfg, population, x0))
     sim, ctrl = run.sim, run.controller
     why = FusedLoop.supports(sim)
@@ -211,4 +208,5 @@ def class_metrics(cfg: DictConfig, x0: list, metrics: dict) -> dict:
     res = search_run(cfg, x0=x0)
     cost0 = metrics["per_robot"]["cost"][0]
     gap = None if cost0 is None or not math.isfinite(res.cost) else (cost0 - res.cost) / res.cost
-    return {"class_optimum": res.cost, "class_gap": gap, "class_search": res.summary()}
+    out = res.summary()
+    return {"class_optimum": out["class_optimum"], "class_gap": gap, "class_search": out}

@@ -204,12 +204,7 @@ def validate(
     if t.optimum.enabled and not t.optimum.starts:
         raise ConfigError("trainer.optimum.starts", [], "must list at least one guess gain")
     co = t.class_optimum
-    pop = co.population
-    if isinstance(pop, bool) or not isinstance(pop, int) or pop < 2:
-        raise ConfigError("trainer.class_optimum.population", pop, "must be an integer >= 2")
-    _num("trainer.class_optimum.elite", co.elite, 1, pop - 1)
-    _num("trainer.class_optimum.generations", co.generations, 1)
-    _num("trainer.class_optimum.scale", co.scale, 0, None, lo_open=True)
+    check_class_optimum(co.population, co.elite, co.generations, co.scale)
     if state_dim is not None and t.x0 is not None and len(t.x0) != state_dim:
         raise ConfigError(
             "trainer.x0", list(t.x0), f"must have {state_dim} values (the plant's state)"
@@ -279,6 +274,19 @@ def _validate_adp(
         _num(f"controller.{key}.q_scale", node.q_scale, 0, None, lo_open=True)
         if node.high < node.low:
             raise ConfigError(f"controller.{key}.high", node.high, f"must be >= low={node.low}")
+
+
+def check_class_optimum(population, elite, generations, scale) -> None:
+    """The class search's settings (``trainer.class_optimum``; :func:`~ftadp_torch.
+    class_optimum.search` checks its arguments here too): integers ``population >= 2``,
+    ``1 <= elite < population``, ``generations >= 1``, and ``scale > 0``."""
+    key = "trainer.class_optimum."
+    for name, v, lo in (("population", population, 2), ("generations", generations, 1)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ConfigError(key + name, v, f"must be an integer >= {lo}")
+    if isinstance(elite, bool) or not isinstance(elite, int) or not 1 <= elite < population:
+        raise ConfigError(key + "elite", elite, f"must be an integer in [1, {population - 1}]")
+    _num(key + "scale", scale, 0, None, lo_open=True)
 
 
 def check_device(key: str, name: str) -> torch.device:

@@ -96,9 +96,24 @@ def test_the_search_starts_at_the_run_cost(tmp_path):
 
 
 def test_the_search_names_a_bad_setting():
-    with pytest.raises(ConfigError, match="class_optimum"):
+    with pytest.raises(ConfigError, match="trainer.class_optimum.elite"):
         search(_cfg(), population=4, elite=4)
+    with pytest.raises(ConfigError, match="trainer.class_optimum.generations"):
+        search(_cfg(), generations=1.5)
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         lqr = validate(compose("config", overrides=["experiment=paper", "controller=lqr"]))
     with pytest.raises(ConfigError, match="FT-ADP"):
         search(lqr)
+
+
+@pytest.mark.compiler
+def test_the_compiled_search_equals_the_fused_one():
+    """The same search on the compiled robots-innermost loop (``trainer.backend=auto``, the
+    default on a CPU) and on the eager fused loop: the same candidates (one seed), costs
+    equal to rounding, so the same elite and the same result."""
+    kw = dict(population=6, generations=3, elite=2, seed=1)
+    fused = search(_cfg(), **kw)
+    compiled = search(_cfg("trainer.backend=compiled"), **kw)
+    assert compiled.searched == fused.searched
+    np.testing.assert_allclose(compiled.history, fused.history, rtol=1e-12)
+    np.testing.assert_allclose(compiled.weights, fused.weights, rtol=1e-12)

@@ -162,6 +162,7 @@ def test_slurm_launcher_config_composes():
         ("controller.ft_value=true controller.replay.size=5", "controller.ft_value"),
         ("trainer.class_optimum.elite=128", "trainer.class_optimum.elite"),
         ("trainer.class_optimum.population=1", "trainer.class_optimum.population"),
+        ("trainer.class_optimum.generations=2.5", "trainer.class_optimum.generations"),
     ],
 )
 def test_bad_value_is_one_line_exit_2(tmp_path, override, key):
