@@ -101,6 +101,52 @@ def acting_features(ctrl, samples: int = 64) -> torch.Tensor:
     return (moves > 1e-12 * moves.max()).nonzero().flatten().cpu()
 
 
+class Population:
+    """``population`` robots of the run's config from ``x0`` (:func:`search_config`:
+    learning, probing and replay off), on the run's fused loop, compiled where
+    ``trainer.backend`` allows (one compilation for every call of :meth:`costs`).  The
+    shared evaluator of :func:`search` and :func:`ftadp_torch.segment.segment`."""
+
+    def __init__(self, cfg: DictConfig, population: int, x0: list | None = None) -> None:
+        from .build import build
+        from .fused import FusedLoop
+        from .toolchain import compiler_missing
+
+        self.run = build(search_config(cfg, population, x0))
+        sim, self.ctrl = self.run.sim, self.run.controller
+        why = FusedLoop.supports(sim)
+        if why:
+            raise ConfigError("controller", None, f"the search runs on the fused loop: {why}")
+        device = sim.x.device
+        want = cfg.trainer.backend
+        compiled = want in ("auto", "compiled") and compiler_missing(device.type) is None
+        if want == "compiled" and not compiled:
+            raise ConfigError("trainer.backend", want, compiler_missing(device.type))
+        self.loop = FusedLoop(sim, compile=compiled, call_steps=self.run.steps)
+        self.population = int(population)
+        w = self.ctrl.actor.weight
+        self.acc = torch.zeros(2, population, dtype=w.dtype, device=device)
+        self.max_u = torch.zeros(population, dtype=w.dtype, device=device)
+
+    @property
+    def initial_weights(self) -> torch.Tensor:
+        """The config's initial actor weights ``[l]`` (robot 0's)."""
+        return self.ctrl.actor.weight[0].detach().clone()
+
+    def costs(self, W: torch.Tensor) -> torch.Tensor:
+        """The realised cost (8)-(9) of each row of the actor weights ``W [population, l]``
+        held constant over the run from ``x0``: ``[population]`` float64 on the CPU, a
+        diverged robot's ``inf``."""
+        w = self.ctrl.actor.weight
+        with torch.no_grad():
+            w.copy_(W)
+            self.loop.restart(self.run.x0)
+            self.acc.zero_()
+            self.loop.advance(self.run.steps, self.acc, self.max_u)
+            c = self.acc[1].double().cpu()
+        return torch.where(torch.isfinite(c), c, torch.full_like(c, math.inf))
+
+
 def search(
     cfg: DictConfig,
     population: int = 128,
@@ -114,39 +160,15 @@ def search(
     """The cross-entropy search of the module docstring on the (validated) run config
     ``cfg``.  ``scale``: the first generation's spread of each searched weight, relative
     to ``max(|w|, 1)`` of its initial value; then the elite's own spread."""
-    from .build import build
-    from .fused import FusedLoop
-    from .toolchain import compiler_missing
-
     check_class_optimum(population, elite, generations, scale)
-    run = build(search_config(cfg, population, x0))
-    sim, ctrl = run.sim, run.controller
-    why = FusedLoop.supports(sim)
-    if why:
-        raise ConfigError("controller", None, f"the search runs on the fused loop: {why}")
-    device = sim.x.device
-    want = cfg.trainer.backend
-    compiled = want in ("auto", "compiled") and compiler_missing(device.type) is None
-    if want == "compiled" and not compiled:
-        raise ConfigError("trainer.backend", want, compiler_missing(device.type))
-    loop = FusedLoop(sim, compile=compiled, call_steps=run.steps)
-    w = ctrl.actor.weight
-    w0 = w[0].detach().clone()
+    pop = Population(cfg, population, x0)
+    ctrl, costs = pop.ctrl, pop.costs
+    w0 = pop.initial_weights
+    device = w0.device
     act = acting_features(ctrl).to(device)
     mean = w0[act].clone()
     spread = mean.abs().clamp(min=1.0) * scale
     gen = torch.Generator(device=device).manual_seed(int(seed))
-    acc = torch.zeros(2, population, dtype=w.dtype, device=device)
-    max_u = torch.zeros(population, dtype=w.dtype, device=device)
-
-    def costs(W: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            w.copy_(W)
-            loop.restart(run.x0)
-            acc.zero_()
-            loop.advance(run.steps, acc, max_u)
-            c = acc[1].double().cpu()
-        return torch.where(torch.isfinite(c), c, torch.full_like(c, math.inf))
 
     bar = None
     if progress:

@@ -199,23 +199,35 @@ def compute_metrics(
 
 
 def judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
-    """The run's status after its figures: ``unstable`` where the error of a robot that
-    did not diverge grew (its maximum over the last tenth of the run above ten times its
-    initial error and above 1: a run that oscillates at a hundred times its initial error
-    from its first second on grew too, though not within the run),
-    ``critic_indefinite`` where a check of SPEC section 9 learned a value that is not
-    positive definite (the optimum's is)."""
+    """The run's status after its figures, judged on the error ``|z|`` of each robot that
+    did not diverge (a robot the guard stopped is ``diverged`` already):
+
+    - ``unstable`` where the error grew: its maximum over the last tenth of the run above
+      ten times its initial error and above 1 (a run that oscillates at a hundred times
+      its initial error from its first second on grew too, though not within the run);
+    - ``not_tracking`` where it did not grow that much but ends no better than it began:
+      its RMS over the last tenth at least its initial error and above 1 (a controller
+      whose error settles at or above where it started has not tracked, whether or not
+      the state is bounded);
+    - ``critic_indefinite`` where a check of SPEC section 9 learned a value that is not
+      positive definite (the optimum's is).
+
+    The floor of 1 is in the error's units: a run started on the reference (initial error
+    0) with a small tail is not judged."""
     err = torch.from_numpy(rec.numpy()["err"]).to(torch.float64)
     K = err.shape[0]
     if K >= 10:
         head = err[0]
-        tail = err[K - max(1, K // 10) :].amax(0)
+        last = err[K - max(1, K // 10) :]
+        tail, rms = last.amax(0), last.square().mean(0).sqrt()
         fin = torch.isfinite(tail)
         gone = metrics.get("per_robot", {}).get("diverged_at")
         if gone is not None:  # a robot the guard stopped is diverged, not unstable
             fin &= torch.tensor([g is None for g in gone])
         if bool((fin & (tail > 10 * head) & (tail > 1.0)).any()):
             return "unstable"
+        if bool((fin & (rms >= head) & (rms > 1.0)).any()):
+            return "not_tracking"
     opt = metrics.get("optimum")
     if opt is not None and opt.get("critic_min_eigenvalue") is not None:
         if min(opt["critic_min_eigenvalue"]) <= 0:

@@ -158,6 +158,12 @@ def test_a_growing_state_is_not_ok():
     # an overshoot to three times the initial error that settles is not
     over = (1.3 + 3 * np.sin(t) * np.exp(-t))[:, None]
     assert judge(None, {}, rec(over), "ok") == "ok"
+    # bounded, but ending above where it began: 1.3 rising to 4.2 (a policy that lost the
+    # reference); the same ending below its start, or below the floor of 1, is ok
+    drifts = (1.3 + 2.9 * (1 - np.exp(-t)))[:, None]
+    assert judge(None, {}, rec(drifts), "ok") == "not_tracking"
+    assert judge(None, {}, rec(drifts[::-1].copy()), "ok") == "ok"
+    assert judge(None, {}, rec(0.2 * drifts), "ok") == "ok"
     # a NaN (a diverged robot, out of the means already) is not judged here
     assert judge(None, {}, rec(np.full((101, 1), np.nan)), "ok") == "ok"
     # a SPEC section 9 check whose learned value is indefinite
