@@ -225,7 +225,9 @@ def test_baseline_through_ftadp_train(tmp_path, name):
     tb = ["logger.histograms_every=100"] if name == "pi" else ["logger=none"]
     ftadp_train(run, f"controller={name}", "trainer.t_final=0.2", "trainer.batch_size=2", *tb)
     m = read_metrics(run)
-    assert m["status"] == "ok"
+    # under the paper's Q1 = I the LQR-like gain of asymptotic_l1zero (no finite-time term)
+    # lets the error grow from 1.30 to 1.34 in 0.2 s: a bounded run that does not track
+    assert m["status"] == ("not_tracking" if name == "asymptotic_l1zero" else "ok")
     assert m["max_abs_u_all"] <= 10.0
     assert math.isfinite(m["rms_error_tail"])
     learns = name not in ("pi", "lqr")

@@ -383,7 +383,9 @@ def test_nmpc_through_ftadp_train(tmp_path):
             "cost={Q:1.0,R:1.0,chi:0.1}")  # fmt: skip
     ftadp_train(run, *args)
     m = read_metrics(run)
-    assert m["status"] == "ok" and m["controller"] == "NMPCController"
+    # Q1 = I: holding the speed up costs more than the error (the optimum barely tracks),
+    # and in 0.3 s the error grows from 1.30 to 1.39, which the status says
+    assert m["status"] == "not_tracking" and m["controller"] == "NMPCController"
     assert m["u_below_eps"] and m["cost"] > 0 and m["ms_per_step"] > 0
     bad = ftadp_train(tmp_path / "bad", *args, "controller.interval=0.0333", check=False)
     lines = bad.stderr.strip().splitlines()
