@@ -205,7 +205,8 @@ def judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
     - ``unstable`` where the error grew: its maximum over the last tenth of the run above
       ten times its initial error and above 1 (a run that oscillates at a hundred times
       its initial error from its first second on grew too, though not within the run);
-    - ``not_tracking`` where it did not grow that much but ends no better than it began:
+    - ``not_tracking`` (of a run otherwise ``ok``; ``partially_diverged`` says more) where
+      it did not grow that much but ends no better than it began:
       its RMS over the last tenth at least its initial error and above 1 (a controller
       whose error settles at or above where it started has not tracked, whether or not
       the state is bounded);
@@ -226,8 +227,8 @@ def judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
             fin &= torch.tensor([g is None for g in gone])
         if bool((fin & (tail > 10 * head) & (tail > 1.0)).any()):
             return "unstable"
-        if bool((fin & (rms >= head) & (rms > 1.0)).any()):
-            return "not_tracking"
+        if status == "ok" and bool((fin & (rms >= head) & (rms > 1.0)).any()):
+            return "not_tracking"  # a partial divergence says more
     opt = metrics.get("optimum")
     if opt is not None and opt.get("critic_min_eigenvalue") is not None:
         if min(opt["critic_min_eigenvalue"]) <= 0:

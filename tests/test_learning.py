@@ -164,6 +164,7 @@ def test_a_growing_state_is_not_ok():
     assert judge(None, {}, rec(drifts), "ok") == "not_tracking"
     assert judge(None, {}, rec(drifts[::-1].copy()), "ok") == "ok"
     assert judge(None, {}, rec(0.2 * drifts), "ok") == "ok"
+    assert judge(None, {}, rec(drifts), "partially_diverged") == "partially_diverged"
     # a NaN (a diverged robot, out of the means already) is not judged here
     assert judge(None, {}, rec(np.full((101, 1), np.nan)), "ok") == "ok"
     # a SPEC section 9 check whose learned value is indefinite
