@@ -54,7 +54,7 @@ def segment(
     s = [float(v) for v in fractions]
     if not s or not all(math.isfinite(v) for v in s):
         raise ConfigError("fractions", fractions, "must be one or more finite numbers")
-    pop = Population(cfg, max(len(s), 1), x0)
+    pop = Population(cfg, len(s), x0)
     w0 = pop.initial_weights
     l = w0.numel()  # noqa: E741
     ends = []
