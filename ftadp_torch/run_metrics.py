@@ -210,6 +210,9 @@ def judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
       its RMS over the last tenth at least its initial error and above 1 (a controller
       whose error settles at or above where it started has not tracked, whether or not
       the state is bounded);
+    - ``large_transient`` (of a run otherwise ``ok``) where it ends tracking but its error
+      rose on the way above ten times its initial error and above 1 (a policy that drives
+      the robot far off before it returns: its cost, not its tail, says how far);
     - ``critic_indefinite`` where a check of SPEC section 9 learned a value that is not
       positive definite (the optimum's is).
 
@@ -229,6 +232,9 @@ def judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
             return "unstable"
         if status == "ok" and bool((fin & (rms >= head) & (rms > 1.0)).any()):
             return "not_tracking"  # a partial divergence says more
+        peak = err.amax(0)
+        if status == "ok" and bool((fin & (peak > 10 * head) & (peak > 1.0)).any()):
+            return "large_transient"
     opt = metrics.get("optimum")
     if opt is not None and opt.get("critic_min_eigenvalue") is not None:
         if min(opt["critic_min_eigenvalue"]) <= 0:

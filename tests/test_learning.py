@@ -158,6 +158,14 @@ def test_a_growing_state_is_not_ok():
     # an overshoot to three times the initial error that settles is not
     over = (1.3 + 3 * np.sin(t) * np.exp(-t))[:, None]
     assert judge(None, {}, rec(over), "ok") == "ok"
+    # an excursion to fifty times the initial error that settles (a policy that drove the
+    # robot far off and came back) is a large transient; ten times, or below 1, is not
+    # (1.3 at t = 0, its sampled peak a + 1.3 e^-2 at t = 1, back below 0.2 by t = 9)
+    away = lambda a: (1.3 * np.exp(-2 * t) + a * t * np.exp(1 - t))[:, None]  # noqa: E731
+    assert judge(None, {}, rec(away(65.0)), "ok") == "large_transient"  # peak 50 x 1.3
+    assert judge(None, {}, rec(away(10.0)), "ok") == "ok"  # peak 10.18, under 10 x 1.3
+    assert judge(None, {}, rec(0.012 * away(65.0)), "ok") == "ok"  # peak 0.78: under the floor
+    assert judge(None, {}, rec(away(65.0)), "partially_diverged") == "partially_diverged"
     # bounded, but ending above where it began: 1.3 rising to 4.2 (a policy that lost the
     # reference); the same ending below its start, or below the floor of 1, is ok
     drifts = (1.3 + 2.9 * (1 - np.exp(-t)))[:, None]
