@@ -122,7 +122,9 @@ def _lqr_weights(
     solution of the nominal model linearised without its delay at ``x_d(0)``
     (``(A - chi/2 I)^T P + P (A - chi/2 I) - P B R^-1 B^T P + Q1 = 0``), so that
     ``u = -eps tanh(R^-1 G^T P z / eps) ~ -R^-1 G^T P z`` for small errors.  Needs a
-    quadratic polynomial basis (the features are the entries of ``P``)."""
+    polynomial basis with the quadratic monomials (``min_degree <= 2 <= degree``): the
+    weights of those are the entries of ``P``, of every other monomial zero (so a
+    richer basis starts from the same policy and value)."""
     from scipy.linalg import solve_continuous_are
 
     from .baselines import linearize
@@ -131,8 +133,10 @@ def _lqr_weights(
 
     c = cfg.controller
     mono = getattr(basis, "monomials", None)
-    if mono is None or any(len(mn) != 2 for mn in mono):
-        raise ConfigError(f"{key}.init", "lqr", "needs a polynomial basis of degree 2 only")
+    if mono is None or not any(len(mn) == 2 for mn in mono):
+        raise ConfigError(
+            f"{key}.init", "lqr", "needs a polynomial basis with min_degree <= 2 <= degree"
+        )
     _, A, Bm = linearize(nominal, reference(0.0).detach().to(torch.float64).reshape(-1))
     Q = as_matrix(plain(c.Q), n, n, "Q").numpy() * float(q_scale)
     R = as_matrix(plain(c.R), nominal.input_dim, nominal.input_dim, "R").numpy()
@@ -142,7 +146,10 @@ def _lqr_weights(
     i = inputs.index("z") * n
     P_full[i : i + n, i : i + n] = torch.from_numpy(P)
     kappa = resolve_kappa(float(c.chi), float(c.t0), c.kappa)
-    return (kappa * basis.matrix_to_weights(P_full)).tolist()
+    return [
+        kappa * float(P_full[mn[0], mn[1]]) * (1 if mn[0] == mn[1] else 2) if len(mn) == 2 else 0.0
+        for mn in mono
+    ]
 
 
 def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPController:

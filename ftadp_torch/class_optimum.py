@@ -69,13 +69,15 @@ class ClassOptimum:
 
 def search_config(cfg: DictConfig, population: int, x0: list | None = None) -> DictConfig:
     """The run's config as the search runs it: ``population`` robots from ``x0`` (default
-    ``trainer.x0``; no spread), learning, probing and replay off, one episode."""
+    ``trainer.x0``; no spread), learning, probing and replay off, one episode (no
+    exploring starts, no policy iteration)."""
     if not is_adp(cfg):
         target = cfg.controller.get("_target_")
         raise ConfigError("controller", target, "the search needs the FT-ADP controller")
     c = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     t, ctl = c.trainer, c.controller
     t.batch_size, t.x0_spread, t.episodes, t.resume = int(population), 0.0, 1, None
+    t.episode_spread, t.improve_every = 0.0, 0
     if x0 is not None:
         t.x0 = [float(v) for v in x0]
     ctl.learn_critic = ctl.learn_actor = False

@@ -193,6 +193,19 @@ def validate(
             t.episode_spread,
             "> 0 needs trainer.episodes >= 3 (the first and the last start at x0)",
         )
+    k = t.improve_every
+    if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+        raise ConfigError("trainer.improve_every", k, "must be an integer >= 0 (episodes)")
+    if k and k >= t.episodes:
+        raise ConfigError(
+            "trainer.improve_every", k, f"must be < trainer.episodes={t.episodes} (or 0: off)"
+        )
+    if k and not is_adp(cfg):
+        raise ConfigError("trainer.improve_every", k, "needs the learning controller (ftadp)")
+    if k and cfg.get("actor_basis") is not None:
+        raise ConfigError(
+            "trainer.improve_every", k, "needs the actor on the critic's basis (actor_basis=null)"
+        )
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)
     vc = t.value_check

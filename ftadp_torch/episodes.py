@@ -3,6 +3,8 @@ restart of the next from the run's initial states (or exploring starts about the
 
 from __future__ import annotations
 
+import math
+
 import torch
 from omegaconf import DictConfig
 
@@ -17,6 +19,20 @@ def mean_cost(acc, diverged_at) -> float | None:
     return float(acc[1][ok].double().mean()) if bool(ok.any()) else None
 
 
+def improve_policy(ctrl) -> None:
+    r"""The improvement step of policy iteration: the actor's weights ``[B, l]`` set to the
+    critic's, in place (the compiled loops read the same tensors), so that (62) becomes
+    ``u = -eps tanh(Xi (grad_z L_{w_c}(Gamma) + l1 sig(z)^{2b-1}))``, ``Xi = R^-1
+    G_hat^T / (2 eps kappa)``: the greedy input of the value ``w_c^T phi`` learned for
+    the policy so far (with ``controller.ft_value``, of ``w_c^T phi + V_ft``): the IRL
+    policy iteration of Vrabie, Pastravanu, Abu-Khalaf and Lewis (Automatica 2009), with
+    constrained inputs as in Modares, Lewis and Naghibi-Sistani (Automatica 2014), of
+    which the paper's (68) is the synchronous (gradient) form.  Needs the actor on the
+    critic's basis (``actor_basis=null``, checked by the config)."""
+    with torch.no_grad():
+        ctrl.actor.weight.copy_(ctrl.critic.weight)
+
+
 def next_episode(
     cfg: DictConfig, run, fused, rec: Recorder, acc, max_u, explore: bool, episode: int
 ) -> None:
@@ -26,10 +42,14 @@ def next_episode(
     and the recorder from zero, the first sample recorded.  ``explore`` (an episode
     before the last): the initial states plus ``U(-s, s)`` per state, ``s =
     trainer.episode_spread`` (exploring starts, drawn from a generator seeded with the
-    seed and the episode)."""
+    seed and the episode).  With ``trainer.improve_every = N > 0`` an episode that is a
+    multiple of ``N`` starts with :func:`improve_policy`."""
     from .build import initial_states
 
     sim, ctrl, t = run.sim, run.controller, cfg.trainer
+    every = int(t.get("improve_every", 0))
+    if every and episode % every == 0:
+        improve_policy(ctrl)
     n = run.plant.state_dim
     x0 = initial_states(t, n, sim.batch, float(t.x0_spread))
     s = float(t.episode_spread)
@@ -41,3 +61,17 @@ def next_episode(
     max_u.zero_()
     rec.k = 0
     rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
+
+
+def policy_costs(cfg: DictConfig, x0: list, policies: list) -> dict:
+    """Policy iteration's learning curve (``trainer.improve_every``): the realised cost
+    (8)-(9) from ``x0`` of the initial policy and of each improved one (robot 0's actor
+    weights ``[l]`` as they were set), each held constant with learning, probing and
+    replay off, one robot each in one batch
+    (:class:`~ftadp_torch.class_optimum.Population`): ``{"policy_cost": [K + 1]}`` (a
+    diverged policy's ``None``).  The episodes' own costs (``episode_cost``) carry the
+    probing noise and the exploring starts; these do not."""
+    from .class_optimum import Population
+
+    c = Population(cfg, len(policies), x0).costs(torch.stack(policies))
+    return {"policy_cost": [float(v) if math.isfinite(v) else None for v in c.tolist()]}

@@ -21,7 +21,7 @@ from .checkpoints import CHECKPOINT, check_resumable, restore_checkpoint, save_c
 from .class_optimum import class_metrics
 from .config import ConfigError, validate
 from .controller import FTADPController
-from .episodes import mean_cost, next_episode
+from .episodes import mean_cost, next_episode, policy_costs
 from .io import save_json, save_npz
 from .run_metrics import (
     compute_metrics,
@@ -134,6 +134,8 @@ def _train(cfg: DictConfig) -> dict:
     fused, backend = _backend(cfg, sim, (run.steps - start) * int(t_cfg.episodes), spec)
     episodes = int(t_cfg.episodes)
     episode_cost: list[float] = []  # the mean cost (8) of each episode before the last
+    every = int(t_cfg.improve_every)  # policy iteration: the policies, robot 0's actor
+    policies = [ctrl.actor.weight[0].detach().clone()] if every else []
     if episodes > 1 and fused is None:
         from .fused import FusedLoop
 
@@ -177,6 +179,8 @@ def _train(cfg: DictConfig) -> dict:
             if episode:  # the next episode: the run again from x0, the weights as they are
                 episode_cost.append(mean_cost(acc, diverged_at))
                 next_episode(cfg, run, fused, rec, acc, max_u, episode < episodes - 1, episode)
+                if every and episode % every == 0:  # (improved by next_episode)
+                    policies.append(ctrl.actor.weight[0].detach().clone())
             step = start if episode == 0 else 0
             base = episode * run.steps  # the steps of the episodes before (logs, bar)
             while step < run.steps:
@@ -254,6 +258,8 @@ def _train(cfg: DictConfig) -> dict:
         metrics.update(value_check(cfg, ctrl, build, fused, rec))
         metrics.update(optimum_metrics(cfg, run, metrics))
         metrics.update(class_metrics(cfg, run.x0[0].tolist(), metrics))
+        if policies:
+            metrics.update(policy_costs(cfg, run.x0[0].tolist(), policies))
         metrics["status"] = status = judge(cfg, metrics, rec, status)
     if episodes > 1:  # the learning curve: each episode's mean cost, the last one's too
         metrics["episode_cost"] = episode_cost + [metrics.get("cost")]
@@ -261,6 +267,8 @@ def _train(cfg: DictConfig) -> dict:
             for e, c in enumerate(metrics["episode_cost"]):
                 if c is not None:
                     logger.add_scalar("episode/cost", c, e)
+            for i, c in enumerate(metrics.get("policy_cost", [])):
+                logger.add_scalar("policy/cost", c, i)
     metrics["backend"] = backend
     metrics["layout"] = fused.layout if fused is not None else "batch"
     metrics["shards"] = fused.shards if fused is not None else 1

@@ -15,7 +15,7 @@ from test_train import CONF, ftadp_train, read_metrics
 
 from ftadp_torch.baselines import LQRController, PIController, linearize
 from ftadp_torch.build import build
-from ftadp_torch.config import validate
+from ftadp_torch.config import ConfigError, validate
 from ftadp_torch.sim import simulate
 from ftadp_torch.systems import (
     ConstantReference,
@@ -199,6 +199,25 @@ def test_lqr_initial_weights_give_the_lqr_policy():
     u = ctrl(0.0, xd + z)
     expected = -(B.numpy().T @ P @ z[0].numpy())
     np.testing.assert_allclose(u[0].numpy(), expected, rtol=1e-6)
+
+
+def test_lqr_initial_weights_of_a_richer_polynomial_basis():
+    """``init: lqr`` on monomials of degree 2 to 4: the Riccati entries on the quadratic
+    monomials, zeros on the others, so the first input is the quadratic basis's to the
+    last bit; a basis without the quadratic monomials is refused with one line."""
+    quad = build(validate(_compose("controller=asymptotic_l1zero")))
+    rich = build(validate(_compose("controller=asymptotic_l1zero", "critic_basis.degree=4")))
+    basis = rich.controller.critic.basis
+    wq, wr = quad.controller.critic.weight[0], rich.controller.critic.weight[0]
+    two = [len(mn) == 2 for mn in basis.monomials]
+    assert sum(two) == wq.numel() < wr.numel()
+    assert torch.equal(wr[torch.tensor(two)], wq) and not wr[~torch.tensor(two)].any()
+    xd = SinusoidReference()(0.0)
+    y = xd + torch.tensor([[0.3, -0.2]], dtype=torch.float64)
+    assert torch.equal(quad.controller(0.0, y), rich.controller(0.0, y))
+    with pytest.raises(ConfigError, match="min_degree <= 2 <= degree"):
+        build(validate(_compose("controller=asymptotic_l1zero", "critic_basis.degree=3",
+                                "critic_basis.min_degree=3")))  # fmt: skip
 
 
 def test_disturbance_enters_the_plant_not_the_model():

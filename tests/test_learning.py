@@ -346,6 +346,49 @@ def test_lqr_check_learns_the_riccati_value_on_a_family_of_plants(tmp_path, k):
 
 
 @pytest.mark.slow
+def test_policy_iteration_reaches_the_riccati_value(tmp_path):
+    """``trainer.improve_every=1`` on lqr_check's plant, the actor frozen between the
+    improvements (no replay: four episodes of 40 s on the fused loop): each episode the
+    critic law (65) evaluates the policy, and the next starts from its greedy policy.
+    From the LQR of 10 Q1 this is Kleinman's iteration, whose values are 69 %, 9.6 %,
+    0.24 % and 2e-6 off the Riccati solution (matrix norms), so after three
+    improvements the critic ends within the 2 % of kappa * CARE of the LQR check; the
+    same episodes without improvement leave it at the initial policy's value, far off,
+    and the actor where it started.  ``policy_cost``, each policy run alone from x0 =
+    [1, 0] (not [1, -1], at which every policy of this sequence has the value 1), falls
+    with Kleinman's ``x0' P_k x0``: 1.960, 1.490, 1.416, 1.414."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    args = ("controller.learn_actor=false", "controller.replay.size=0",
+            "trainer.episodes=4", "trainer.t_final=40", "trainer.x0=[1.0,0.0]")  # fmt: skip
+    pi = _lqr_run(tmp_path, "pi", *args, "trainer.improve_every=1")
+    fixed = _lqr_run(tmp_path, "fixed", *args)
+    assert pi["status"] == fixed["status"] == "ok"
+    assert pi["optimum"]["critic_rel_error"][0] < 0.02, pi["optimum"]
+    assert fixed["optimum"]["critic_rel_error"][0] > 0.5, fixed["optimum"]
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    P10, P = (solve_continuous_are(A, B, q * np.eye(2), np.eye(1)) for q in (10, 1))
+    w10 = [P10[0, 0], 2 * P10[0, 1], P10[1, 1]]  # the initial weights (x'Px in the basis)
+    assert np.allclose(fixed["actor_weights"][0], w10, rtol=1e-9)
+    assert "policy_cost" not in fixed
+    # the initial policy's value from x0 = [1, 0] (Lyapunov), to the cost's quadrature:
+    # the left rule with the input held over each step is high by about dt r(0) / 2: the
+    # bound is twice that (dt = 0.01 s; r(0) = 6.37, the bound 3 % of the value)
+    K0 = B.T @ P10
+    P0 = solve_continuous_lyapunov((A - B @ K0).T, -(np.eye(2) + K0.T @ K0))
+    r0 = 1.0 + float(K0[0, 0]) ** 2  # z'Q z + u'R u at t = 0
+    cost, dt = pi["policy_cost"], 0.01
+    assert len(cost) == 4 and abs(cost[0] - P0[0, 0]) < dt * r0, (cost, P0)
+    assert all(b < a for a, b in zip(cost, cost[1:])), cost
+    # the last policy, greedy for a critic within 2 % of CARE: its cost is off the optimum
+    # by the square of that and the quadrature's dt r*(0) / 2 = 0.4 %
+    assert abs(cost[-1] - P[0, 0]) < 0.01 * P[0, 0], (cost, P)  # 1.4142: the optimum
+    # the last improvement set the actor to the critic of the second improved policy; the
+    # last episode evaluated the third: both near CARE, they agree to the evaluations' 2 %
+    assert np.allclose(pi["actor_weights"][0], pi["critic_weights"][0], rtol=0.02)
+
+
+@pytest.mark.slow
 def test_replay_learns_the_lqr_check_without_probing(tmp_path):
     """No probing noise: the replayed windows of the transient alone identify the value
     (to 2 %); without replay the same run does not get there.  (The experiment's x0 =

@@ -155,6 +155,12 @@ def test_slurm_launcher_config_composes():
         ("trainer.episodes=0", "trainer.episodes"),
         ("trainer.episode_spread=-0.1", "trainer.episode_spread"),
         ("trainer.episode_spread=0.1", "trainer.episode_spread"),  # with one episode
+        ("trainer.improve_every=-1", "trainer.improve_every"),
+        ("trainer.improve_every=1", "trainer.improve_every"),  # with one episode
+        (
+            "trainer.improve_every=1 trainer.episodes=2 +basis@actor_basis=rbf",
+            "trainer.improve_every",
+        ),
         # checked by the controller's constructor, named by the build
         ("controller.replay.keep=newest", "controller.replay.keep"),
         ("controller.n_lkf=0", "controller.n_lkf"),
