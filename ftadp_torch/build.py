@@ -146,10 +146,7 @@ def _lqr_weights(
     i = inputs.index("z") * n
     P_full[i : i + n, i : i + n] = torch.from_numpy(P)
     kappa = resolve_kappa(float(c.chi), float(c.t0), c.kappa)
-    return [
-        kappa * float(P_full[mn[0], mn[1]]) * (1 if mn[0] == mn[1] else 2) if len(mn) == 2 else 0.0
-        for mn in mono
-    ]
+    return (kappa * basis.matrix_to_weights(P_full)).tolist()
 
 
 def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPController:

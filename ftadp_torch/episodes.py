@@ -35,7 +35,7 @@ def improve_policy(ctrl) -> None:
 
 def next_episode(
     cfg: DictConfig, run, fused, rec: Recorder, acc, max_u, explore: bool, episode: int
-) -> None:
+) -> bool:
     """Start the next episode of ``trainer.episodes``: the run from its initial states
     again (:meth:`FusedLoop.restart <ftadp_torch.fused.FusedLoop.restart>`: the same
     tensors, so the compiled graph goes on), the weights as they are, the accumulators
@@ -43,12 +43,13 @@ def next_episode(
     before the last): the initial states plus ``U(-s, s)`` per state, ``s =
     trainer.episode_spread`` (exploring starts, drawn from a generator seeded with the
     seed and the episode).  With ``trainer.improve_every = N > 0`` an episode that is a
-    multiple of ``N`` starts with :func:`improve_policy`."""
+    multiple of ``N`` starts with :func:`improve_policy`; returns whether it did."""
     from .build import initial_states
 
     sim, ctrl, t = run.sim, run.controller, cfg.trainer
     every = int(t.get("improve_every", 0))
-    if every and episode % every == 0:
+    improved = bool(every) and episode % every == 0
+    if improved:
         improve_policy(ctrl)
     n = run.plant.state_dim
     x0 = initial_states(t, n, sim.batch, float(t.x0_spread))
@@ -61,6 +62,7 @@ def next_episode(
     max_u.zero_()
     rec.k = 0
     rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
+    return improved
 
 
 def policy_costs(cfg: DictConfig, x0: list, policies: list) -> dict:

@@ -134,8 +134,8 @@ def _train(cfg: DictConfig) -> dict:
     fused, backend = _backend(cfg, sim, (run.steps - start) * int(t_cfg.episodes), spec)
     episodes = int(t_cfg.episodes)
     episode_cost: list[float] = []  # the mean cost (8) of each episode before the last
-    every = int(t_cfg.improve_every)  # policy iteration: the policies, robot 0's actor
-    policies = [ctrl.actor.weight[0].detach().clone()] if every else []
+    # policy iteration (trainer.improve_every): the policies, robot 0's actor weights
+    policies = [ctrl.actor.weight[0].detach().clone()] if t_cfg.improve_every else []
     if episodes > 1 and fused is None:
         from .fused import FusedLoop
 
@@ -178,8 +178,8 @@ def _train(cfg: DictConfig) -> dict:
         for episode in range(episodes):
             if episode:  # the next episode: the run again from x0, the weights as they are
                 episode_cost.append(mean_cost(acc, diverged_at))
-                next_episode(cfg, run, fused, rec, acc, max_u, episode < episodes - 1, episode)
-                if every and episode % every == 0:  # (improved by next_episode)
+                last = episode == episodes - 1
+                if next_episode(cfg, run, fused, rec, acc, max_u, not last, episode):
                     policies.append(ctrl.actor.weight[0].detach().clone())
             step = start if episode == 0 else 0
             base = episode * run.steps  # the steps of the episodes before (logs, bar)

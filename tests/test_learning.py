@@ -389,6 +389,26 @@ def test_policy_iteration_reaches_the_riccati_value(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.compiler
+@pytest.mark.parametrize("backend", ["fused", "compiled"])
+def test_the_loop_runs_the_improved_policy(tmp_path, backend):
+    """After each improvement the run's loop (fused, or compiled: the rows layout reads the
+    weights through views) applies the new actor weights: with no probing, no exploring
+    starts and the actor frozen, each episode's own cost is the cost of its policy run
+    alone from x0 (``policy_cost``, on the class search's evaluator), to rounding; and
+    the policies differ (the critic learned between them)."""
+    m = _lqr_run(
+        tmp_path, backend, f"trainer.backend={backend}", "controller.learn_actor=false",
+        "controller.replay.size=0", "controller.probing.amplitude=0", "trainer.episodes=3",
+        "trainer.improve_every=1", "trainer.t_final=10", "trainer.x0=[1.0,0.0]",
+    )  # fmt: skip
+    own, alone = m["episode_cost"], m["policy_cost"]
+    assert len(own) == len(alone) == 3
+    np.testing.assert_allclose(own, alone, rtol=1e-9)
+    assert abs(alone[1] - alone[0]) > 1e-3 * alone[0] and abs(alone[2] - alone[1]) > 0
+
+
+@pytest.mark.slow
 def test_replay_learns_the_lqr_check_without_probing(tmp_path):
     """No probing noise: the replayed windows of the transient alone identify the value
     (to 2 %); without replay the same run does not get there.  (The experiment's x0 =

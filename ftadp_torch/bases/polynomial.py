@@ -158,5 +158,14 @@ class PolynomialBasis(Basis):
         return P
 
     def matrix_to_weights(self, P: Tensor) -> Tensor:
-        """The inverse of :meth:`weights_to_matrix` for a symmetric ``P``."""
-        return torch.stack([P[..., a, b] * (1 if a == b else 2) for a, b in self.monomials], dim=-1)
+        """The inverse of :meth:`weights_to_matrix` for a symmetric ``P [..., d, d]``:
+        ``[..., l]`` weights with ``w^T phi(x) = x^T P x``.  In a basis with monomials of
+        other degrees too (``min_degree <= 2 <= degree``) those get zero weights."""
+        zero = P.new_zeros(P.shape[:-2])
+        return torch.stack(
+            [
+                (P[..., mn[0], mn[1]] * (1 if mn[0] == mn[1] else 2)) if len(mn) == 2 else zero
+                for mn in self.monomials
+            ],
+            dim=-1,
+        )
