@@ -37,8 +37,15 @@ METRICS = (
 )
 
 
-def run_sweep(out: Path, controllers: str | None, seeds: str | None, jobs: int, extra: list[str]):
-    cmd = [sys.executable, "-m", "ftadp_torch.cli", "-m", "experiment=compare"]
+def run_sweep(
+    out: Path,
+    controllers: str | None,
+    seeds: str | None,
+    jobs: int,
+    extra: list[str],
+    experiment: str = "compare",
+):
+    cmd = [sys.executable, "-m", "ftadp_torch.cli", "-m", f"experiment={experiment}"]
     if controllers:
         cmd.append(f"controller={controllers}")
     if seeds:
@@ -94,10 +101,16 @@ def main(argv=None) -> None:
     p.add_argument(
         "--out", type=Path, default=None, help="the sweep directory (default runs/compare/<time>)"
     )
-    p.add_argument("--controllers", default=None, help="e.g. ftadp,pi,lqr (default: all six)")
+    p.add_argument("--controllers", default=None, help="e.g. ftadp,pi,lqr (default: the experiment's seven)")
     p.add_argument("--seeds", default=None, help="e.g. 0,1,2 (default: the experiment's)")
     p.add_argument(
         "--jobs", type=int_at_least(1), default=1, help="parallel jobs (joblib launcher)"
+    )
+    p.add_argument(
+        "--experiment",
+        default="compare",
+        help="the sweep's experiment: compare (the paper's weights) or compare_tracking "
+        "(the default run's)",
     )
     p.add_argument("--table-only", action="store_true", help="only tabulate an existing sweep")
     p.add_argument(
@@ -113,7 +126,7 @@ def main(argv=None) -> None:
         a.out = Path("runs/compare") / time.strftime("%Y-%m-%d_%H-%M-%S")
     out = a.out.resolve()
     if not a.table_only:
-        run_sweep(out, a.controllers, a.seeds, a.jobs, a.overrides)
+        run_sweep(out, a.controllers, a.seeds, a.jobs, a.overrides, a.experiment)
     try:
         md = write(out, None if a.metrics is None else tuple(a.metrics))
     except (FileNotFoundError, ValueError) as e:

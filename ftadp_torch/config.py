@@ -7,6 +7,7 @@ Every check raises :class:`ConfigError` with the key, the value and what is allo
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 from typing import Any
 
@@ -51,6 +52,53 @@ def _merge(schema: type, node: Any, key: str) -> DictConfig:
             getattr(e, "value", None),
             f"{msg}; valid keys: {valid}",
         ) from None
+
+
+# the keys an experiment sets for the learning controller's start, which a baseline
+# swapped in on the command line leaves (experiment=tracking's LQR initial weights)
+_LEARNING_START = ("critic_init", "actor_init")
+
+
+def _command_line_keys() -> set[str]:
+    """The keys of the run's command-line overrides (``a.b=v``, ``+a.b=v``, ``~a.b``),
+    or none outside a Hydra run."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        task = HydraConfig.get().overrides.task
+    except (ImportError, ValueError):
+        return set()
+    return {o.split("=", 1)[0].lstrip("+~") for o in task}
+
+
+def _baseline_node(node: DictConfig, schema: type, target: str) -> DictConfig:
+    """A baseline's controller node without the learning controller's initial weights.
+
+    An experiment sets the learning controller's start (``critic_init``, ``actor_init``)
+    and a baseline swapped in on the command line (``ftadp-train controller=lqr``) takes
+    from the experiment what it has (``eps``, ``Q``, ``R``, ``nominal``): those two keys
+    it leaves, named in one line of the log. Given on the command line, or any other key
+    the baseline does not have, they stay a one-line :class:`ConfigError`."""
+    given = _command_line_keys()
+    dropped = [
+        k
+        for k in _LEARNING_START
+        if k in node
+        and k not in schema.__dataclass_fields__
+        and not any(g == f"controller.{k}" or g.startswith(f"controller.{k}.") for g in given)
+    ]
+    if not dropped:
+        return node
+    logging.getLogger("ftadp_torch").info(
+        "%s has no %s (the learning controller's initial weights): not used",
+        target.rsplit(".", 1)[-1],
+        ", ".join(dropped),
+    )
+    out = node.copy()
+    OmegaConf.set_struct(out, False)
+    for k in dropped:
+        del out[k]
+    return out
 
 
 def _num(
@@ -118,7 +166,10 @@ def validate(
         raise ConfigError(
             "controller._target_", target, f"must be one of {', '.join(CONTROLLER_SCHEMAS)}"
         )
-    controller = _merge(CONTROLLER_SCHEMAS[target], cfg.controller, "controller")
+    node = cfg.controller
+    if target != ControllerConfig._target_:
+        node = _baseline_node(node, CONTROLLER_SCHEMAS[target], target)
+    controller = _merge(CONTROLLER_SCHEMAS[target], node, "controller")
     logger = _merge(LoggerConfig, cfg.get("logger", {}), "logger")
     t = trainer
     dt = _num("trainer.dt", t.dt, 0, None, lo_open=True)
@@ -229,7 +280,11 @@ def validate(
         _validate_adp(c, dt, t_final, state_dim, input_dim)
     cost = None
     if cfg.get("cost") is not None:
-        cost = _merge(CostConfig, cfg.cost, "cost")
+        try:  # (resolved here: an interpolation such as ${controller.Q} reads the root)
+            node = OmegaConf.to_container(cfg.cost, resolve=True)
+        except OmegaConfBaseException as e:
+            raise ConfigError("cost", None, str(e).splitlines()[0]) from None
+        cost = _merge(CostConfig, node, "cost")
         _num("cost.chi", cost.chi, 0)
         if state_dim is not None:
             _matrix("cost.Q", cost.Q, state_dim, "psd")

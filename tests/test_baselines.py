@@ -220,6 +220,30 @@ def test_lqr_initial_weights_of_a_richer_polynomial_basis():
                                 "critic_basis.min_degree=3")))  # fmt: skip
 
 
+@pytest.mark.parametrize("name", ["lqr", "pi", "nmpc"])
+def test_a_baseline_on_the_default_experiment(name):
+    """``ftadp-train controller=lqr`` on the default experiment (tracking): the baseline
+    takes eps, Q and R from it and leaves the learning controller's initial weights, and
+    it is measured by the learning controller's own cost; a key that neither controller
+    has is still a one-line error."""
+    from ftadp_torch.run_metrics import cost_spec
+
+    cfg = validate(_compose("experiment=tracking", f"controller={name}"))
+    assert "critic_init" not in cfg.controller and "actor_init" not in cfg.controller
+    adp = validate(_compose("experiment=tracking"))
+    mine, theirs = cost_spec(cfg, 2, 2, 0.1), cost_spec(adp, 2, 2, 0.1)
+    assert adp.controller.Q == cfg.controller.Q == 10000.0
+    assert torch.equal(mine.Q1, theirs.Q1) and torch.equal(mine.R, theirs.R)
+    assert mine.chi == theirs.chi == adp.controller.chi
+    assert not mine.Q2.any() and not theirs.Q2.any()
+    if name == "lqr":  # designed with the experiment's weights
+        same = validate(_compose("experiment=paper", "controller=lqr", "controller.Q=10000"))
+        torch.testing.assert_close(build(cfg).controller.K, build(same).controller.K,
+                                   rtol=0, atol=0)  # fmt: skip
+    with pytest.raises(ConfigError, match="controller.bogus"):
+        validate(_compose("experiment=tracking", f"controller={name}", "+controller.bogus=1"))
+
+
 def test_disturbance_enters_the_plant_not_the_model():
     d = SinusoidDisturbance(amplitude=[0.5, 0.2], frequency=[1.0, 2.0], phase=0.3, bias=0.1)
     robot, bare = WheeledMobileRobot(disturbance=d), WheeledMobileRobot()
@@ -284,6 +308,22 @@ def test_bad_baseline_value_is_one_line_exit_2(tmp_path, override, key):
     assert len(lines) == 1 and key in lines[0], proc.stderr
 
 
+def test_a_baseline_through_the_default_run(tmp_path):
+    """``ftadp-train controller=lqr`` on the default experiment runs, says in one line of
+    its log what it leaves, and reports the default run's cost; the learning
+    controller's initial weights given on the command line to a baseline are an error."""
+    run = tmp_path / "lqr"
+    proc = ftadp_train(run, "experiment=tracking", "controller=lqr", "trainer.t_final=0.2",
+                       "logger=none", "trainer.figures=false")  # fmt: skip
+    assert "LQRController has no critic_init, actor_init" in proc.stdout + proc.stderr
+    assert math.isfinite(read_metrics(run)["cost"])
+    proc = ftadp_train(tmp_path / "bad", "experiment=tracking", "controller=lqr",
+                       "controller.critic_init.init=zeros", check=False)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "controller.critic_init" in lines[0], proc.stderr
+
+
 def test_comparison_on_a_tiny_multirun(tmp_path):
     out = tmp_path / "cmp"
     cmd = [sys.executable, "-m", "ftadp_torch.compare", "--out", str(out)]
@@ -339,13 +379,15 @@ def test_comparison_refuses_bad_jobs(capsys):
     assert e.value.code == 2 and "--jobs" in capsys.readouterr().err
 
 
-def test_comparison_end_to_end(tmp_path, capsys):
+@pytest.mark.parametrize("experiment", ["compare", "compare_tracking"])
+def test_comparison_end_to_end(tmp_path, capsys, experiment):
     """``ftadp-compare`` runs its sweep (two controllers, one seed, short runs) and
-    writes the table, the CSV and the figure."""
+    writes the table, the CSV and the figure; on the paper's weights and on the default
+    run's (where the baseline leaves the learning controller's initial weights)."""
     from ftadp_torch.compare import main
 
     out = tmp_path / "cmp"
-    main(["--out", str(out), "--controllers", "ftadp,pi", "--seeds", "0",
+    main(["--out", str(out), "--experiment", experiment, "--controllers", "ftadp,pi", "--seeds", "0",
           "trainer.t_final=0.2", "trainer.value_check.samples=0", "trainer.optimum.enabled=false",
           "logger=none", "trainer.figures=false"])  # fmt: skip
     md = (out / "comparison.md").read_text()
@@ -356,6 +398,8 @@ def test_comparison_end_to_end(tmp_path, capsys):
     ]
     assert (out / "comparison.csv").exists()
     assert (out / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    jobs = [json.loads(p.read_text()) for p in out.glob("*/metrics.json")]
+    assert len(jobs) == 2 and all(math.isfinite(m["cost"]) for m in jobs)  # one cost for all
 
 
 @pytest.mark.parametrize(

@@ -11,3 +11,6 @@ controller:
   Q: 10000.0
   critic_init: {init: lqr}
   actor_init: {init: lqr}
+# a baseline swapped in (controller=lqr, nmpc, pi) is designed with these weights and
+# measured by the same cost; the learning controller's own keys above it does not use
+cost: {Q: "${controller.Q}", R: "${controller.R}", chi: "${oc.select:controller.chi,0.1}"}
