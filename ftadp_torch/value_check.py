@@ -13,7 +13,8 @@ policy on the same plant for a horizon ``H``, accumulating the discounted cost o
 applied input (the left rule of :func:`~ftadp_torch.metrics.add_step_cost`).  The tail
 beyond ``H`` is the critic's own ``e^{-chi H} L_hat(Gamma(H)) / kappa`` (stated in the
 output as ``tail_fraction``: with ``chi H = 3`` it is 5 % of the value, so a critic
-error there enters the Monte Carlo value at a twentieth).  Then
+error there enters the Monte Carlo value at a twentieth; a negative one counts as 0, see
+:func:`_report`).  Then
 
 ``value_error = |V_hat - V_mc| / |V_mc|`` over the ``M`` samples (Euclidean norms),
 ``V_hat = L_hat(Gamma(0)) / kappa``.
@@ -162,6 +163,14 @@ def _restarts(loop, x0s, steps, scratch, acc, max_u, chi, kappa, t_end) -> tuple
 
 
 def _report(vc, v_hat: torch.Tensor, v_mc: torch.Tensor, tail: torch.Tensor, backend: str) -> dict:
+    """The check's figures from ``V_hat``, ``V_mc`` (the integral to ``H`` plus the critic's
+    tail) and the tail, ``[M]`` each.  A cost-to-go is ``>= 0`` (the reward of (8)-(9) is),
+    so a negative tail (an indefinite critic, e.g. a quartic one, at a state far off) is
+    no estimate of it: such a tail counts as 0, which is nearer to any value ``>= 0``, and
+    ``negative_tails`` says how many there were."""
+    negative = tail < 0
+    v_mc = torch.where(negative, v_mc - tail, v_mc)
+    tail = tail.clamp_min(0.0)
     finite = bool(torch.isfinite(v_mc).all() and torch.isfinite(v_hat).all())
     err = float((v_hat - v_mc).norm() / v_mc.norm()) if finite else None
     return {
@@ -173,6 +182,7 @@ def _report(vc, v_hat: torch.Tensor, v_mc: torch.Tensor, tail: torch.Tensor, bac
             "critic_value": _finite_or_none(v_hat),
             "monte_carlo_value": _finite_or_none(v_mc),
             "tail_fraction": float((tail / v_mc).abs().mean()) if finite else None,
+            "negative_tails": int(negative.sum()),
             "backend": backend,
         },
     }

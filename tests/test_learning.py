@@ -139,6 +139,26 @@ def test_value_error_is_small_where_the_value_is_known(tmp_path):
     assert m["value_error"] < 0.01, m["value_check"]
     assert (run / "figures" / "learning.png").read_bytes()[:4] == b"\x89PNG"
     assert m["value_check"]["samples"] == 8 and len(m["value_check"]["monte_carlo_value"]) == 8
+    assert m["value_check"]["negative_tails"] == 0
+
+
+def test_a_negative_tail_is_no_estimate_of_the_cost_to_go():
+    """The Monte Carlo value is the integral to H plus the critic's tail; a cost-to-go is
+    >= 0, so a negative tail (an indefinite critic far off) counts as 0: here the
+    second sample's V_mc is its integral 2.0, not 2 - 100, and the error is that of
+    V_hat = [2, 3] against [1.5, 2]."""
+    from types import SimpleNamespace
+
+    from ftadp_torch.value_check import _report
+
+    vc = SimpleNamespace(samples=2, horizon=30.0, spread=0.2)
+    tail = torch.tensor([0.5, -100.0], dtype=torch.float64)
+    got = _report(vc, torch.tensor([2.0, 3.0], dtype=torch.float64),
+                  torch.tensor([1.0, 2.0], dtype=torch.float64) + tail, tail, "eager")  # fmt: skip
+    check = got["value_check"]
+    assert check["monte_carlo_value"] == [1.5, 2.0] and check["negative_tails"] == 1
+    assert got["value_error"] == pytest.approx(math.hypot(0.5, 1.0) / math.hypot(1.5, 2.0))
+    assert check["tail_fraction"] == pytest.approx((0.5 / 1.5 + 0.0) / 2)
 
 
 def test_a_growing_state_is_not_ok():
