@@ -101,7 +101,9 @@ def main(argv=None) -> None:
     p.add_argument(
         "--out", type=Path, default=None, help="the sweep directory (default runs/compare/<time>)"
     )
-    p.add_argument("--controllers", default=None, help="e.g. ftadp,pi,lqr (default: the experiment's seven)")
+    p.add_argument(
+        "--controllers", default=None, help="e.g. ftadp,pi,lqr (default: the experiment's seven)"
+    )
     p.add_argument("--seeds", default=None, help="e.g. 0,1,2 (default: the experiment's)")
     p.add_argument(
         "--jobs", type=int_at_least(1), default=1, help="parallel jobs (joblib launcher)"

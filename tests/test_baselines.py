@@ -387,9 +387,9 @@ def test_comparison_end_to_end(tmp_path, capsys, experiment):
     from ftadp_torch.compare import main
 
     out = tmp_path / "cmp"
-    main(["--out", str(out), "--experiment", experiment, "--controllers", "ftadp,pi", "--seeds", "0",
-          "trainer.t_final=0.2", "trainer.value_check.samples=0", "trainer.optimum.enabled=false",
-          "logger=none", "trainer.figures=false"])  # fmt: skip
+    main(["--out", str(out), "--experiment", experiment, "--controllers", "ftadp,pi",
+          "--seeds", "0", "trainer.t_final=0.2", "trainer.value_check.samples=0",
+          "trainer.optimum.enabled=false", "logger=none", "trainer.figures=false"])  # fmt: skip
     md = (out / "comparison.md").read_text()
     first = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("|")]
     assert first[0] == "controller" and sorted(c for c in first[1:] if "-" not in c) == [
