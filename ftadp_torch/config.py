@@ -288,11 +288,25 @@ def validate(
         _num("cost.chi", cost.chi, 0)
         if state_dim is not None:
             _matrix("cost.Q", cost.Q, state_dim, "psd")
+            _matrix("cost.Q_delay", cost.Q_delay, state_dim, "psd")
         if input_dim is not None:
             _matrix("cost.R", cost.R, input_dim, "pd_diag")
+        q2 = cost.Q_delay
+        q2 = OmegaConf.to_object(q2) if OmegaConf.is_config(q2) else q2
+        if target != ControllerConfig._target_ and q2 != 0:
+            try:
+                zero = not bool(torch.as_tensor(q2, dtype=torch.float64).any())
+            except (TypeError, ValueError, RuntimeError):
+                zero = False
+            if not zero:
+                raise ConfigError(
+                    "cost.Q_delay",
+                    q2,
+                    "must be 0 for a baseline (it is measured without the delayed term)",
+                )
         if target == ControllerConfig._target_:
             mine = (c.Q, c.R, c.chi, c.Q_delay)
-            theirs = (cost.Q, cost.R, cost.chi, 0.0)
+            theirs = (cost.Q, cost.R, cost.chi, cost.Q_delay)
             plain = [OmegaConf.to_object(v) if OmegaConf.is_config(v) else v for v in mine]
             wanted = [OmegaConf.to_object(v) if OmegaConf.is_config(v) else v for v in theirs]
             if plain != wanted:
@@ -300,7 +314,7 @@ def validate(
                     "cost",
                     OmegaConf.to_container(cost),
                     "the learning controller is measured by its own cost: give its "
-                    "controller.Q, R, chi (and Q_delay 0) the same values, or cost=null",
+                    "controller.Q, R, chi, Q_delay the same values, or cost=null",
                 )
     if logger.histograms_every < 0 or logger.robots_logged < 0:
         raise ConfigError("logger", OmegaConf.to_container(logger), "counts must be >= 0")

@@ -121,6 +121,7 @@ class CostConfig:
     Q: Any = 1.0  # Q1 on z
     R: Any = 1.0  # diagonal input weight of U(u) (9)
     chi: float = 0.1  # discount, 1/s
+    Q_delay: Any = 0.0  # Q2 on z(t - t1): the learning controller's; a baseline's is 0
 
 
 @dataclass

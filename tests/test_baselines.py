@@ -308,6 +308,19 @@ def test_bad_baseline_value_is_one_line_exit_2(tmp_path, override, key):
     assert len(lines) == 1 and key in lines[0], proc.stderr
 
 
+def test_the_default_run_keeps_its_delayed_weight():
+    """The default experiment's cost node follows the learning controller's, its Q2 too,
+    so ``controller.Q_delay`` stays a setting of the default run; a baseline is measured
+    without the delayed term and refuses one, and a cost that is not the learning
+    controller's own is refused as before."""
+    cfg = validate(_compose("experiment=tracking", "controller.Q_delay=0.5"))
+    assert cfg.cost.Q_delay == cfg.controller.Q_delay == 0.5
+    with pytest.raises(ConfigError, match="cost.Q_delay"):
+        validate(_compose("experiment=tracking", "controller=lqr", "cost.Q_delay=1.0"))
+    with pytest.raises(ConfigError, match="measured by its own cost"):
+        validate(_compose("experiment=tracking", "cost.Q_delay=1.0"))
+
+
 def test_a_baseline_through_the_default_run(tmp_path):
     """``ftadp-train controller=lqr`` on the default experiment runs, says in one line of
     its log what it leaves, and reports the default run's cost; the learning

@@ -13,4 +13,8 @@ controller:
   actor_init: {init: lqr}
 # a baseline swapped in (controller=lqr, nmpc, pi) is designed with these weights and
 # measured by the same cost; the learning controller's own keys above it does not use
-cost: {Q: "${controller.Q}", R: "${controller.R}", chi: "${oc.select:controller.chi,0.1}"}
+cost:
+  Q: ${controller.Q}
+  R: ${controller.R}
+  chi: ${oc.select:controller.chi,0.1}
+  Q_delay: ${oc.select:controller.Q_delay,0.0}
