@@ -291,14 +291,14 @@ def validate(
             _matrix("cost.Q_delay", cost.Q_delay, state_dim, "psd")
         if input_dim is not None:
             _matrix("cost.R", cost.R, input_dim, "pd_diag")
-        q2 = cost.Q_delay
-        q2 = OmegaConf.to_object(q2) if OmegaConf.is_config(q2) else q2
-        if target != ControllerConfig._target_ and q2 != 0:
+        if target != ControllerConfig._target_:
+            q2 = cost.Q_delay
+            q2 = OmegaConf.to_object(q2) if OmegaConf.is_config(q2) else q2
             try:
-                zero = not bool(torch.as_tensor(q2, dtype=torch.float64).any())
+                delayed = bool(torch.as_tensor(q2, dtype=torch.float64).any())
             except (TypeError, ValueError, RuntimeError):
-                zero = False
-            if not zero:
+                delayed = True
+            if delayed:
                 raise ConfigError(
                     "cost.Q_delay",
                     q2,

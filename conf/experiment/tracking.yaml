@@ -12,7 +12,7 @@ controller:
   critic_init: {init: lqr}
   actor_init: {init: lqr}
 # a baseline swapped in (controller=lqr, nmpc, pi) is designed with these weights and
-# measured by the same cost; the learning controller's own keys above it does not use
+# measured by the same cost; the learning controller's initial weights above it leaves
 cost:
   Q: ${controller.Q}
   R: ${controller.R}
