@@ -1,7 +1,8 @@
 """Compare controllers on the same plant: ``ftadp-compare [options] [overrides]``.
 
 Runs ``ftadp-train -m experiment=compare`` (the controllers x seeds of
-``conf/experiment/compare.yaml``, or those given) into one sweep directory, then writes
+``conf/experiment/compare.yaml``, or those given; ``--experiment compare_tracking``: the
+same on the default run's weights) into one sweep directory, then writes
 ``comparison.md`` and ``comparison.csv`` (each metric as mean +- std over seeds, one row
 per controller, among them the realised cost of (8) under the ADP's weights and the
 optimality gap ``(cost - J*) / J*`` against the numerical optimum of each seed's initial
