@@ -135,7 +135,11 @@ def _lqr_weights(
     mono = getattr(basis, "monomials", None)
     if mono is None or not any(len(mn) == 2 for mn in mono):
         raise ConfigError(
-            f"{key}.init", "lqr", "needs a polynomial basis with min_degree <= 2 <= degree"
+            f"{key}.init",
+            "lqr",
+            "needs a polynomial basis with min_degree <= 2 <= degree; for another basis run "
+            "experiment=paper (its basis on [z, z_delayed]) or set controller.critic_init.init "
+            "and actor_init.init (uniform or zeros)",
         )
     _, A, Bm = linearize(nominal, reference(0.0).detach().to(torch.float64).reshape(-1))
     Q = as_matrix(plain(c.Q), n, n, "Q").numpy() * float(q_scale)
