@@ -288,22 +288,17 @@ def validate(
         _num("cost.chi", cost.chi, 0)
         if state_dim is not None:
             _matrix("cost.Q", cost.Q, state_dim, "psd")
-            _matrix("cost.Q_delay", cost.Q_delay, state_dim, "psd")
-        if input_dim is not None:
-            _matrix("cost.R", cost.R, input_dim, "pd_diag")
-        if target != ControllerConfig._target_:
-            q2 = cost.Q_delay
-            q2 = OmegaConf.to_object(q2) if OmegaConf.is_config(q2) else q2
-            try:
-                delayed = bool(torch.as_tensor(q2, dtype=torch.float64).any())
-            except (TypeError, ValueError, RuntimeError):
-                delayed = True
-            if delayed:
+            q2 = _matrix("cost.Q_delay", cost.Q_delay, state_dim, "psd")
+            if target != ControllerConfig._target_ and bool(q2.any()):
                 raise ConfigError(
                     "cost.Q_delay",
-                    q2,
+                    OmegaConf.to_object(cost.Q_delay)
+                    if OmegaConf.is_config(cost.Q_delay)
+                    else cost.Q_delay,
                     "must be 0 for a baseline (it is measured without the delayed term)",
                 )
+        if input_dim is not None:
+            _matrix("cost.R", cost.R, input_dim, "pd_diag")
         if target == ControllerConfig._target_:
             mine = (c.Q, c.R, c.chi, c.Q_delay)
             theirs = (cost.Q, cost.R, cost.chi, cost.Q_delay)

@@ -316,7 +316,7 @@ def test_the_default_run_keeps_its_delayed_weight():
     cfg = validate(_compose("experiment=tracking", "controller.Q_delay=0.5"))
     assert cfg.cost.Q_delay == cfg.controller.Q_delay == 0.5
     with pytest.raises(ConfigError, match="cost.Q_delay"):
-        validate(_compose("experiment=tracking", "controller=lqr", "cost.Q_delay=1.0"))
+        validate(_compose("experiment=tracking", "controller=lqr", "cost.Q_delay=1.0"), 2, 2)
     with pytest.raises(ConfigError, match="measured by its own cost"):
         validate(_compose("experiment=tracking", "cost.Q_delay=1.0"))
 
