@@ -77,7 +77,7 @@ def search_config(cfg: DictConfig, population: int, x0: list | None = None) -> D
     c = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     t, ctl = c.trainer, c.controller
     t.batch_size, t.x0_spread, t.episodes, t.resume = int(population), 0.0, 1, None
-    t.episode_spread, t.improve_every = 0.0, 0
+    t.episode_spread, t.improve_every, t.improve_by = 0.0, 0, "critic"
     if x0 is not None:
         t.x0 = [float(v) for v in x0]
     ctl.learn_critic = ctl.learn_actor = False

@@ -257,6 +257,24 @@ def validate(
         raise ConfigError(
             "trainer.improve_every", k, "needs the actor on the critic's basis (actor_basis=null)"
         )
+    if t.get("episode_probing", "same") not in ("same", "redraw"):
+        raise ConfigError("trainer.episode_probing", t.episode_probing, "must be same or redraw")
+    by = t.get("improve_by", "critic")
+    if by not in ("critic", "off_policy"):
+        raise ConfigError("trainer.improve_by", by, "must be critic or off_policy")
+    if by == "off_policy":
+        if not k:
+            raise ConfigError("trainer.improve_by", by, "needs trainer.improve_every > 0")
+        if t.record_every != 1:
+            raise ConfigError(
+                "trainer.improve_by", by, "needs trainer.record_every=1 (the IRL windows)"
+            )
+        if cfg.logger.robots_logged < t.batch_size:
+            raise ConfigError(
+                "trainer.improve_by",
+                by,
+                f"needs every robot recorded: logger.robots_logged >= {t.batch_size}",
+            )
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)
     vc = t.value_check

@@ -3,6 +3,7 @@ restart of the next from the run's initial states (or exploring starts about the
 
 from __future__ import annotations
 
+import logging
 import math
 
 import torch
@@ -10,6 +11,8 @@ from omegaconf import DictConfig
 
 from .run_metrics import weights_of
 from .samples import Recorder
+
+log = logging.getLogger(__name__)
 
 
 def mean_cost(acc, diverged_at) -> float | None:
@@ -34,7 +37,15 @@ def improve_policy(ctrl) -> None:
 
 
 def next_episode(
-    cfg: DictConfig, run, fused, rec: Recorder, acc, max_u, explore: bool, episode: int
+    cfg: DictConfig,
+    run,
+    fused,
+    rec: Recorder,
+    acc,
+    max_u,
+    explore: bool,
+    episode: int,
+    data: list | None = None,
 ) -> bool:
     """Start the next episode of ``trainer.episodes``: the run from its initial states
     again (:meth:`FusedLoop.restart <ftadp_torch.fused.FusedLoop.restart>`: the same
@@ -43,13 +54,20 @@ def next_episode(
     before the last): the initial states plus ``U(-s, s)`` per state, ``s =
     trainer.episode_spread`` (exploring starts, drawn from a generator seeded with the
     seed and the episode).  With ``trainer.improve_every = N > 0`` an episode that is a
-    multiple of ``N`` starts with :func:`improve_policy`; returns whether it did."""
+    multiple of ``N`` starts with :func:`improve_policy`, or with ``trainer.improve_by=
+    off_policy`` with :func:`~ftadp_torch.off_policy.improve_off_policy` from the
+    episodes since the last improvement (``data``: the list of them, the episode just
+    ended appended here, emptied by the improvement); returns whether it did."""
     from .build import initial_states
 
     sim, ctrl, t = run.sim, run.controller, cfg.trainer
     every = int(t.get("improve_every", 0))
     improved = bool(every) and episode % every == 0
-    if improved:
+    if data is not None:
+        record_episode(ctrl, rec, data)
+    if improved and data is not None:
+        improve_from_data(cfg, ctrl, data)
+    elif improved:
         improve_policy(ctrl)
     n = run.plant.state_dim
     x0 = initial_states(t, n, sim.batch, float(t.x0_spread))
@@ -57,12 +75,44 @@ def next_episode(
     if explore and s > 0:
         gen = torch.Generator().manual_seed(int(t.seed) * 1_000_003 + episode)
         x0 = x0 + (2 * torch.rand(x0.shape, generator=gen, dtype=x0.dtype) - 1) * s
+    probing = getattr(ctrl, "probing", None)
+    if probing is not None and t.get("episode_probing", "same") == "redraw":
+        probing.redraw(episode if explore else 0)
     fused.restart(x0)
     acc.zero_()
     max_u.zero_()
     rec.k = 0
     rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
     return improved
+
+
+def record_episode(ctrl, rec: Recorder, data: list) -> None:
+    """Append the episode ``rec`` holds (its Gamma and applied inputs,
+    :func:`~ftadp_torch.off_policy.episode_data`, copied) to ``data``."""
+    from .off_policy import episode_data
+
+    data.append(tuple(a.clone() for a in episode_data(ctrl, rec)))
+
+
+def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> None:
+    """:func:`~ftadp_torch.off_policy.improve_off_policy` from the episodes ``data``
+    (windows every ``controller.replay.every`` steps, Tikhonov at
+    ``controller.replay.rcond``), then ``data`` emptied; ``actor=False``: the critic
+    alone (the evaluation of the last policy, at the end of a run).  Logs how many of
+    the ``2 l`` directions the windows excite."""
+    from .off_policy import improve_off_policy
+
+    c = cfg.controller.replay
+    rank = improve_off_policy(ctrl, data, int(c.every), float(c.rcond), actor)
+    what = "policy improved" if actor else "last policy evaluated"
+    log.info(
+        "off-policy %s from %d episodes: %s of %d directions excited",
+        what,
+        len(data),
+        rank.tolist(),
+        2 * ctrl.critic.n_features,
+    )
+    data.clear()
 
 
 def policy_costs(cfg: DictConfig, x0: list, policies: list) -> dict:

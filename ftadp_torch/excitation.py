@@ -37,14 +37,25 @@ class ProbingNoise(nn.Module):
         self.register_buffer("freqs", torch.as_tensor(frequencies, dtype=torch.float64))
         self.register_buffer("phases", torch.zeros(1, 1, len(frequencies), dtype=torch.float64))
 
-    def reset(self, batch: int, m: int) -> None:
+    def _draw(self, batch: int, m: int, offset: int = 0) -> Tensor:
+        """Each robot's phases ``[batch, m, K]``, from a generator seeded with the seed,
+        the robot and ``offset``."""
         rows = []
         for i in range(batch):
-            gen = torch.Generator().manual_seed(int(self.seed) + 7919 * i + 1)
+            gen = torch.Generator().manual_seed(int(self.seed) + 7919 * i + 1 + offset)
             rows.append(
                 2 * math.pi * torch.rand(m, self.freqs.numel(), generator=gen, dtype=torch.float64)
             )
-        self.phases = torch.stack(rows).to(self.freqs)
+        return torch.stack(rows).to(self.freqs)
+
+    def reset(self, batch: int, m: int) -> None:
+        self.phases = self._draw(batch, m)
+
+    def redraw(self, episode: int) -> None:
+        """New phases for ``episode`` (> 0; ``trainer.episode_probing=redraw``), written in
+        place (a compiled loop reads the same tensor); episode 0's are :meth:`reset`'s."""
+        B, m, _ = self.phases.shape
+        self.phases.copy_(self._draw(B, m, 104729 * int(episode)))
 
     def active(self, t: float) -> bool:
         return self.amplitude > 0 and t < self.t_off

@@ -77,11 +77,21 @@ def replay_least_squares(
     Phi = delta_phi.transpose(0, 1)  # [B, P, l]
     H = Phi.transpose(1, 2) @ Phi / P
     b = (Phi.transpose(1, 2) @ target.T.unsqueeze(-1)) / P  # [B, l, 1]
+    return tikhonov(H, b.squeeze(-1), rcond)
+
+
+def tikhonov(H: Tensor, b: Tensor, rcond: float) -> tuple[Tensor, Tensor, Tensor]:
+    r"""The regularised normal equations of ``kappa I_j + w^T Delta_phi_j = 0``: from
+    ``H = sum Delta_phi Delta_phi^T`` ``[B, l, l]`` and ``b = sum Delta_phi kappa I_j``
+    ``[B, l]`` (any common scale), ``(A, c) = ((H + mu I)^{-1} H, (H + mu I)^{-1} b)``
+    with ``mu = rcond max eig(H)``, and the number of eigenvalues above ``mu`` ``[B]``.
+    ``w - (A w + c)`` is the least-squares solution nearest ``w`` (Tikhonov towards
+    ``w``): the excited directions solved, the unexcited ones kept."""
     lam, V = torch.linalg.eigh(H)
     lam = lam.clamp(min=0.0)
     mu = rcond * lam[:, -1:] + torch.finfo(H.dtype).tiny  # [B, 1]
     A = (V * (lam / (lam + mu)).unsqueeze(1)) @ V.transpose(1, 2)
-    c = ((V * (1.0 / (lam + mu)).unsqueeze(1)) @ (V.transpose(1, 2) @ b)).squeeze(-1)
+    c = ((V * (1.0 / (lam + mu)).unsqueeze(1)) @ (V.transpose(1, 2) @ b.unsqueeze(-1))).squeeze(-1)
     return A, c, (lam > mu).sum(-1)
 
 

@@ -114,50 +114,14 @@ class ReplayMixin:
 
     def replay_equations(self) -> tuple[Tensor, Tensor]:
         r"""The IRL equations (63) of the recorded windows for the current actor ``mu``
-        (:meth:`actor_input`): along any trajectory, the value ``L`` of ``mu`` obeys
-        ``e^{-chi T} L(t) - L(t - T) = int e^{-chi(tau - t + T)} (-kappa r(Gamma, mu)
-        + (dL/dz) G_hat (u - mu)) dtau``, ``u`` the input that was applied, so
-        ``kappa I_j + w^T Delta_phi_j = 0`` for the weights ``w`` of ``mu``'s value with
-        ``kappa I_j = kappa sum_k c_k r(Gamma_{j,k}, mu_{j,k})`` (``c`` the window's
-        trapezoid weights) and ``Delta_phi_j = e^{-chi T} phi_c(Gamma_{j,M}) -
-        phi_c(Gamma_{j,0}) - Q_j``, ``Q_j`` the input term integrated with the input
-        held over each step as it was applied: on ``[t_k, t_{k+1}]`` the trapezoid of
-        ``(dphi_c/dz) G_hat (u_k - mu)`` at both ends with ``u_k`` (a trapezoid of the
-        point values would charge the step with ``u_{k+1}``, an ``O(dt)`` bias where the
-        applied input is not the actor's).  ``([P, B, l], [P, B])``, zeros for empty
-        slots."""
-        P, M, B, n = self.replay_size, self.window_steps, self.batch, self.n
-        K = P * (M + 1)
-        G = self.rp_gamma.reshape(K * B, 4 * n)
-        w_a = self.actor.weight.repeat(K, 1)
-        mu = self.actor_input(G, w_a)
-        z = G[:, :n]
-        r = quadratic(z, self.Q1) + saturation_cost(mu, self.eps, self.R)
-        if self.has_q2:
-            r = r + quadratic(G[:, 2 * n : 3 * n], self.Q2)
-        phi, J = self.critic.features_and_jacobian(G)
-        Jz = self.critic.z_jacobian(J)  # [KB, l, n]
-        if self.G_const is not None:
-            JG = torch.matmul(Jz, self.G_const)  # [KB, l, m]
-        else:
-            Gh = self.nominal.input_matrix(self.psi_buf.t_newest, z + G[:, n : 2 * n])
-            JG = torch.bmm(Jz, Gh)
-        lc, m = phi.shape[-1], self.m
-        phi, r = phi.reshape(P, M + 1, B, lc), r.reshape(P, M + 1, B)
-        JG, mu = JG.reshape(P, M + 1, B, lc, m), mu.reshape(P, M + 1, B, m)
-        u = self.rp_u[:, :M]  # [P, M, B, m]: held over each step
-        ends = torch.stack(
-            (
-                (JG[:, :M] @ (u - mu[:, :M]).unsqueeze(-1)).squeeze(-1),
-                (JG[:, 1:] @ (u - mu[:, 1:]).unsqueeze(-1)).squeeze(-1),
-            )
-        )  # [2, P, M, B, l]: at the step's start and end, with its input
-        disc = torch.exp(-self.chi * self.dt * torch.arange(M + 1, dtype=r.dtype, device=r.device))
-        q = 0.5 * self.dt * (torch.einsum("k,pkbl->pbl", disc[:M], ends[0])
-                             + torch.einsum("k,pkbl->pbl", disc[1:], ends[1]))  # fmt: skip
-        target = torch.einsum("k,pkb->pb", self.window_c.to(r), r) * self.kappa
-        dphi = phi[:, M] * self.discount_T - phi[:, 0] - q
-        filled = (self.rp_norm > 0).to(r.dtype)  # [P, B]
+        (:func:`window_equations` with the stack's windows and the actor's weights):
+        ``kappa I_j + w^T Delta_phi_j = 0`` for the weights ``w`` of ``mu``'s value,
+        ``Delta_phi_j = e^{-chi T} phi_c(Gamma_{j,M}) - phi_c(Gamma_{j,0}) - Q_j`` (the
+        probing correction's input term folded in).  ``([P, B, l], [P, B])``, zeros for
+        empty slots."""
+        dphi, q, target = window_equations(self, self.rp_gamma, self.rp_u, self.actor.weight)
+        dphi = dphi - q
+        filled = (self.rp_norm > 0).to(target.dtype)  # [P, B]
         return dphi * filled.unsqueeze(-1), target * filled
 
     def replay_rank(self) -> Tensor | None:
@@ -168,3 +132,55 @@ class ReplayMixin:
         if not self.replay_size:
             return None
         return self.rp_rank.to(self.rp_phi.dtype)
+
+
+def window_equations(
+    ctrl, gamma: Tensor, u: Tensor, w_a: Tensor, extra: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""The IRL equations (63) of windows ``gamma [P, M + 1, B, 4n]`` of Gamma, with the
+    inputs ``u [P, M + 1, B, m]`` that were applied (held over each step), for the actor
+    ``mu`` of weights ``w_a [B, l]`` (:meth:`actor_input`): along any trajectory the value
+    ``L`` of ``mu`` obeys ``e^{-chi T} L(t) - L(t - T) = int e^{-chi(tau - t + T)} (-kappa
+    r(Gamma, mu) + (dL/dz) G_hat (u - mu)) dtau``.  Returns the value's regressor
+    ``e^{-chi T} phi_c(Gamma_M) - phi_c(Gamma_0)`` ``[P, B, l]``, the input term ``Q``
+    ``[P, B, l]`` (``L = w^T phi_c``: ``kappa I + w^T (Delta_phi - Q) = 0``) and the target
+    ``kappa I = kappa sum_k c_k r(Gamma_k, mu_k)`` ``[P, B]`` (``c`` the window's
+    trapezoid weights).  ``Q`` is integrated with the input held over each step as it was
+    applied: on ``[t_k, t_{k+1}]`` the trapezoid of ``(dphi_c/dz) G_hat (u_k - mu)`` at
+    both ends with ``u_k`` (a trapezoid of the point values would charge the step with
+    ``u_{k+1}``, an ``O(dt)`` bias where the applied input is not the actor's).
+    ``extra(G, z)`` (optional, ``[K, n]`` at the points): one more gradient ``dL/dz``
+    whose input term is integrated the same way and appended as ``Q``'s last column."""
+    P, M1, B, _ = gamma.shape
+    M, n = M1 - 1, ctrl.n
+    K = P * M1
+    G = gamma.reshape(K * B, 4 * n)
+    mu = ctrl.actor_input(G, w_a.repeat(K, 1))
+    z = G[:, :n]
+    r = quadratic(z, ctrl.Q1) + saturation_cost(mu, ctrl.eps, ctrl.R)
+    if ctrl.has_q2:
+        r = r + quadratic(G[:, 2 * n : 3 * n], ctrl.Q2)
+    phi, J = ctrl.critic.features_and_jacobian(G)
+    Jz = ctrl.critic.z_jacobian(J)  # [KB, l, n]
+    if extra is not None:
+        Jz = torch.cat((Jz, extra(G, z).unsqueeze(1)), 1)  # [KB, l + 1, n]
+    if ctrl.G_const is not None:
+        JG = torch.matmul(Jz, ctrl.G_const)  # [KB, l, m]
+    else:
+        Gh = ctrl.nominal.input_matrix(ctrl.psi_buf.t_newest, z + G[:, n : 2 * n])
+        JG = torch.bmm(Jz, Gh)
+    lc, lq, m = phi.shape[-1], JG.shape[1], ctrl.m
+    phi, r = phi.reshape(P, M1, B, lc), r.reshape(P, M1, B)
+    JG, mu = JG.reshape(P, M1, B, lq, m), mu.reshape(P, M1, B, m)
+    u = u[:, :M]  # [P, M, B, m]: held over each step
+    ends = torch.stack(
+        (
+            (JG[:, :M] @ (u - mu[:, :M]).unsqueeze(-1)).squeeze(-1),
+            (JG[:, 1:] @ (u - mu[:, 1:]).unsqueeze(-1)).squeeze(-1),
+        )
+    )  # [2, P, M, B, l]: at the step's start and end, with its input
+    disc = torch.exp(-ctrl.chi * ctrl.dt * torch.arange(M1, dtype=r.dtype, device=r.device))
+    q = 0.5 * ctrl.dt * (torch.einsum("k,pkbl->pbl", disc[:M], ends[0])
+                         + torch.einsum("k,pkbl->pbl", disc[1:], ends[1]))  # fmt: skip
+    target = torch.einsum("k,pkb->pb", ctrl.window_c.to(r), r) * ctrl.kappa
+    return phi[:, M] * ctrl.discount_T - phi[:, 0], q, target

@@ -166,6 +166,8 @@ class TrainerConfig:
     episodes: int = 1  # runs of t_final from x0 in one, the weights carried (learning curve)
     episode_spread: float = 0.0  # the episodes between the first and last from x0 + U(-s, s)
     improve_every: int = 0  # policy iteration: the actor takes the critic's weights every N
+    episode_probing: str = "same"  # same | redraw: the probing's phases of each exploring one
+    improve_by: str = "critic"  # critic (its weights) | off_policy (ftadp_torch.off_policy)
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
     compile_min_steps: int = 30000  # auto compiles from this many steps (run + value check)

@@ -21,7 +21,7 @@ from .checkpoints import CHECKPOINT, check_resumable, restore_checkpoint, save_c
 from .class_optimum import class_metrics
 from .config import ConfigError, validate
 from .controller import FTADPController
-from .episodes import mean_cost, next_episode, policy_costs
+from .episodes import improve_from_data, mean_cost, next_episode, policy_costs, record_episode
 from .io import save_json, save_npz
 from .run_metrics import (
     compute_metrics,
@@ -136,6 +136,8 @@ def _train(cfg: DictConfig) -> dict:
     episode_cost: list[float] = []  # the mean cost (8) of each episode before the last
     # policy iteration (trainer.improve_every): the policies, robot 0's actor weights
     policies = [ctrl.actor.weight[0].detach().clone()] if t_cfg.improve_every else []
+    # trainer.improve_by=off_policy: the episodes since the last improvement (Gamma, u)
+    data: list | None = [] if t_cfg.get("improve_by", "critic") == "off_policy" else None
     if episodes > 1 and fused is None:
         from .fused import FusedLoop
 
@@ -179,7 +181,7 @@ def _train(cfg: DictConfig) -> dict:
             if episode:  # the next episode: the run again from x0, the weights as they are
                 episode_cost.append(mean_cost(acc, diverged_at))
                 last = episode == episodes - 1
-                if next_episode(cfg, run, fused, rec, acc, max_u, not last, episode):
+                if next_episode(cfg, run, fused, rec, acc, max_u, not last, episode, data):
                     policies.append(ctrl.actor.weight[0].detach().clone())
             step = start if episode == 0 else 0
             base = episode * run.steps  # the steps of the episodes before (logs, bar)
@@ -232,6 +234,9 @@ def _train(cfg: DictConfig) -> dict:
             signal.signal(s, h)
     k_done = sim.n
     loop_wall = _elapsed(loop_t0)
+    if data is not None and status == "ok":  # the critic: the value of the last policy
+        record_episode(ctrl, rec, data)
+        improve_from_data(cfg, ctrl, data, actor=False)
     if status != "diverged":
         checkpoint(k_done, wall_before + loop_wall)
     if bool(torch.isfinite(diverged_at).any()) and status == "ok":

@@ -161,6 +161,13 @@ def test_slurm_launcher_config_composes():
             "trainer.improve_every=1 trainer.episodes=2 +basis@actor_basis=rbf",
             "trainer.improve_every",
         ),
+        ("trainer.improve_by=greedy", "trainer.improve_by"),
+        ("trainer.improve_by=off_policy", "trainer.improve_by"),  # no improve_every
+        (
+            "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2",
+            "trainer.improve_by",  # record_every 10: no IRL windows
+        ),
+        ("trainer.episode_probing=fresh", "trainer.episode_probing"),
         # checked by the controller's constructor, named by the build
         ("controller.replay.keep=newest", "controller.replay.keep"),
         ("controller.n_lkf=0", "controller.n_lkf"),

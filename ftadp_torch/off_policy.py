@@ -1,0 +1,117 @@
+r"""Policy iteration from recorded data (``trainer.improve_by=off_policy``, beyond the
+paper): the off-policy IRL of Jiang and Jiang (Automatica 2012), with constrained inputs
+as in Modares, Lewis and Naghibi-Sistani (Automatica 2014), in the basis of the control
+(62).
+
+Along any trajectory, whatever input ``u`` was applied, the value ``L`` of the actor's
+policy ``mu`` obeys (the replay's equation, :func:`~ftadp_torch.replay.window_equations`)
+
+    e^{-chi T} L(t) - L(t - T) = int e^{-chi(tau - t + T)} (-kappa r(Gamma, mu)
+                                  + (dL/dz) G_hat (u - mu)) dtau.
+
+The improvement step of policy iteration needs only ``(dL/dz) G_hat``, the value's
+gradient in the inputs' directions: the greedy input is ``-eps tanh(R^-1 G_hat^T dL/dz /
+(2 eps kappa))``.  The critic's improvement (``improve_by=critic``,
+:func:`~ftadp_torch.episodes.improve_policy`) reads it from the critic's own gradient
+``(dphi/dz)^T w_c``, fitted to the values along the trajectories and not across them.
+Here it has weights of its own, identified from how the applied input's deviation
+``u - mu`` (the probing noise) changed the value: in the class (62),
+
+    dL/dz = (dphi/dz)^T w_a' + l1 sig(z)^{2b-1},
+
+so that the policy of weights ``w_a'`` is the greedy input of the value learned, finite-
+time term included.  Each window of the recorded episodes gives one equation, linear in
+both unknowns ``[w_c, w_a']`` ``[2 l]``:
+
+    kappa I + w_c^T Delta_phi (+ Delta V_ft) - w_a'^T Q - Q_ft = 0
+
+(``Delta_phi``, ``Q`` and ``kappa I`` of :func:`window_equations`, ``Q_ft`` the finite-time
+gradient's input term, ``Delta V_ft`` the finite-time value's share with
+``controller.ft_value``).  They are solved in least squares, Tikhonov towards the current
+weights (:func:`~ftadp_torch.optim.tikhonov`, ``controller.replay.rcond``): the critic
+takes ``w_c``, the actor ``w_a'``.  Without probing, ``u = mu`` and ``Q = 0``: nothing
+identifies ``w_a'``, and the actor stays (the Tikhonov term).  The windows start every
+``controller.replay.every`` steps of each episode recorded at every step
+(``trainer.record_every=1``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .control import sig
+from .optim import tikhonov
+from .replay import window_equations
+from .samples import Recorder
+
+
+def episode_data(ctrl, rec: Recorder) -> tuple[Tensor, Tensor]:
+    r"""Gamma (6)-(7) and the applied input of the episode ``rec`` holds, recorded at
+    every step: ``([K, B, 4n], [K, B, m])``, the input at ``k`` the one held over
+    ``[t_k, t_{k+1}]`` (the recorder's slot ``k + 1``; the last repeats).  The delayed
+    ``psi(t - t1hat)`` is the recorded ``psi`` ``t1hat / dt`` steps back, before
+    ``t1hat`` the first, as the controller's ring gives it on the grid."""
+    if rec.every != 1 or rec.R != rec.B:
+        raise ValueError("off-policy improvement needs every step of every robot recorded")
+    n, K = ctrl.n, rec.k
+    x, xd, u = rec.data["x"][:K, :, :n], rec.data["xd"][:K], rec.data["u"][:K]
+    z = x - xd[:, None, :]
+    psi = torch.cat((z, xd[:, None, :].expand_as(z)), -1)  # [K, B, 2n]
+    lag = round(ctrl.delay_estimate / ctrl.dt)
+    back = torch.clamp(torch.arange(K, device=psi.device) - lag, min=0)
+    G = torch.cat((psi, psi[back]), -1)
+    return G, torch.cat((u[1:], u[-1:]), 0)
+
+
+def _windows(a: Tensor, M: int, every: int) -> Tensor:
+    """The windows of ``M + 1`` points of a series ``a [K, B, d]`` starting every
+    ``every`` steps, ``[W, M + 1, B, d]`` (a view)."""
+    return a.unfold(0, M + 1, every).permute(0, 3, 1, 2)
+
+
+def normal_equations(ctrl, data: list, every: int, chunk: int = 64) -> tuple[Tensor, Tensor]:
+    r"""The normal equations ``(H [B, 2l, 2l], b [B, 2l])`` of the windows' equations
+    (module docstring) over the episodes ``data`` (:func:`episode_data` of each), for the
+    current actor, in the convention of :func:`~ftadp_torch.optim.tikhonov`: unknowns
+    ``[w_c, w_a']``, regressor ``[Delta_phi, -Q]``, target ``kappa I (+ Delta V_ft) -
+    Q_ft``."""
+    M, l = ctrl.window_steps, ctrl.critic.n_features
+    p = 2 * ctrl.b - 1
+    ft = lambda G, z: sig(z, p) * ctrl.l1  # noqa: E731  (dV_ft/dz, the term of (62))
+    H = b = None
+    w_a = ctrl.actor.weight
+    for G, u in data:
+        Gw, uw = _windows(G, M, every), _windows(u, M, every)
+        for s in range(0, Gw.shape[0], chunk):
+            g = Gw[s : s + chunk].contiguous()
+            dphi, q, target = window_equations(ctrl, g, uw[s : s + chunk].contiguous(), w_a, ft)
+            target = target - q[..., l]
+            if ctrl.ft_value:
+                P, _, B, d = g.shape
+                v = ctrl.ft_value_at(g.reshape(-1, d)).reshape(P, M + 1, B)
+                target = target + v[:, M] * ctrl.discount_T - v[:, 0]
+            X = torch.cat((dphi, -q[..., :l]), -1).transpose(0, 1)  # [B, P, 2l]
+            h, c = X.transpose(1, 2) @ X, (X * target.T.unsqueeze(-1)).sum(1)
+            H, b = (h, c) if H is None else (H + h, b + c)
+    return H, b
+
+
+def improve_off_policy(ctrl, data: list, every: int, rcond: float, actor: bool = True) -> Tensor:
+    r"""One policy-iteration step from the episodes ``data``: the least-squares solution
+    nearest the current ``[w_c, w_a]`` (:func:`normal_equations`,
+    :func:`~ftadp_torch.optim.tikhonov` at ``rcond``) into the critic and, with
+    ``actor``, the actor, in place.  Returns the number of directions the windows
+    excite, per robot ``[B]`` (of ``2 l``)."""
+    if not data:
+        raise ValueError("no recorded episodes to improve the policy from")
+    l = ctrl.critic.n_features
+    H, b = normal_equations(ctrl, data, every)
+    with torch.no_grad():
+        w = torch.cat((ctrl.critic.weight, ctrl.actor.weight), -1)
+        A, c, rank = tikhonov(H, b, rcond)
+        w = w - ((A @ w.unsqueeze(-1)).squeeze(-1) + c)
+        ctrl.critic.weight.copy_(w[:, :l])
+        if actor:
+            ctrl.actor.weight.copy_(w[:, l:])
+    return rank

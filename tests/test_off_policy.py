@@ -1,0 +1,106 @@
+"""Off-policy policy iteration (``trainer.improve_by=off_policy``,
+:mod:`ftadp_torch.off_policy`): the recorded episode gives back the actor's own input, and
+on a linear plant one step from recorded data is Kleinman's step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.linalg import solve_continuous_are, solve_continuous_lyapunov
+from test_learning import _lqr_run
+
+from ftadp_torch.off_policy import episode_data
+from ftadp_torch.samples import Recorder
+
+
+def _config(*overrides):
+    from hydra import compose, initialize_config_dir
+    from test_train import CONF
+
+    from ftadp_torch.config import validate
+
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        return validate(compose("config", overrides=["logger=none", *overrides]))
+
+
+def test_the_recorded_episode_gives_the_actors_input():
+    """Gamma rebuilt from an episode recorded at every step (the state, the reference, the
+    delayed psi ``t1hat / dt`` steps back, before ``t1hat`` the first) is the controller's
+    own: the actor's input at it equals, to rounding, the input that was applied over each
+    step (no probing: the applied input is the actor's), also after the delay (0.5 s)
+    has passed, where the delayed half of the paper's Gamma moves the control."""
+    from ftadp_torch.build import build
+    from ftadp_torch.run_metrics import weights_of
+
+    cfg = _config("learning=false", "trainer.t_final=0.7", "trainer.record_every=1")
+    run = build(cfg)
+    sim, ctrl = run.sim, run.controller
+    n, m, N = run.plant.state_dim, run.plant.input_dim, run.plant.integrated_dim
+    lc, la = (w.shape[1] for w in weights_of(ctrl, sim.x))
+    rec = Recorder(1, run.steps + 1, 1, 1, N, n, m, lc, la, sim.x.dtype, sim.x.device)
+    rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
+    applied = []
+    for _ in range(run.steps):
+        u = sim.step()
+        applied.append(u.clone())
+        rec.record(sim.t, sim.x, ctrl.reference(sim.t), u, *weights_of(ctrl, sim.x), n)
+    G, u = episode_data(ctrl, rec)
+    assert G.shape == (run.steps + 1, 1, 4 * n) and u.shape == (run.steps + 1, 1, m)
+    mu = ctrl.actor_input(G[:-1, 0], ctrl.actor.weight.expand(run.steps, -1))
+    torch.testing.assert_close(u[:-1, 0], torch.cat(applied), rtol=0, atol=0)
+    torch.testing.assert_close(mu, u[:-1, 0], rtol=1e-12, atol=1e-12)
+    late = int(0.6 / cfg.trainer.dt)  # after the delay: z_delayed is no longer z(0)
+    assert not torch.equal(G[late, 0, 2 * n : 3 * n], G[0, 0, :n])
+
+
+def _kleinman(P_prev):
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    K = B.T @ P_prev  # R = 1
+    return K, solve_continuous_lyapunov((A - B @ K).T, -(np.eye(2) + K.T @ K))
+
+
+@pytest.mark.slow
+def test_one_off_policy_step_is_kleinmans_step(tmp_path):
+    """lqr_check's plant, both laws off: from the LQR of 10 Q1 (``K0``), one episode of
+    20 s with the experiment's probing, then one off-policy improvement, one more
+    episode with the improved policy and, at the end, the critic solved for it alone.
+    Kleinman's step from ``K0``: its value ``P0`` (Lyapunov) and ``K1 = R^-1 B^T P0``.
+    The actor's weights on the monomials ``[x1^2, x1 x2, x2^2]`` act through
+    ``B^T grad = [w2, 2 w3] x``: ``w2 = 2 P0_12``, ``w3 = P0_22`` (the first is not
+    identified: ``B`` has no first row, so the Tikhonov term keeps it at ``K0``'s
+    weight); the critic ends at the value ``P1`` of ``K1``.  The equations are
+    the continuous ones to the trapezoid's second order in dt (0.01 s, windows of 0.5 s)
+    and U(u) is ``u'Ru`` to ``(u / eps)^2 / 6 < 1e-4`` (eps = 100, |u| < 2.5): 1e-3."""
+    m = _lqr_run(
+        tmp_path, "op", "learning=false", "controller.replay.size=0", "trainer.episodes=2",
+        "trainer.improve_every=1", "trainer.improve_by=off_policy", "trainer.record_every=1",
+        "trainer.t_final=20", "trainer.x0=[1.0,0.0]",
+    )  # fmt: skip
+    assert m["status"] == "ok", m["status"]
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    K1, P0 = _kleinman(P10)
+    _, P1 = _kleinman(P0)
+    w_a, w_c = np.array(m["actor_weights"][0]), np.array(m["critic_weights"][0])
+    np.testing.assert_allclose(w_a[1:], [2 * P0[0, 1], P0[1, 1]], rtol=1e-3)
+    # kept but for the eigen-solver's mixing of the null direction with the weakest
+    # excited ones (machine eps times the Gram matrix's spread of eigenvalues)
+    assert w_a[0] == pytest.approx(P10[0, 0], rel=1e-6)
+    np.testing.assert_allclose(w_c, [P1[0, 0], 2 * P1[0, 1], P1[1, 1]], rtol=1e-3)
+    assert m["policy_cost"][1] < m["policy_cost"][0]
+
+
+@pytest.mark.parametrize("mode", ["same", "redraw"])
+def test_each_exploring_episode_redraws_its_probing(tmp_path, mode):
+    """``trainer.episode_probing=redraw``: with learning off and no exploring starts, the
+    episodes differ only by the probing noise; an exploring episode's has new phases (its
+    cost differs), and the last episode's are the run's own again (its cost equals the
+    first's to the last bit); ``same`` repeats the first episode three times."""
+    m = _lqr_run(
+        tmp_path, mode, "learning=false", "controller.replay.size=0", "trainer.episodes=3",
+        "trainer.t_final=5", f"trainer.episode_probing={mode}",
+    )  # fmt: skip
+    c = m["episode_cost"]
+    assert c[2] == c[0]
+    assert (c[1] != c[0]) == (mode == "redraw"), c
