@@ -53,7 +53,9 @@ def next_episode(
     and the recorder from zero, the first sample recorded.  ``explore`` (an episode
     before the last): the initial states plus ``U(-s, s)`` per state, ``s =
     trainer.episode_spread`` (exploring starts, drawn from a generator seeded with the
-    seed and the episode).  With ``trainer.improve_every = N > 0`` an episode that is a
+    seed and the episode); with ``trainer.episode_probing=redraw`` its probing noise
+    with new phases too (:meth:`~ftadp_torch.excitation.ProbingNoise.redraw`; the last
+    episode's are the first's).  With ``trainer.improve_every = N > 0`` an episode that is a
     multiple of ``N`` starts with :func:`improve_policy`, or with ``trainer.improve_by=
     off_policy`` with :func:`~ftadp_torch.off_policy.improve_off_policy` from the
     episodes since the last improvement (``data``: the list of them, the episode just
