@@ -269,6 +269,17 @@ def validate(
             raise ConfigError(
                 "trainer.improve_by", by, "needs trainer.record_every=1 (the IRL windows)"
             )
+        c = cfg.controller
+        t1 = c.get("delay_estimate")
+        if t1 is None:
+            t1 = c.get("nominal", {}).get("delay", cfg.system.get("delay", 0.0)) or 0.0
+        if abs(t1 / t.dt - round(t1 / t.dt)) > 1e-9:
+            raise ConfigError(
+                "trainer.improve_by",
+                by,
+                f"needs the delay estimate on the grid: t1hat = {t1} s is not a multiple "
+                f"of trainer.dt = {t.dt} s",
+            )
         if cfg.logger.robots_logged < t.batch_size:
             raise ConfigError(
                 "trainer.improve_by",

@@ -4,7 +4,8 @@ as in Modares, Lewis and Naghibi-Sistani (Automatica 2014), in the basis of the 
 (62).
 
 Along any trajectory, whatever input ``u`` was applied, the value ``L`` of the actor's
-policy ``mu`` obeys (the replay's equation, :func:`~ftadp_torch.replay.window_equations`)
+policy ``mu`` obeys the IRL equation (63) in its off-policy form (the replay's,
+:func:`~ftadp_torch.replay.window_equations`)
 
     e^{-chi T} L(t) - L(t - T) = int e^{-chi(tau - t + T)} (-kappa r(Gamma, mu)
                                   + (dL/dz) G_hat (u - mu)) dtau.
@@ -32,7 +33,9 @@ weights (:func:`~ftadp_torch.optim.tikhonov`, ``controller.replay.rcond``): the 
 takes ``w_c``, the actor ``w_a'``.  Without probing, ``u = mu`` and ``Q = 0``: nothing
 identifies ``w_a'``, and the actor stays (the Tikhonov term).  The windows start every
 ``controller.replay.every`` steps of each episode recorded at every step
-(``trainer.record_every=1``).
+(``trainer.record_every=1``); the episodes since the last improvement are kept in memory
+(``(4n + m) (T / dt + 1) B`` numbers each: 1.2 MB for the default run).  The delay
+estimate must lie on the grid (``t1hat / dt`` whole; the config says so before the run).
 """
 
 from __future__ import annotations
@@ -59,6 +62,8 @@ def episode_data(ctrl, rec: Recorder) -> tuple[Tensor, Tensor]:
     z = x - xd[:, None, :]
     psi = torch.cat((z, xd[:, None, :].expand_as(z)), -1)  # [K, B, 2n]
     lag = round(ctrl.delay_estimate / ctrl.dt)
+    if abs(ctrl.delay_estimate - lag * ctrl.dt) > 1e-9 * max(ctrl.dt, ctrl.delay_estimate):
+        raise ValueError(f"the delay estimate {ctrl.delay_estimate} s is not on the dt grid")
     back = torch.clamp(torch.arange(K, device=psi.device) - lag, min=0)
     G = torch.cat((psi, psi[back]), -1)
     return G, torch.cat((u[1:], u[-1:]), 0)

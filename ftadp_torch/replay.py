@@ -150,7 +150,9 @@ def window_equations(
     both ends with ``u_k`` (a trapezoid of the point values would charge the step with
     ``u_{k+1}``, an ``O(dt)`` bias where the applied input is not the actor's).
     ``extra(G, z)`` (optional, ``[K, n]`` at the points): one more gradient ``dL/dz``
-    whose input term is integrated the same way and appended as ``Q``'s last column."""
+    whose input term is integrated the same way and appended as ``Q``'s last column.
+    A non-constant ``G_hat`` is taken at the points' states and the newest time (no
+    shipped plant's input matrix depends on ``t``)."""
     P, M1, B, _ = gamma.shape
     M, n = M1 - 1, ctrl.n
     K = P * M1

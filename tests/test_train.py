@@ -167,6 +167,11 @@ def test_slurm_launcher_config_composes():
             "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2",
             "trainer.improve_by",  # record_every 10: no IRL windows
         ),
+        (
+            "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2 "
+            "trainer.record_every=1 controller.delay_estimate=0.5005",
+            "trainer.improve_by",  # t1hat off the dt grid
+        ),
         ("trainer.episode_probing=fresh", "trainer.episode_probing"),
         # checked by the controller's constructor, named by the build
         ("controller.replay.keep=newest", "controller.replay.keep"),
