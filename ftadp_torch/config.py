@@ -262,6 +262,18 @@ def validate(
     by = t.get("improve_by", "critic")
     if by not in ("critic", "off_policy"):
         raise ConfigError("trainer.improve_by", by, "must be critic or off_policy")
+    if t.get("improve_shared", False):
+        if by != "off_policy":
+            raise ConfigError("trainer.improve_shared", True, "needs trainer.improve_by=off_policy")
+        for key in ("critic_init", "actor_init"):
+            node = cfg.controller.get(key)
+            if t.batch_size > 1 and node is not None and node.get("init") == "uniform":
+                raise ConfigError(
+                    "trainer.improve_shared",
+                    True,
+                    f"needs one initial policy for the batch: controller.{key}.init is "
+                    "uniform (a draw per robot); use lqr, zeros or a list",
+                )
     if by == "off_policy":
         if not k:
             raise ConfigError("trainer.improve_by", by, "needs trainer.improve_every > 0")

@@ -100,12 +100,14 @@ def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> 
     """:func:`~ftadp_torch.off_policy.improve_off_policy` from the episodes ``data``
     (windows every ``controller.replay.every`` steps, Tikhonov at
     ``controller.replay.rcond``), then ``data`` emptied; ``actor=False``: the critic
-    alone (the evaluation of the last policy, at the end of a run).  Logs how many of
+    alone (the evaluation of the last policy, at the end of a run); with
+    ``trainer.improve_shared`` one solution for the whole batch.  Logs how many of
     the ``2 l`` directions the windows excite."""
     from .off_policy import improve_off_policy
 
     c = cfg.controller.replay
-    rank = improve_off_policy(ctrl, data, int(c.every), float(c.rcond), actor)
+    shared = bool(cfg.trainer.get("improve_shared", False))
+    rank = improve_off_policy(ctrl, data, int(c.every), float(c.rcond), actor, shared)
     what = "policy improved" if actor else "last policy evaluated"
     log.info(
         "off-policy %s from %d episodes: %s of %d directions excited",

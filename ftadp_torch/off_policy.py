@@ -102,20 +102,30 @@ def normal_equations(ctrl, data: list, every: int, chunk: int = 64) -> tuple[Ten
     return H, b
 
 
-def improve_off_policy(ctrl, data: list, every: int, rcond: float, actor: bool = True) -> Tensor:
+def improve_off_policy(
+    ctrl, data: list, every: int, rcond: float, actor: bool = True, shared: bool = False
+) -> Tensor:
     r"""One policy-iteration step from the episodes ``data``: the least-squares solution
     nearest the current ``[w_c, w_a]`` (:func:`normal_equations`,
     :func:`~ftadp_torch.optim.tikhonov` at ``rcond``) into the critic and, with
-    ``actor``, the actor, in place.  Returns the number of directions the windows
-    excite, per robot ``[B]`` (of ``2 l``)."""
+    ``actor``, the actor, in place.  ``shared``: one policy for the batch, the robots'
+    equations summed (robot 0's weights the current ones) and the one solution given to
+    every robot (``trainer.improve_shared``: the batch as parallel data collection).
+    Returns the number of directions the windows excite, per robot ``[B]`` (of ``2 l``;
+    with ``shared``, the batch's, repeated)."""
     if not data:
         raise ValueError("no recorded episodes to improve the policy from")
     l = ctrl.critic.n_features
     H, b = normal_equations(ctrl, data, every)
     with torch.no_grad():
         w = torch.cat((ctrl.critic.weight, ctrl.actor.weight), -1)
+        if shared:
+            B = w.shape[0]
+            H, b, w = H.sum(0, keepdim=True), b.sum(0, keepdim=True), w[:1]
         A, c, rank = tikhonov(H, b, rcond)
         w = w - ((A @ w.unsqueeze(-1)).squeeze(-1) + c)
+        if shared:
+            w, rank = w.expand(B, -1), rank.expand(B)
         ctrl.critic.weight.copy_(w[:, :l])
         if actor:
             ctrl.actor.weight.copy_(w[:, l:])

@@ -61,7 +61,8 @@ def _kleinman(P_prev):
 
 
 @pytest.mark.slow
-def test_one_off_policy_step_is_kleinmans_step(tmp_path):
+@pytest.mark.parametrize("shared", [False, True])
+def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
     """lqr_check's plant, both laws off: from the LQR of 10 Q1 (``K0``), one episode of
     20 s with the experiment's probing, then one off-policy improvement, one more
     episode with the improved policy and, at the end, the critic solved for it alone.
@@ -71,13 +72,20 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path):
     identified: ``B`` has no first row, so the Tikhonov term keeps it at ``K0``'s
     weight); the critic ends at the value ``P1`` of ``K1``.  The equations are
     the continuous ones to the trapezoid's second order in dt (0.01 s, windows of 0.5 s)
-    and U(u) is ``u'Ru`` to ``(u / eps)^2 / 6 < 1e-4`` (eps = 100, |u| < 2.5): 1e-3."""
+    and U(u) is ``u'Ru`` to ``(u / eps)^2 / 6 < 1e-4`` (eps = 100, |u| < 2.5): 1e-3.
+    ``shared`` (``trainer.improve_shared``): two robots from other starts, their windows
+    in one solve: the same step, and the same weights for both, to the last bit."""
+    batch = ("trainer.batch_size=2", "trainer.x0_spread=0.5") if shared else ()
     m = _lqr_run(
         tmp_path, "op", "learning=false", "controller.replay.size=0", "trainer.episodes=2",
         "trainer.improve_every=1", "trainer.improve_by=off_policy", "trainer.record_every=1",
-        "trainer.t_final=20", "trainer.x0=[1.0,0.0]",
+        "trainer.t_final=20", "trainer.x0=[1.0,0.0]", f"trainer.improve_shared={shared}",
+        *batch,
     )  # fmt: skip
     assert m["status"] == "ok", m["status"]
+    if shared:
+        assert m["actor_weights"][0] == m["actor_weights"][1]
+        assert m["critic_weights"][0] == m["critic_weights"][1]
     A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
     P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
     K1, P0 = _kleinman(P10)

@@ -173,6 +173,13 @@ def test_slurm_launcher_config_composes():
             "trainer.improve_by",  # t1hat off the dt grid
         ),
         ("trainer.episode_probing=fresh", "trainer.episode_probing"),
+        ("trainer.improve_shared=true", "trainer.improve_shared"),  # improve_by critic
+        (
+            "experiment=paper trainer.improve_shared=true trainer.improve_by=off_policy "
+            "trainer.improve_every=1 trainer.episodes=2 trainer.record_every=1 "
+            "trainer.batch_size=2",
+            "trainer.improve_shared",  # U(0, 1) initial weights: a policy per robot
+        ),
         # checked by the controller's constructor, named by the build
         ("controller.replay.keep=newest", "controller.replay.keep"),
         ("controller.n_lkf=0", "controller.n_lkf"),
