@@ -5,7 +5,7 @@ as in Modares, Lewis and Naghibi-Sistani (Automatica 2014), in the basis of the 
 
 Along any trajectory, whatever input ``u`` was applied, the value ``L`` of the actor's
 policy ``mu`` obeys the IRL equation (63) in its off-policy form (the replay's,
-:func:`~ftadp_torch.replay.window_equations`)
+:func:`~ftadp_torch.replay.point_terms` and :func:`~ftadp_torch.replay.window_sums`)
 
     e^{-chi T} L(t) - L(t - T) = int e^{-chi(tau - t + T)} (-kappa r(Gamma, mu)
                                   + (dL/dz) G_hat (u - mu)) dtau.
@@ -26,7 +26,7 @@ both unknowns ``[w_c, w_a']`` ``[2 l]``:
 
     kappa I + w_c^T Delta_phi (+ Delta V_ft) - w_a'^T Q - Q_ft = 0
 
-(``Delta_phi``, ``Q`` and ``kappa I`` of :func:`window_equations`, ``Q_ft`` the finite-time
+(``Delta_phi``, ``Q`` and ``kappa I`` of :func:`window_sums`, ``Q_ft`` the finite-time
 gradient's input term, ``Delta V_ft`` the finite-time value's share with
 ``controller.ft_value``).  They are solved in least squares, Tikhonov towards the current
 weights (:func:`~ftadp_torch.optim.tikhonov`, ``controller.replay.rcond``): the critic
@@ -45,7 +45,7 @@ from torch import Tensor
 
 from .control import sig
 from .optim import tikhonov
-from .replay import window_equations
+from .replay import point_terms, window_sums
 from .samples import Recorder
 
 
@@ -70,31 +70,35 @@ def episode_data(ctrl, rec: Recorder) -> tuple[Tensor, Tensor]:
 
 
 def _windows(a: Tensor, M: int, every: int) -> Tensor:
-    """The windows of ``M + 1`` points of a series ``a [K, B, d]`` starting every
-    ``every`` steps, ``[W, M + 1, B, d]`` (a view)."""
-    return a.unfold(0, M + 1, every).permute(0, 3, 1, 2)
+    """The windows of ``M + 1`` points of a series ``a [K, B, ...]`` starting every
+    ``every`` steps, ``[W, M + 1, B, ...]`` (a view)."""
+    return a.unfold(0, M + 1, every).movedim(-1, 1)
 
 
-def normal_equations(ctrl, data: list, every: int, chunk: int = 64) -> tuple[Tensor, Tensor]:
+def normal_equations(ctrl, data: list, every: int, chunk: int = 200) -> tuple[Tensor, Tensor]:
     r"""The normal equations ``(H [B, 2l, 2l], b [B, 2l])`` of the windows' equations
     (module docstring) over the episodes ``data`` (:func:`episode_data` of each), for the
     current actor, in the convention of :func:`~ftadp_torch.optim.tikhonov`: unknowns
     ``[w_c, w_a']``, regressor ``[Delta_phi, -Q]``, target ``kappa I (+ Delta V_ft) -
-    Q_ft``."""
+    Q_ft``.  The pointwise terms (:func:`~ftadp_torch.replay.point_terms`) are computed
+    once per point, over spans of ``chunk`` windows (their ``M`` overlapping points
+    again), which bounds the memory."""
     M, l = ctrl.window_steps, ctrl.critic.n_features
     p = 2 * ctrl.b - 1
     ft = lambda G, z: sig(z, p) * ctrl.l1  # noqa: E731  (dV_ft/dz, the term of (62))
     H = b = None
     w_a = ctrl.actor.weight
     for G, u in data:
-        Gw, uw = _windows(G, M, every), _windows(u, M, every)
-        for s in range(0, Gw.shape[0], chunk):
-            g = Gw[s : s + chunk].contiguous()
-            dphi, q, target = window_equations(ctrl, g, uw[s : s + chunk].contiguous(), w_a, ft)
+        n_win = (G.shape[0] - M - 1) // every + 1
+        for c0 in range(0, n_win, chunk):
+            span = slice(c0 * every, (min(c0 + chunk, n_win) - 1) * every + M + 1)
+            g = G[span]
+            terms = point_terms(ctrl, g, u[span], w_a, ft)
+            dphi, q, target = window_sums(ctrl, *(_windows(v, M, every) for v in terms))
             target = target - q[..., l]
             if ctrl.ft_value:
-                P, _, B, d = g.shape
-                v = ctrl.ft_value_at(g.reshape(-1, d)).reshape(P, M + 1, B)
+                v = ctrl.ft_value_at(g.reshape(-1, g.shape[-1])).reshape(g.shape[:2])
+                v = _windows(v, M, every)
                 target = target + v[:, M] * ctrl.discount_T - v[:, 0]
             X = torch.cat((dphi, -q[..., :l]), -1).transpose(0, 1)  # [B, P, 2l]
             h, c = X.transpose(1, 2) @ X, (X * target.T.unsqueeze(-1)).sum(1)

@@ -114,12 +114,18 @@ class ReplayMixin:
 
     def replay_equations(self) -> tuple[Tensor, Tensor]:
         r"""The IRL equations (63) of the recorded windows for the current actor ``mu``
-        (:func:`window_equations` with the stack's windows and the actor's weights):
+        (:func:`point_terms` and :func:`window_sums` of the stack's windows, the actor's
+        weights):
         ``kappa I_j + w^T Delta_phi_j = 0`` for the weights ``w`` of ``mu``'s value,
         ``Delta_phi_j = e^{-chi T} phi_c(Gamma_{j,M}) - phi_c(Gamma_{j,0}) - Q_j`` (the
         probing correction's input term folded in).  ``([P, B, l], [P, B])``, zeros for
         empty slots."""
-        dphi, q, target = window_equations(self, self.rp_gamma, self.rp_u, self.actor.weight)
+        P, M1, B, d = self.rp_gamma.shape
+        terms = point_terms(
+            self, self.rp_gamma.reshape(P * M1, B, d), self.rp_u.reshape(P * M1, B, -1),
+            self.actor.weight,
+        )  # fmt: skip
+        dphi, q, target = window_sums(self, *(v.reshape(P, M1, *v.shape[1:]) for v in terms))
         dphi = dphi - q
         filled = (self.rp_norm > 0).to(target.dtype)  # [P, B]
         return dphi * filled.unsqueeze(-1), target * filled
@@ -134,29 +140,22 @@ class ReplayMixin:
         return self.rp_rank.to(self.rp_phi.dtype)
 
 
-def window_equations(
-    ctrl, gamma: Tensor, u: Tensor, w_a: Tensor, extra: Tensor | None = None
-) -> tuple[Tensor, Tensor, Tensor]:
-    r"""The IRL equations (63) of windows ``gamma [P, M + 1, B, 4n]`` of Gamma, with the
-    inputs ``u [P, M + 1, B, m]`` that were applied (held over each step), for the actor
-    ``mu`` of weights ``w_a [B, l]`` (:meth:`actor_input`): along any trajectory the value
-    ``L`` of ``mu`` obeys ``e^{-chi T} L(t) - L(t - T) = int e^{-chi(tau - t + T)} (-kappa
-    r(Gamma, mu) + (dL/dz) G_hat (u - mu)) dtau``.  Returns the value's regressor
-    ``e^{-chi T} phi_c(Gamma_M) - phi_c(Gamma_0)`` ``[P, B, l]``, the input term ``Q``
-    ``[P, B, l]`` (``L = w^T phi_c``: ``kappa I + w^T (Delta_phi - Q) = 0``) and the target
-    ``kappa I = kappa sum_k c_k r(Gamma_k, mu_k)`` ``[P, B]`` (``c`` the window's
-    trapezoid weights).  ``Q`` is integrated with the input held over each step as it was
-    applied: on ``[t_k, t_{k+1}]`` the trapezoid of ``(dphi_c/dz) G_hat (u_k - mu)`` at
-    both ends with ``u_k`` (a trapezoid of the point values would charge the step with
-    ``u_{k+1}``, an ``O(dt)`` bias where the applied input is not the actor's).
-    ``extra(G, z)`` (optional, ``[K, n]`` at the points): one more gradient ``dL/dz``
-    whose input term is integrated the same way and appended as ``Q``'s last column.
-    A non-constant ``G_hat`` is taken at the points' states and the newest time (no
-    shipped plant's input matrix depends on ``t``)."""
-    P, M1, B, _ = gamma.shape
-    M, n = M1 - 1, ctrl.n
-    K = P * M1
-    G = gamma.reshape(K * B, 4 * n)
+def point_terms(
+    ctrl, G: Tensor, u: Tensor, w_a: Tensor, extra=None
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    r"""The pointwise terms of the IRL equations (63) along a series of Gamma ``G [K, B,
+    4n]`` with the inputs ``u [K, B, m]`` held over each step (``u_k`` over ``[t_k,
+    t_{k+1}]``), for the actor ``mu`` of weights ``w_a [B, l]`` (:meth:`actor_input`):
+    ``phi_c`` ``[K, B, l]``, the utility ``r(Gamma_k, mu_k)`` of (8)-(9) ``[K, B]``, and
+    the input term ``(dphi_c/dz) G_hat (u - mu)`` at each point with the input of the step
+    it starts, ``a_k`` (``u_k``), and of the step it ends, ``e_k`` (``u_{k-1}``; ``e_0``
+    with ``u_0``, never read), ``[K, B, l]``.  ``extra(G, z)`` (optional, ``[KB, n]``):
+    one more gradient ``dL/dz`` whose input term is appended as the last column of ``a``
+    and ``e``.  A non-constant ``G_hat`` is taken at the points' states and the newest
+    time (no shipped plant's input matrix depends on ``t``)."""
+    K, B, _ = G.shape
+    n = ctrl.n
+    G = G.reshape(K * B, 4 * n)
     mu = ctrl.actor_input(G, w_a.repeat(K, 1))
     z = G[:, :n]
     r = quadratic(z, ctrl.Q1) + saturation_cost(mu, ctrl.eps, ctrl.R)
@@ -171,18 +170,31 @@ def window_equations(
     else:
         Gh = ctrl.nominal.input_matrix(ctrl.psi_buf.t_newest, z + G[:, n : 2 * n])
         JG = torch.bmm(Jz, Gh)
-    lc, lq, m = phi.shape[-1], JG.shape[1], ctrl.m
-    phi, r = phi.reshape(P, M1, B, lc), r.reshape(P, M1, B)
-    JG, mu = JG.reshape(P, M1, B, lq, m), mu.reshape(P, M1, B, m)
-    u = u[:, :M]  # [P, M, B, m]: held over each step
-    ends = torch.stack(
-        (
-            (JG[:, :M] @ (u - mu[:, :M]).unsqueeze(-1)).squeeze(-1),
-            (JG[:, 1:] @ (u - mu[:, 1:]).unsqueeze(-1)).squeeze(-1),
-        )
-    )  # [2, P, M, B, l]: at the step's start and end, with its input
-    disc = torch.exp(-ctrl.chi * ctrl.dt * torch.arange(M1, dtype=r.dtype, device=r.device))
-    q = 0.5 * ctrl.dt * (torch.einsum("k,pkbl->pbl", disc[:M], ends[0])
-                         + torch.einsum("k,pkbl->pbl", disc[1:], ends[1]))  # fmt: skip
+    uf = u.reshape(K * B, -1)
+    prev = torch.cat((u[:1], u[:-1])).reshape(K * B, -1)
+    a = (JG @ (uf - mu).unsqueeze(-1)).squeeze(-1)
+    e = (JG @ (prev - mu).unsqueeze(-1)).squeeze(-1)
+    return phi.reshape(K, B, -1), r.reshape(K, B), a.reshape(K, B, -1), e.reshape(K, B, -1)
+
+
+def window_sums(
+    ctrl, phi: Tensor, r: Tensor, a: Tensor, e: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""The IRL equations (63) of windows of ``M + 1`` points of :func:`point_terms`
+    (``phi [P, M + 1, B, l]``, ``r [P, M + 1, B]``, ``a``, ``e [P, M + 1, B, l]``): along
+    any trajectory the value ``L`` of ``mu`` obeys ``e^{-chi T} L(t) - L(t - T) = int
+    e^{-chi(tau - t + T)} (-kappa r(Gamma, mu) + (dL/dz) G_hat (u - mu)) dtau``.  Returns
+    the value's regressor ``e^{-chi T} phi_c(Gamma_M) - phi_c(Gamma_0)`` ``[P, B, l]``,
+    the input term ``Q`` ``[P, B, l]`` (``L = w^T phi_c``: ``kappa I + w^T (Delta_phi -
+    Q) = 0``) and the target ``kappa I = kappa sum_k c_k r(Gamma_k, mu_k)`` ``[P, B]``
+    (``c`` the window's trapezoid weights).  ``Q`` is integrated with the input held
+    over each step as it was applied: on ``[t_k, t_{k+1}]`` the trapezoid of ``a_k`` and
+    ``e_{k+1}`` (both with ``u_k``; a trapezoid of the point values would charge the
+    step with ``u_{k+1}``, an ``O(dt)`` bias where the applied input is not the
+    actor's)."""
+    M = phi.shape[1] - 1
+    disc = torch.exp(-ctrl.chi * ctrl.dt * torch.arange(M + 1, dtype=r.dtype, device=r.device))
+    q = 0.5 * ctrl.dt * (torch.einsum("k,pkbl->pbl", disc[:M], a[:, :M])
+                         + torch.einsum("k,pkbl->pbl", disc[1:], e[:, 1:]))  # fmt: skip
     target = torch.einsum("k,pkb->pb", ctrl.window_c.to(r), r) * ctrl.kappa
     return phi[:, M] * ctrl.discount_T - phi[:, 0], q, target
