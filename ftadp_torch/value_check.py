@@ -19,13 +19,15 @@ error there enters the Monte Carlo value at a twentieth; a negative one counts a
 ``value_error = |V_hat - V_mc| / |V_mc|`` over the ``M`` samples (Euclidean norms),
 ``V_hat = L_hat(Gamma(0)) / kappa``.
 
-Where the run stepped on the compiled loop, the check runs on that loop itself
-(:meth:`~ftadp_torch.fused.FusedLoop.restart` from each batch of initial states, every
-weight set to robot 0's and the learning masked off, a scratch recorder of the run's
-shapes): the graph the run compiled, no second compilation, the same equations; the run's
-tensors are the check's afterwards (the run has been saved and measured before).
-Elsewhere it builds a run of ``M`` robots with learning off and steps it on the fused
-loop's eager step (or the generic one).
+Where the run stepped on the compiled loop without probing noise, the check runs on
+that loop itself (:meth:`~ftadp_torch.fused.FusedLoop.restart` from each batch of initial
+states, every weight set to robot 0's and the learning masked off, a scratch recorder of
+the run's shapes): the graph the run compiled, no second compilation, the same
+equations; the run's tensors are the check's afterwards (the run has been saved and
+measured before).  Elsewhere, and where the run's graph holds probing noise (a rollout
+on it would charge the frozen policy with the noise's cost), it builds a run of ``M``
+robots with learning and probing off and steps it on the fused loop's eager step (or
+the generic one).
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ def value_check(
     steps = n_steps(float(vc.horizon), float(cfg.trainer.dt))
     if steps < 2:
         return {}
-    if loop is not None and loop.compile and loop.ctrl is controller:
+    if loop is not None and loop.compile and loop.ctrl is controller and not _probed(loop):
         return _report(vc, *_on_the_run_loop(cfg, loop, rec, steps), "compiled")
     from .fused import FusedLoop
 
@@ -108,6 +110,13 @@ def value_check(
     v_mc = (acc[1] + tail).double().cpu()
     v_hat = (v0 / kappa).double().cpu()
     return _report(vc, v_hat, v_mc, tail.double().cpu(), "fused" if fused is not None else "eager")
+
+
+def _probed(loop) -> bool:
+    """Whether the run's compiled step adds probing noise: its graph holds the noise, so
+    rollouts on it would charge the frozen policy with the noise's cost (the check
+    then builds a run of its own, with the noise off)."""
+    return getattr(loop.step, "probing", None) is not None
 
 
 def _on_the_run_loop(cfg: DictConfig, loop, rec: Recorder | None, steps: int) -> tuple:

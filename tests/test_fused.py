@@ -914,3 +914,25 @@ def test_value_check_runs_on_the_runs_compiled_graph():
         a, b = got["value_check"][key], ref["value_check"][key]
         assert len(a) == 3 and a == pytest.approx(b, rel=1e-9), key
     assert got["value_error"] == pytest.approx(ref["value_error"], rel=1e-9)
+
+
+def test_value_check_leaves_a_probed_runs_graph():
+    """A run with probing noise: its compiled graph adds the noise, so the check does not
+    roll out on it (that would charge the frozen policy with the noise's cost) but on a
+    run of its own with the noise off. Its figures are, to the last bit, those of the
+    same run without probing (the loop is never advanced: nothing compiles)."""
+    from ftadp_torch.build import build
+    from ftadp_torch.value_check import value_check
+
+    overrides = ["trainer.t_final=0.2", "controller.b=1.0", "trainer.value_check.samples=3",
+                 "trainer.value_check.horizon=0.5"]  # fmt: skip
+    probed = [*overrides, "controller.probing.amplitude=2.0"]
+    cfg, run, rec = _trainer_run(probed)
+    loop = FusedLoop(run.sim, compile=True)
+    assert loop.step.probing is not None
+    got = value_check(cfg, run.controller, build, loop, rec)
+    assert got["value_check"]["backend"] != "compiled"
+    cfg0, run0, _ = _trainer_run(overrides)
+    ref = value_check(cfg0, run0.controller, build)
+    for key in ("critic_value", "monte_carlo_value"):
+        assert got["value_check"][key] == ref["value_check"][key], key
