@@ -253,15 +253,18 @@ def validate(
         )
     if k and not is_adp(cfg):
         raise ConfigError("trainer.improve_every", k, "needs the learning controller (ftadp)")
-    if k and cfg.get("actor_basis") is not None:
-        raise ConfigError(
-            "trainer.improve_every", k, "needs the actor on the critic's basis (actor_basis=null)"
-        )
     if t.get("episode_probing", "same") not in ("same", "redraw"):
         raise ConfigError("trainer.episode_probing", t.episode_probing, "must be same or redraw")
     by = t.get("improve_by", "critic")
     if by not in ("critic", "off_policy"):
         raise ConfigError("trainer.improve_by", by, "must be critic or off_policy")
+    if k and by == "critic" and cfg.get("actor_basis") is not None:
+        raise ConfigError(
+            "trainer.improve_every",
+            k,
+            "needs the actor on the critic's basis (actor_basis=null) with "
+            "trainer.improve_by=critic (off_policy has the actor's weights of its own)",
+        )
     if t.get("improve_shared", False):
         if by != "off_policy":
             raise ConfigError("trainer.improve_shared", True, "needs trainer.improve_by=off_policy")

@@ -102,7 +102,7 @@ def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> 
     ``controller.replay.rcond``), then ``data`` emptied; ``actor=False``: the critic
     alone (the evaluation of the last policy, at the end of a run); with
     ``trainer.improve_shared`` one solution for the whole batch.  Logs how many of
-    the ``2 l`` directions the windows excite."""
+    the ``l_c + l_a`` directions the windows excite."""
     from .off_policy import improve_off_policy
 
     c = cfg.controller.replay
@@ -114,7 +114,7 @@ def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> 
         what,
         len(data),
         rank.tolist(),
-        2 * ctrl.critic.n_features,
+        ctrl.critic.n_features + ctrl.actor.n_features,
     )
     data.clear()
 

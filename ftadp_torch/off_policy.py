@@ -18,21 +18,26 @@ gradient in the inputs' directions: the greedy input is ``-eps tanh(R^-1 G_hat^T
 Here it has weights of its own, identified from how the applied input's deviation
 ``u - mu`` (the probing noise) changed the value: in the class (62),
 
-    dL/dz = (dphi/dz)^T w_a' + l1 sig(z)^{2b-1},
+    dL/dz = (dphi_a/dz)^T w_a' + l1 sig(z)^{2b-1},
 
-so that the policy of weights ``w_a'`` is the greedy input of the value learned, finite-
-time term included.  Each window of the recorded episodes gives one equation, linear in
-both unknowns ``[w_c, w_a']`` ``[2 l]``:
+``phi_a`` the actor's basis, so that the policy of weights ``w_a'`` is the greedy input
+of the value learned, finite-time term included.  The value itself is ``L = w_c^T
+phi_c`` on the critic's basis, which need not be the actor's (``actor_basis``): the two
+are separate approximations, of the value and of its gradient in the inputs'
+directions, as in Jiang and Jiang, so the critic can be a basis that values the policy
+well while the actor keeps its policy class.  Each window of the recorded episodes gives
+one equation, linear in both unknowns ``[w_c, w_a']`` ``[l_c + l_a]``:
 
     kappa I + w_c^T Delta_phi (+ Delta V_ft) - w_a'^T Q - Q_ft = 0
 
-(``Delta_phi``, ``Q`` and ``kappa I`` of :func:`window_sums`, ``Q_ft`` the finite-time
-gradient's input term, ``Delta V_ft`` the finite-time value's share with
-``controller.ft_value``).  They are solved in least squares, Tikhonov towards the current
-weights (:func:`~ftadp_torch.optim.tikhonov`, ``controller.replay.rcond``): the critic
-takes ``w_c``, the actor ``w_a'``.  Without probing, ``u = mu`` and ``Q = 0``: nothing
-identifies ``w_a'``, and the actor stays (the Tikhonov term).  The windows start every
-``controller.replay.every`` steps of each episode recorded at every step
+(``Delta_phi`` on the critic's basis, ``Q`` on the actor's and ``kappa I`` of
+:func:`window_sums`, ``Q_ft`` the finite-time gradient's input term, ``Delta V_ft`` the
+finite-time value's share with ``controller.ft_value``).  They are solved in least
+squares, Tikhonov towards the current weights (:func:`~ftadp_torch.optim.tikhonov`,
+``controller.replay.rcond``): the critic takes ``w_c``, the actor ``w_a'``.  Without
+probing, ``u = mu`` and ``Q = 0``: nothing identifies ``w_a'``, and the actor stays
+(the Tikhonov term).  The windows start every ``controller.replay.every`` steps of each
+episode recorded at every step
 (``trainer.record_every=1``); the episodes since the last improvement are kept in memory
 (``(4n + m) (T / dt + 1) B`` numbers each: 1.2 MB for the default run).  The delay
 estimate must lie on the grid (``t1hat / dt`` whole; the config says so before the run).
@@ -76,16 +81,18 @@ def _windows(a: Tensor, M: int, every: int) -> Tensor:
 
 
 def normal_equations(ctrl, data: list, every: int, chunk: int = 200) -> tuple[Tensor, Tensor]:
-    r"""The normal equations ``(H [B, 2l, 2l], b [B, 2l])`` of the windows' equations
-    (module docstring) over the episodes ``data`` (:func:`episode_data` of each), for the
-    current actor, in the convention of :func:`~ftadp_torch.optim.tikhonov`: unknowns
+    r"""The normal equations ``(H [B, L, L], b [B, L])``, ``L = l_c + l_a``, of the
+    windows' equations (module docstring) over the episodes ``data`` (:func:`episode_data`
+    of each), for the current actor, in the convention of
+    :func:`~ftadp_torch.optim.tikhonov`: unknowns
     ``[w_c, w_a']``, regressor ``[Delta_phi, -Q]``, target ``kappa I (+ Delta V_ft) -
     Q_ft``.  The pointwise terms (:func:`~ftadp_torch.replay.point_terms`) are computed
     once per point, over spans of ``chunk`` windows (their ``M`` overlapping points
     again), which bounds the memory."""
-    M, l = ctrl.window_steps, ctrl.critic.n_features
+    M, la = ctrl.window_steps, ctrl.actor.n_features
     p = 2 * ctrl.b - 1
     ft = lambda G, z: sig(z, p) * ctrl.l1  # noqa: E731  (dV_ft/dz, the term of (62))
+    grad = None if ctrl.share_basis else ctrl.actor  # the basis of w_a'
     H = b = None
     w_a = ctrl.actor.weight
     for G, u in data:
@@ -93,14 +100,14 @@ def normal_equations(ctrl, data: list, every: int, chunk: int = 200) -> tuple[Te
         for c0 in range(0, n_win, chunk):
             span = slice(c0 * every, (min(c0 + chunk, n_win) - 1) * every + M + 1)
             g = G[span]
-            terms = point_terms(ctrl, g, u[span], w_a, ft)
+            terms = point_terms(ctrl, g, u[span], w_a, ft, grad)
             dphi, q, target = window_sums(ctrl, *(_windows(v, M, every) for v in terms))
-            target = target - q[..., l]
+            target = target - q[..., la]
             if ctrl.ft_value:
                 v = ctrl.ft_value_at(g.reshape(-1, g.shape[-1])).reshape(g.shape[:2])
                 v = _windows(v, M, every)
                 target = target + v[:, M] * ctrl.discount_T - v[:, 0]
-            X = torch.cat((dphi, -q[..., :l]), -1).transpose(0, 1)  # [B, P, 2l]
+            X = torch.cat((dphi, -q[..., :la]), -1).transpose(0, 1)  # [B, P, l_c + l_a]
             h, c = X.transpose(1, 2) @ X, (X * target.T.unsqueeze(-1)).sum(1)
             H, b = (h, c) if H is None else (H + h, b + c)
     return H, b
@@ -115,11 +122,11 @@ def improve_off_policy(
     ``actor``, the actor, in place.  ``shared``: one policy for the batch, the robots'
     equations summed (robot 0's weights the current ones) and the one solution given to
     every robot (``trainer.improve_shared``: the batch as parallel data collection).
-    Returns the number of directions the windows excite, per robot ``[B]`` (of ``2 l``;
-    with ``shared``, the batch's, repeated)."""
+    Returns the number of directions the windows excite, per robot ``[B]`` (of ``l_c +
+    l_a``; with ``shared``, the batch's, repeated)."""
     if not data:
         raise ValueError("no recorded episodes to improve the policy from")
-    l = ctrl.critic.n_features
+    lc = ctrl.critic.n_features
     H, b = normal_equations(ctrl, data, every)
     with torch.no_grad():
         w = torch.cat((ctrl.critic.weight, ctrl.actor.weight), -1)
@@ -130,7 +137,7 @@ def improve_off_policy(
         w = w - ((A @ w.unsqueeze(-1)).squeeze(-1) + c)
         if shared:
             w, rank = w.expand(B, -1), rank.expand(B)
-        ctrl.critic.weight.copy_(w[:, :l])
+        ctrl.critic.weight.copy_(w[:, :lc])
         if actor:
-            ctrl.actor.weight.copy_(w[:, l:])
+            ctrl.actor.weight.copy_(w[:, lc:])
     return rank

@@ -141,7 +141,7 @@ class ReplayMixin:
 
 
 def point_terms(
-    ctrl, G: Tensor, u: Tensor, w_a: Tensor, extra=None
+    ctrl, G: Tensor, u: Tensor, w_a: Tensor, extra=None, grad=None
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     r"""The pointwise terms of the IRL equations (63) along a series of Gamma ``G [K, B,
     4n]`` with the inputs ``u [K, B, m]`` held over each step (``u_k`` over ``[t_k,
@@ -149,10 +149,14 @@ def point_terms(
     ``phi_c`` ``[K, B, l]``, the utility ``r(Gamma_k, mu_k)`` of (8)-(9) ``[K, B]``, and
     the input term ``(dphi_c/dz) G_hat (u - mu)`` at each point with the input of the step
     it starts, ``a_k`` (``u_k``), and of the step it ends, ``e_k`` (``u_{k-1}``; ``e_0``
-    with ``u_0``, never read), ``[K, B, l]``.  ``extra(G, z)`` (optional, ``[KB, n]``):
-    one more gradient ``dL/dz`` whose input term is appended as the last column of ``a``
-    and ``e``.  A non-constant ``G_hat`` is taken at the points' states and the newest
-    time (no shipped plant's input matrix depends on ``t``)."""
+    with ``u_0``, never read), ``[K, B, l]``.  ``grad``: the network in whose features'
+    gradient the input term is (default the critic, as above; the off-policy step gives
+    the actor's when its basis is not the critic's: the value's gradient parametrised
+    in the actor's basis), then ``a`` and ``e`` are ``[K, B, l_grad]``.  ``extra(G,
+    z)`` (optional, ``[KB, n]``): one more gradient ``dL/dz`` whose input term is
+    appended as the last column of ``a`` and ``e``.  A non-constant ``G_hat`` is taken
+    at the points' states and the newest time (no shipped plant's input matrix depends
+    on ``t``)."""
     K, B, _ = G.shape
     n = ctrl.n
     G = G.reshape(K * B, 4 * n)
@@ -162,11 +166,13 @@ def point_terms(
     if ctrl.has_q2:
         r = r + quadratic(G[:, 2 * n : 3 * n], ctrl.Q2)
     phi, J = ctrl.critic.features_and_jacobian(G)
-    Jz = ctrl.critic.z_jacobian(J)  # [KB, l, n]
+    if grad is not None and grad is not ctrl.critic:
+        J = grad.features_and_jacobian(G)[1]
+    Jz = (ctrl.critic if grad is None else grad).z_jacobian(J)  # [KB, l_grad, n]
     if extra is not None:
-        Jz = torch.cat((Jz, extra(G, z).unsqueeze(1)), 1)  # [KB, l + 1, n]
+        Jz = torch.cat((Jz, extra(G, z).unsqueeze(1)), 1)  # [KB, l_grad + 1, n]
     if ctrl.G_const is not None:
-        JG = torch.matmul(Jz, ctrl.G_const)  # [KB, l, m]
+        JG = torch.matmul(Jz, ctrl.G_const)  # [KB, l_grad, m]
     else:
         Gh = ctrl.nominal.input_matrix(ctrl.psi_buf.t_newest, z + G[:, n : 2 * n])
         JG = torch.bmm(Jz, Gh)

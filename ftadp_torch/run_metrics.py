@@ -183,10 +183,15 @@ def compute_metrics(
             out[key] = nan_to_none(float(M.drift(w).mean())) if w.shape[0] > 1 else None
     optimum = known_optimum(cfg, ctrl)
     if optimum is not None:
-        w_star = torch.tensor(optimum, dtype=torch.float64)
         res = {"optimal_weights": optimum}
-        for name, w in (("critic", ctrl.critic.weight), ("actor", ctrl.actor.weight)):
-            w = w.detach().cpu().to(torch.float64)
+        for name, net in (("critic", ctrl.critic), ("actor", ctrl.actor)):
+            opt = known_optimum(cfg, ctrl, net)
+            if opt is None or len(opt) != net.n_features:
+                continue  # an actor on a basis that cannot hold the known optimum
+            if name == "actor" and not ctrl.share_basis:
+                res["actor_optimal_weights"] = opt
+            w_star = torch.tensor(opt, dtype=torch.float64)
+            w = net.weight.detach().cpu().to(torch.float64)
             res[f"{name}_rel_error"] = per((w - w_star).norm(dim=-1) / w_star.norm())
             res[f"{name}_max_abs_error"] = per((w - w_star).abs().amax(-1))
         basis = ctrl.critic.basis
@@ -337,8 +342,10 @@ def cached_optimum(cfg: DictConfig, run: Run) -> dict | None:
     return summary
 
 
-def known_optimum(cfg: DictConfig, ctrl: FTADPController) -> list[float] | None:
-    """The known optimal weights of the SPEC section 9 checks (``check.optimum``)."""
+def known_optimum(cfg: DictConfig, ctrl: FTADPController, net=None) -> list[float] | None:
+    """The known optimal weights of the SPEC section 9 checks (``check.optimum``), in the
+    basis of ``net`` (the critic by default; a Riccati optimum in any polynomial basis,
+    zero on the monomials not of degree 2; a listed one as listed)."""
     check = cfg.get("check")
     if check is None or ctrl.critic is None:
         return None
@@ -350,6 +357,8 @@ def known_optimum(cfg: DictConfig, ctrl: FTADPController) -> list[float] | None:
         Q = ctrl.Q1.cpu().numpy()
         R = ctrl.R.cpu().numpy()
         P = solve_continuous_are(A - ctrl.chi / 2 * np.eye(A.shape[0]), Bm, Q, R)
-        basis = ctrl.critic.basis
+        basis = (ctrl.critic if net is None else net).basis
+        if not hasattr(basis, "matrix_to_weights"):
+            return None
         return (ctrl.kappa * basis.matrix_to_weights(torch.tensor(P))).tolist()
     return [float(v) for v in check.optimum]

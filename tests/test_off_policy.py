@@ -99,6 +99,44 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
     assert m["policy_cost"][1] < m["policy_cost"][0]
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("critic_degree", [2, 4])
+def test_the_off_policy_step_with_the_actor_on_a_basis_of_its_own(tmp_path, critic_degree):
+    """The actor on a basis of its own (``actor_basis``; the value's gradient in the
+    inputs' directions is then identified in the actor's basis, the value in the
+    critic's): the setting of :func:`test_one_off_policy_step_is_kleinmans_step`, the
+    actor on the quadratic monomials of ``x``.  With the critic on the same monomials (a
+    second basis object: the separate path) the step is the shared path's to rounding;
+    with the critic on the monomials of degrees 2 to 4 (3 + 4 + 5 features) the actor
+    still takes Kleinman's ``K1`` and the critic ends at the value of ``K1`` on its
+    quadratic monomials with its cubic and quartic weights at zero, to the same 1e-3
+    (``P1``'s value is quadratic; ``U(u)``'s quartic part, ``(u / eps)^2 / 6 < 1e-4`` of
+    it, and the trapezoid's second-order error are all the rest)."""
+    common = (
+        "learning=false", "controller.replay.size=0", "trainer.episodes=2",
+        "trainer.improve_every=1", "trainer.improve_by=off_policy", "trainer.record_every=1",
+        "trainer.t_final=20", "trainer.x0=[1.0,0.0]",
+    )  # fmt: skip
+    actor = ("+basis@actor_basis=polynomial", "actor_basis.inputs=[z]", "actor_basis.degree=2")
+    m = _lqr_run(tmp_path, "sep", *common, *actor, f"critic_basis.degree={critic_degree}")
+    assert m["status"] == "ok", m["status"]
+    assert "actor_critic_gap" not in m  # not defined between two bases
+    w_a, w_c = np.array(m["actor_weights"][0]), np.array(m["critic_weights"][0])
+    assert w_a.shape == (3,) and w_c.shape == ({2: 3, 4: 12}[critic_degree],)
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    K1, P0 = _kleinman(P10)
+    _, P1 = _kleinman(P0)
+    np.testing.assert_allclose(w_a[1:], [2 * P0[0, 1], P0[1, 1]], rtol=1e-3)
+    np.testing.assert_allclose(w_c[:3], [P1[0, 0], 2 * P1[0, 1], P1[1, 1]], rtol=1e-3)
+    np.testing.assert_allclose(w_c[3:], 0.0, atol=1e-3 * np.abs(P1).max())
+    assert m["policy_cost"][1] < m["policy_cost"][0]
+    if critic_degree == 2:  # the same equations as the shared basis's, summed otherwise
+        ref = _lqr_run(tmp_path, "one", *common)
+        np.testing.assert_allclose(w_a, ref["actor_weights"][0], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(w_c, ref["critic_weights"][0], rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize("mode", ["same", "redraw"])
 def test_each_exploring_episode_redraws_its_probing(tmp_path, mode):
     """``trainer.episode_probing=redraw``: with learning off and no exploring starts, the
