@@ -45,12 +45,17 @@ from .sim import n_steps
 
 def frozen_config(cfg: DictConfig, samples: int, horizon: float, spread: float) -> DictConfig:
     """The run's config with ``samples`` robots about its ``x0`` over ``horizon`` seconds,
-    learning, probing and replay off (the weights are copied in after building)."""
+    one episode, learning, probing, replay and policy iteration off (the weights are
+    copied in after building)."""
     c = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     c.trainer.batch_size = int(samples)
     c.trainer.x0_spread = float(spread)
     c.trainer.t_final = float(horizon)
     c.trainer.resume = None
+    for key, off in (("episodes", 1), ("episode_spread", 0.0), ("improve_every", 0),
+                     ("improve_by", "critic"), ("improve_shared", False)):  # fmt: skip
+        if key in c.trainer:
+            c.trainer[key] = off
     ctl = c.controller
     ctl.learn_critic = False
     ctl.learn_actor = False

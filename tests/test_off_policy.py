@@ -137,6 +137,28 @@ def test_the_off_policy_step_with_the_actor_on_a_basis_of_its_own(tmp_path, crit
         np.testing.assert_allclose(w_c, ref["critic_weights"][0], rtol=1e-9, atol=1e-12)
 
 
+def test_an_off_policy_run_checks_its_value_without_its_noise(tmp_path):
+    """``experiment=policy_iteration_off_policy`` shortened (three episodes of 0.3 s, one
+    short improvement): the value check of its probed run is a run of its own, one episode of
+    8 robots with the probing and the policy iteration off (its config is valid although
+    the run logs one robot), and the run ends ``ok`` with a finite ``value_error``."""
+    from hydra import compose, initialize_config_dir
+    from test_train import CONF
+
+    from ftadp_torch.train import train
+
+    overrides = ["experiment=policy_iteration_off_policy", "logger=none",
+                 "trainer.figures=false", "trainer.progress=false", "trainer.t_final=0.3",
+                 "trainer.episodes=3", "trainer.improve_every=1",
+                 "controller.replay.rcond=0.5",  # a short step: 0.3 s of data
+                 "trainer.value_check.horizon=0.5", f"+run_dir={tmp_path}"]  # fmt: skip
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        m = train(compose("config", overrides=overrides))
+    assert m["status"] == "ok"
+    assert m["value_check"]["backend"] != "compiled" and np.isfinite(m["value_error"])
+    assert m["value_check"]["samples"] == 8 and len(m["policy_cost"]) == 3
+
+
 @pytest.mark.parametrize("mode", ["same", "redraw"])
 def test_each_exploring_episode_redraws_its_probing(tmp_path, mode):
     """``trainer.episode_probing=redraw``: with learning off and no exploring starts, the
