@@ -8,6 +8,7 @@ import math
 
 import torch
 from omegaconf import DictConfig
+from torch import Tensor
 
 from .run_metrics import weights_of
 from .samples import Recorder
@@ -96,18 +97,19 @@ def record_episode(ctrl, rec: Recorder, data: list) -> None:
     data.append(tuple(a.clone() for a in episode_data(ctrl, rec)))
 
 
-def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> None:
+def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> Tensor:
     """:func:`~ftadp_torch.off_policy.improve_off_policy` from the episodes ``data``
     (windows every ``controller.replay.every`` steps, Tikhonov at
     ``controller.replay.rcond``), then ``data`` emptied; ``actor=False``: the critic
     alone (the evaluation of the last policy, at the end of a run); with
     ``trainer.improve_shared`` one solution for the whole batch.  Logs how many of
-    the ``l_c + l_a`` directions the windows excite."""
+    the ``l_c + l_a`` directions the windows excite.  Returns the greedy policy's weights
+    ``[B, l_a]`` (:func:`~ftadp_torch.off_policy.improve_off_policy`)."""
     from .off_policy import improve_off_policy
 
     c = cfg.controller.replay
     shared = bool(cfg.trainer.get("improve_shared", False))
-    rank = improve_off_policy(ctrl, data, int(c.every), float(c.rcond), actor, shared)
+    rank, greedy = improve_off_policy(ctrl, data, int(c.every), float(c.rcond), actor, shared)
     what = "policy improved" if actor else "last policy evaluated"
     log.info(
         "off-policy %s from %d episodes: %s of %d directions excited",
@@ -117,6 +119,22 @@ def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> 
         ctrl.critic.n_features + ctrl.actor.n_features,
     )
     data.clear()
+    return greedy
+
+
+def greedy_gap(ctrl, greedy: Tensor) -> dict:
+    """``greedy_gap``: ``|w_a' - w_a| / |w_a|`` per robot, the move the next policy-
+    iteration step would make from the last policy ``w_a`` to the greedy policy ``w_a'``
+    of its own value (the last evaluation's, ``[B, l_a]``); 0 at a fixed point of the
+    iteration, where the policy is greedy for its value: what ``actor_critic_gap`` says
+    of the paper's laws (there the actor's fixed point is ``w_a = w_c``), for the
+    off-policy step, whose ``w_a'`` and ``w_c`` are not the same weights.  The
+    directions the windows do not excite are kept at ``w_a`` by the Tikhonov term, so
+    the gap is that of the excited ones."""
+    from .metrics import relative_gap
+
+    gap = relative_gap(greedy.double().cpu(), ctrl.actor.weight.detach().double().cpu())
+    return {"greedy_gap": float(gap.mean()), "per_robot": gap.tolist()}
 
 
 def policy_costs(cfg: DictConfig, x0: list, policies: list) -> dict:

@@ -115,7 +115,7 @@ def normal_equations(ctrl, data: list, every: int, chunk: int = 200) -> tuple[Te
 
 def improve_off_policy(
     ctrl, data: list, every: int, rcond: float, actor: bool = True, shared: bool = False
-) -> Tensor:
+) -> tuple[Tensor, Tensor]:
     r"""One policy-iteration step from the episodes ``data``: the least-squares solution
     nearest the current ``[w_c, w_a]`` (:func:`normal_equations`,
     :func:`~ftadp_torch.optim.tikhonov` at ``rcond``) into the critic and, with
@@ -123,7 +123,8 @@ def improve_off_policy(
     equations summed (robot 0's weights the current ones) and the one solution given to
     every robot (``trainer.improve_shared``: the batch as parallel data collection).
     Returns the number of directions the windows excite, per robot ``[B]`` (of ``l_c +
-    l_a``; with ``shared``, the batch's, repeated)."""
+    l_a``; with ``shared``, the batch's, repeated), and the greedy policy's weights
+    ``w_a'`` ``[B, l_a]`` (taken by the actor with ``actor``)."""
     if not data:
         raise ValueError("no recorded episodes to improve the policy from")
     lc = ctrl.critic.n_features
@@ -140,4 +141,4 @@ def improve_off_policy(
         ctrl.critic.weight.copy_(w[:, :lc])
         if actor:
             ctrl.actor.weight.copy_(w[:, lc:])
-    return rank
+    return rank, w[:, lc:].clone()

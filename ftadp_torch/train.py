@@ -21,7 +21,14 @@ from .checkpoints import CHECKPOINT, check_resumable, restore_checkpoint, save_c
 from .class_optimum import class_metrics
 from .config import ConfigError, validate
 from .controller import FTADPController
-from .episodes import improve_from_data, mean_cost, next_episode, policy_costs, record_episode
+from .episodes import (
+    greedy_gap,
+    improve_from_data,
+    mean_cost,
+    next_episode,
+    policy_costs,
+    record_episode,
+)
 from .io import save_json, save_npz
 from .run_metrics import (
     compute_metrics,
@@ -234,9 +241,10 @@ def _train(cfg: DictConfig) -> dict:
             signal.signal(s, h)
     k_done = sim.n
     loop_wall = _elapsed(loop_t0)
+    greedy = None
     if data is not None and status == "ok":  # the critic: the value of the last policy
         record_episode(ctrl, rec, data)
-        improve_from_data(cfg, ctrl, data, actor=False)
+        greedy = improve_from_data(cfg, ctrl, data, actor=False)
     if status != "diverged":
         checkpoint(k_done, wall_before + loop_wall)
     if bool(torch.isfinite(diverged_at).any()) and status == "ok":
@@ -252,6 +260,10 @@ def _train(cfg: DictConfig) -> dict:
         wall_before + loop_wall,
         loop_steps / loop_wall if loop_wall else 0.0,
     )
+    if greedy is not None:  # how far the last policy is from greedy for its own value
+        g = greedy_gap(ctrl, greedy)
+        metrics["greedy_gap"] = g["greedy_gap"]
+        metrics["per_robot"]["greedy_gap"] = g["per_robot"]
     traj = rec.numpy()
     save_npz(
         run_dir / "trajectory.npz",

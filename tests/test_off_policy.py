@@ -97,6 +97,13 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
     assert w_a[0] == pytest.approx(P10[0, 0], rel=1e-6)
     np.testing.assert_allclose(w_c, [P1[0, 0], 2 * P1[0, 1], P1[1, 1]], rtol=1e-3)
     assert m["policy_cost"][1] < m["policy_cost"][0]
+    # the last evaluation's greedy policy is Kleinman's next, K2 = B^T P1 (the first
+    # weight kept): greedy_gap |w_K2 - w_K1| / |w_K1|, each vector within 1e-3 of its
+    # norm as above, so the gap within 2e-3
+    w1 = np.array([P10[0, 0], 2 * P0[0, 1], P0[1, 1]])
+    w2 = np.array([P10[0, 0], 2 * P1[0, 1], P1[1, 1]])
+    gap = np.linalg.norm(w2 - w1) / np.linalg.norm(w1)
+    assert m["greedy_gap"] == pytest.approx(gap, abs=2e-3) and gap > 0.05
 
 
 @pytest.mark.slow
