@@ -173,7 +173,14 @@ def learning_figure(metrics: dict):
     if finite:  # room above the bars for the text
         bx.set_ylim(0, 1.4 * max(finite))
     lines = []
-    keys = ("optimality_gap", "class_gap", "actor_critic_gap", "critic_drift", "actor_drift")
+    keys = (
+        "optimality_gap",
+        "class_gap",
+        "actor_critic_gap",
+        "greedy_gap",
+        "critic_drift",
+        "actor_drift",
+    )
     for key in keys:
         v = metrics.get(key)
         if v is not None:

@@ -204,4 +204,5 @@ OBJECTIVES = (
     "optimality_gap",
     "value_error",
     "actor_critic_gap",
+    "greedy_gap",
 )

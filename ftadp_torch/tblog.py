@@ -55,6 +55,7 @@ FINAL_METRICS = (
     "class_gap",
     "value_error",
     "actor_critic_gap",
+    "greedy_gap",
     "critic_drift",
     "actor_drift",
     "n_diverged",

@@ -164,6 +164,7 @@ def test_an_off_policy_run_checks_its_value_without_its_noise(tmp_path):
     assert m["status"] == "ok"
     assert m["value_check"]["backend"] != "compiled" and np.isfinite(m["value_error"])
     assert m["value_check"]["samples"] == 8 and len(m["policy_cost"]) == 3
+    assert np.isfinite(m["greedy_gap"]) and len(m["per_robot"]["greedy_gap"]) == 1
 
 
 @pytest.mark.parametrize("mode", ["same", "redraw"])

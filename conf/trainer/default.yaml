@@ -28,7 +28,7 @@ figures: true
 divergence_threshold: 1.0e6
 tail_fraction: 0.5   # the "tail" of the tail metrics
 settle_deltas: [0.1, 0.05, 0.02, 0.01]
-objective: cost      # what a sweep's task returns (a tuning sweeper minimises it): cost | rms_error_tail | max_error_tail | control_energy | optimality_gap | value_error | actor_critic_gap
+objective: cost      # what a sweep's task returns (a tuning sweeper minimises it): cost | rms_error_tail | max_error_tail | control_energy | optimality_gap | value_error | actor_critic_gap | greedy_gap
 value_check:          # the critic against Monte Carlo rollouts of its frozen policy (metrics value_error)
   samples: 8          # initial states about the run's x0, 0 = off
   horizon: 30.0       # s; the tail beyond it, e^{-chi H} L_hat / kappa, from the critic
