@@ -128,9 +128,11 @@ def greedy_gap(ctrl, greedy: Tensor) -> dict:
     of its own value (the last evaluation's, ``[B, l_a]``); 0 at a fixed point of the
     iteration, where the policy is greedy for its value: what ``actor_critic_gap`` says
     of the paper's laws (there the actor's fixed point is ``w_a = w_c``), for the
-    off-policy step, whose ``w_a'`` and ``w_c`` are not the same weights.  The
-    directions the windows do not excite are kept at ``w_a`` by the Tikhonov term, so
-    the gap is that of the excited ones."""
+    off-policy step, whose ``w_a'`` and ``w_c`` are not the same weights.  ``w_a'`` is
+    the regularised solution (Tikhonov towards ``w_a`` at ``controller.replay.rcond``):
+    the directions the windows do not excite are kept at ``w_a`` and the weakly excited
+    ones shrunk towards it, so a small gap says that the regularised iteration has
+    stopped moving, not by itself that the policy is optimal."""
     from .metrics import relative_gap
 
     gap = relative_gap(greedy.double().cpu(), ctrl.actor.weight.detach().double().cpu())
