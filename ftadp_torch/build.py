@@ -48,7 +48,16 @@ def build_basis(cfg: DictConfig, n: int, key: str) -> tuple[Basis, tuple[str, ..
             list(inputs),
             f"must be distinct blocks among {', '.join(GAMMA_BLOCKS)}, with z",
         )
-    return instantiate_node(OmegaConf.create(node), key, in_features=n * len(inputs)), inputs
+    extra = {}
+    if node.pop("z_factor", False):  # the monomials with a factor of z (PolynomialBasis)
+        if not str(node.get("_target_", "")).endswith("PolynomialBasis"):
+            raise ConfigError(f"{key}.z_factor", True, "is an option of the polynomial basis")
+        from .networks import gamma_columns
+
+        cols = gamma_columns(inputs, n)
+        extra["required"] = [cols.index(c) for c in range(n)]  # where z sits in the inputs
+    basis = instantiate_node(OmegaConf.create(node), key, in_features=n * len(inputs), **extra)
+    return basis, inputs
 
 
 @dataclass

@@ -22,9 +22,9 @@ LQR_A = [[0.0, 1.0], [-1.0, -2.0]]
 LQR_B = [[0.0], [1.0]]
 
 
-def wmr_controller(batch=1, seed=0, delay=0.5, **kw):
+def wmr_controller(batch=1, seed=0, delay=0.5, basis_required=None, **kw):
     plant = WheeledMobileRobot(delay=delay)
-    basis = PolynomialBasis(4, 2)
+    basis = PolynomialBasis(4, 2, required=basis_required)
     inputs = ("z", "z_delayed")
     critic = Critic(basis, 2, inputs=inputs, batch_size=batch, seed=seed)
     actor = Actor(basis, 2, inputs=inputs, batch_size=batch, seed=seed + 10_000)

@@ -9,6 +9,7 @@ from ftadp_torch.networks import Actor, Critic, gamma_columns
 CASES = [
     ("poly2", lambda: PolynomialBasis(4, 2)),
     ("poly1-3", lambda: PolynomialBasis(3, 3, min_degree=1)),
+    ("poly2-3-required", lambda: PolynomialBasis(4, 3, min_degree=2, required=[0, 2])),
     ("rbf-grid", lambda: RBFBasis(2, centers="grid", per_dim=3, width=0.7)),
     ("rbf-sample", lambda: RBFBasis(3, centers="sample", n_centers=7, width=[0.5] * 7)),
     ("mlp-tanh", lambda: MLPBasis(3, hidden=(5, 4), activation="tanh")),
@@ -47,6 +48,31 @@ def test_polynomial_order_and_matrix_map():
         (w * basis(xs)).sum(-1), torch.einsum("bi,bij,bj->b", xs, P, xs), rtol=1e-13, atol=1e-14
     )
     assert torch.allclose(basis.matrix_to_weights(P), w, rtol=1e-15, atol=0)
+
+
+def test_polynomial_with_a_required_factor():
+    """``required``: the monomials of the full basis with a factor among the positions,
+    in the same order; with ``z_factor`` on the paper's Gamma (z first of 8 inputs) the
+    quadratic basis keeps the 3 + 2 * 6 = 15 monomials with a factor of ``z`` (of 36;
+    the cubic 79 of 156), and the control (62), which reads only the z-gradient, is the
+    full basis's with the same weights on the kept monomials, whatever the others'."""
+    full, req = PolynomialBasis(8, 3, min_degree=2), PolynomialBasis(8, 3, 2, required=[0, 1])
+    kept = [c for c in full.monomials if 0 in c or 1 in c]
+    assert req.monomials == kept and req.n_features == len(kept) == 79
+    assert PolynomialBasis(8, 2, required=[0, 1]).n_features == 15
+    G = torch.randn(6, 8, dtype=torch.float64)
+    pos = [full.monomials.index(c) for c in kept]
+    phi_f, J_f = full.features_and_jacobian(G)
+    phi_r, J_r = req.features_and_jacobian(G)
+    assert torch.equal(phi_r, phi_f[:, pos]) and torch.equal(J_r, J_f[:, pos])
+    dropped = [j for j in range(full.n_features) if j not in pos]
+    assert torch.count_nonzero(J_f[:, dropped, :2]) == 0  # no z-gradient: no control
+    w = torch.randn(full.n_features, dtype=torch.float64)
+    grad_full = torch.einsum("l,blz->bz", w, J_f[..., :2])
+    grad_req = torch.einsum("l,blz->bz", w[pos], J_r[..., :2])
+    torch.testing.assert_close(grad_req, grad_full, rtol=1e-13, atol=1e-13)
+    with pytest.raises(ValueError, match="required must be input positions"):
+        PolynomialBasis(3, 2, required=[3])
 
 
 def test_registry_lists_names():

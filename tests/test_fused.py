@@ -184,6 +184,7 @@ def test_robots_innermost_keeps_shape_and_values():
 
 ROWS_CASES = {
     "default": ({}, False),
+    "z-factor": ({"basis_required": [0, 1]}, False),  # only the monomials with a factor of z
     "one robot": ({"batch": 1}, True),  # (the rows loop is a CPU's default from one robot)
     # a delay of 50 steps (the look-ups leave the constant history inside the run), no
     # delayed psi (Kc = 0), a delayed cost, leakage to the critic, the accumulators

@@ -69,6 +69,7 @@ def test_basis_products_equal_the_jacobian(basis):
 def _basis(kind: str, d: int):
     return {
         "quadratic": lambda: PolynomialBasis(d, 2),
+        "quadratic-z": lambda: PolynomialBasis(d, 2, required=[0, 1]),  # z leads the inputs
         "cubic": lambda: PolynomialBasis(d, 3, 1),
         "rbf": lambda: RBFBasis(d, centers="sample", n_centers=12, low=-0.5, high=0.5, width=0.6),
         "mlp": lambda: MLPBasis(d, hidden=(8, 6), scale=0.5),
@@ -128,6 +129,9 @@ CASES = {
     "rbf": dict(critic="rbf"),
     "mlp": dict(critic="mlp"),
     "cubic": dict(critic="cubic"),
+    "z-factor-whole-gamma": dict(
+        critic="quadratic-z", inputs=("z", "xd", "z_delayed", "xd_delayed")
+    ),
     "separate-actor": dict(critic="quadratic", actor="rbf"),
     "mlp-critic-quadratic-actor": dict(critic="mlp", actor="quadratic"),
     "whole-gamma-rbf": dict(critic="rbf", inputs=("z", "xd", "z_delayed", "xd_delayed")),

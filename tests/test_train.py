@@ -185,6 +185,10 @@ def test_slurm_launcher_config_composes():
         ("controller.n_lkf=0", "controller.n_lkf"),
         ("controller.window=0.0015", "controller.window"),
         ("controller.ft_value=true controller.replay.size=5", "controller.ft_value"),
+        (
+            "experiment=paper basis@critic_basis=rbf +critic_basis.z_factor=true",
+            "critic_basis.z_factor",
+        ),  # an option of the polynomial basis  # fmt: skip
         ("trainer.class_optimum.elite=128", "trainer.class_optimum.elite"),
         ("trainer.class_optimum.population=1", "trainer.class_optimum.population"),
         ("trainer.class_optimum.generations=2.5", "trainer.class_optimum.generations"),
@@ -833,3 +837,31 @@ def test_exploring_starts_move_the_middle_episodes_only(tmp_path):
     assert spread[0] == plain[0] == spread[2] and spread[2] == plain[2]
     assert spread[1] != plain[1]
     assert again == spread
+
+
+def test_the_z_factor_basis_keeps_the_default_runs_control():
+    """``critic_basis.z_factor=true`` on the default run: the paper's Gamma keeps its 15
+    quadratic monomials with a factor of ``z`` (of 36), the LQR initial weights are the
+    full basis's on them (the others' are zero), and the control, which reads only the
+    z-gradient, is the same over 0.3 s (past the first IRL windows, learning off) to
+    rounding."""
+    from hydra import compose, initialize_config_dir
+
+    from ftadp_torch.build import build
+    from ftadp_torch.config import validate
+
+    runs = []
+    for extra in ([], ["critic_basis.z_factor=true"]):
+        with initialize_config_dir(str(CONF), version_base="1.3"):
+            cfg = validate(compose("config", overrides=["learning=false", "logger=none", *extra]))
+        runs.append(build(cfg))
+    full, zf = (r.controller for r in runs)
+    assert full.critic.n_features == 36 and zf.critic.n_features == 15
+    pos = [full.critic.basis.monomials.index(c) for c in zf.critic.basis.monomials]
+    torch.testing.assert_close(zf.critic.weight, full.critic.weight[:, pos], rtol=0, atol=0)
+    dropped = [j for j in range(36) if j not in pos]
+    assert torch.count_nonzero(full.actor.weight[:, dropped]) == 0
+    with torch.no_grad():
+        for _ in range(300):
+            u_full, u_zf = runs[0].sim.step(), runs[1].sim.step()
+            torch.testing.assert_close(u_zf, u_full, rtol=1e-12, atol=1e-12)

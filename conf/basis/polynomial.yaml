@@ -2,4 +2,5 @@
 _target_: ftadp_torch.bases.PolynomialBasis
 degree: 2
 min_degree: 2
+z_factor: false          # true: only the monomials with a factor of z (the others move no input; in a critic they blur the value's level)
 inputs: [z, z_delayed]   # Gamma blocks read: z, xd, z_delayed, xd_delayed

@@ -21,15 +21,38 @@ class PolynomialBasis(Basis):
     ``x1^2, x1 x2, ..., x1 xd, x2^2, ..., xd^2`` (``l = d (d + 1) / 2``), so the weights
     map to a symmetric matrix ``P`` with ``w^T phi = x^T P x`` as
     ``P_ii = w_ii``, ``P_ij = w_ij / 2`` (see :meth:`weights_to_matrix`).
+
+    ``required`` (input positions): only the monomials with at least one factor among
+    them, in the same order (the config's ``z_factor: true`` gives the positions of
+    ``z``: the monomials whose z-gradient is not identically zero, the only ones that
+    move the control (62); the others, functions of ``x_d`` and the delayed blocks
+    alone, are nearly constant along a run, and in a critic they let the least squares
+    trade the value's level for the transient's fit).
     """
 
-    def __init__(self, in_features: int, degree: int = 2, min_degree: int | None = None):
+    def __init__(
+        self,
+        in_features: int,
+        degree: int = 2,
+        min_degree: int | None = None,
+        required: Sequence[int] | None = None,
+    ):
         super().__init__()
         min_degree = degree if min_degree is None else min_degree
         if not (1 <= min_degree <= degree):
             raise ValueError(f"need 1 <= min_degree <= degree, got {min_degree}, {degree}")
         if in_features < 1:
             raise ValueError(f"in_features must be >= 1, got {in_features}")
+        req = None if required is None else {int(i) for i in required}
+        if req is not None and (not req or not all(0 <= i < in_features for i in req)):
+            raise ValueError(
+                f"required must be input positions in [0, {in_features}), got {required}"
+            )
+
+        def keep(c: tuple) -> bool:
+            return req is None or any(i in req for i in c)
+
+        self.required = None if req is None else sorted(req)
         self.in_features, self.degree, self.min_degree = (
             int(in_features),
             int(degree),
@@ -38,7 +61,11 @@ class PolynomialBasis(Basis):
         self.groups: list[tuple[int, Tensor]] = []
         offset = 0
         for k in range(min_degree, degree + 1):
-            combos = list(itertools.combinations_with_replacement(range(in_features), k))
+            combos = [
+                c for c in itertools.combinations_with_replacement(range(in_features), k) if keep(c)
+            ]
+            if not combos:
+                continue
             idx = torch.tensor(combos, dtype=torch.long)
             self.register_buffer(f"idx{k}", idx, persistent=False)
             self.groups.append((k, offset))
@@ -48,6 +75,7 @@ class PolynomialBasis(Basis):
             c
             for k in range(min_degree, degree + 1)
             for c in itertools.combinations_with_replacement(range(in_features), k)
+            if keep(c)
         ]
 
     def forward(self, G: Tensor) -> Tensor:
