@@ -165,10 +165,12 @@ def point_terms(
     r = quadratic(z, ctrl.Q1) + saturation_cost(mu, ctrl.eps, ctrl.R)
     if ctrl.has_q2:
         r = r + quadratic(G[:, 2 * n : 3 * n], ctrl.Q2)
-    phi, J = ctrl.critic.features_and_jacobian(G)
-    if grad is not None and grad is not ctrl.critic:
-        J = grad.features_and_jacobian(G)[1]
-    Jz = (ctrl.critic if grad is None else grad).z_jacobian(J)  # [KB, l_grad, n]
+    if grad is None or grad is ctrl.critic:
+        grad = ctrl.critic
+        phi, J = ctrl.critic.features_and_jacobian(G)
+    else:  # the critic's features, the Jacobian of the other network's
+        phi, J = ctrl.critic.features(G), grad.features_and_jacobian(G)[1]
+    Jz = grad.z_jacobian(J)  # [KB, l_grad, n]
     if extra is not None:
         Jz = torch.cat((Jz, extra(G, z).unsqueeze(1)), 1)  # [KB, l_grad + 1, n]
     if ctrl.G_const is not None:

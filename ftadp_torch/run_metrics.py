@@ -185,7 +185,7 @@ def compute_metrics(
     if optimum is not None:
         res = {"optimal_weights": optimum}
         for name, net in (("critic", ctrl.critic), ("actor", ctrl.actor)):
-            opt = known_optimum(cfg, ctrl, net)
+            opt = optimum if name == "critic" or ctrl.share_basis else known_optimum(cfg, ctrl, net)
             if opt is None or len(opt) != net.n_features:
                 continue  # an actor on a basis that cannot hold the known optimum
             if name == "actor" and not ctrl.share_basis:
@@ -360,5 +360,8 @@ def known_optimum(cfg: DictConfig, ctrl: FTADPController, net=None) -> list[floa
         basis = (ctrl.critic if net is None else net).basis
         if not hasattr(basis, "matrix_to_weights"):
             return None
-        return (ctrl.kappa * basis.matrix_to_weights(torch.tensor(P))).tolist()
+        try:
+            return (ctrl.kappa * basis.matrix_to_weights(torch.tensor(P))).tolist()
+        except ValueError:  # a basis that cannot hold x^T P x (required factors)
+            return None
     return [float(v) for v in check.optimum]

@@ -34,6 +34,7 @@ from .run_metrics import (
     compute_metrics,
     cost_spec,
     judge,
+    nan_to_none,
     optimum_metrics,
     utility_of,
     weights_of,
@@ -262,8 +263,8 @@ def _train(cfg: DictConfig) -> dict:
     )
     if greedy is not None:  # how far the last policy is from greedy for its own value
         g = greedy_gap(ctrl, greedy)
-        metrics["greedy_gap"] = g["greedy_gap"]
-        metrics["per_robot"]["greedy_gap"] = g["per_robot"]
+        metrics["greedy_gap"] = nan_to_none(g["greedy_gap"])
+        metrics["per_robot"]["greedy_gap"] = [nan_to_none(v) for v in g["per_robot"]]
     traj = rec.numpy()
     save_npz(
         run_dir / "trajectory.npz",

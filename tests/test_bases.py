@@ -73,6 +73,18 @@ def test_polynomial_with_a_required_factor():
     torch.testing.assert_close(grad_req, grad_full, rtol=1e-13, atol=1e-13)
     with pytest.raises(ValueError, match="required must be input positions"):
         PolynomialBasis(3, 2, required=[3])
+    # x^T P x with P on the z block only is held (the LQR's initial weights); an entry
+    # off it (x_d x_d) has no monomial here
+    P = torch.zeros(8, 8, dtype=torch.float64)
+    P[:2, :2] = torch.tensor([[2.0, 0.5], [0.5, 1.0]])
+    quad = PolynomialBasis(8, 2, required=[0, 1])
+    x = torch.randn(4, 8, dtype=torch.float64)
+    torch.testing.assert_close(
+        (quad.matrix_to_weights(P) * quad(x)).sum(-1), torch.einsum("bi,ij,bj->b", x, P, x)
+    )
+    P[2, 2] = 1.0
+    with pytest.raises(ValueError, match="cannot hold"):
+        quad.matrix_to_weights(P)
 
 
 def test_registry_lists_names():

@@ -844,7 +844,8 @@ def test_the_z_factor_basis_keeps_the_default_runs_control():
     quadratic monomials with a factor of ``z`` (of 36), the LQR initial weights are the
     full basis's on them (the others' are zero), and the control, which reads only the
     z-gradient, is the same over 0.3 s (past the first IRL windows, learning off) to
-    rounding."""
+    rounding (the dropped monomials add exact zeros; the bound leaves room for a matrix
+    product that sums 15 terms in another order than 36, measured here: equal bits)."""
     from hydra import compose, initialize_config_dir
 
     from ftadp_torch.build import build

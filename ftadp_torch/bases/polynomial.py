@@ -188,7 +188,18 @@ class PolynomialBasis(Basis):
     def matrix_to_weights(self, P: Tensor) -> Tensor:
         """The inverse of :meth:`weights_to_matrix` for a symmetric ``P [..., d, d]``:
         ``[..., l]`` weights with ``w^T phi(x) = x^T P x``.  In a basis with monomials of
-        other degrees too (``min_degree <= 2 <= degree``) those get zero weights."""
+        other degrees too (``min_degree <= 2 <= degree``) those get zero weights.  With
+        ``required``, a ``P`` with an entry on a quadratic monomial the basis lacks has
+        no such weights: an error, not a silently different form."""
+        if self.required is not None:
+            kept = {mn for mn in self.monomials if len(mn) == 2}
+            d = P.shape[-1]
+            lost = [(a, b) for a in range(d) for b in range(a, d) if (a, b) not in kept]
+            if any(bool((P[..., a, b] != 0).any()) for a, b in lost):
+                raise ValueError(
+                    "P has entries on quadratic monomials without a required factor "
+                    f"(positions {self.required}): this basis cannot hold x^T P x"
+                )
         zero = P.new_zeros(P.shape[:-2])
         return torch.stack(
             [
