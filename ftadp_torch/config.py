@@ -255,6 +255,10 @@ def validate(
         raise ConfigError("trainer.improve_every", k, "needs the learning controller (ftadp)")
     if t.get("episode_probing", "same") not in ("same", "redraw"):
         raise ConfigError("trainer.episode_probing", t.episode_probing, "must be same or redraw")
+    step = t.get("improve_step", 1.0)
+    _num("trainer.improve_step", step, 0, 1, lo_open=True)
+    if step != 1.0 and not k:
+        raise ConfigError("trainer.improve_step", step, "needs trainer.improve_every > 0")
     by = t.get("improve_by", "critic")
     if by not in ("critic", "off_policy"):
         raise ConfigError("trainer.improve_by", by, "must be critic or off_policy")

@@ -23,9 +23,23 @@ def mean_cost(acc, diverged_at) -> float | None:
     return float(acc[1][ok].double().mean()) if bool(ok.any()) else None
 
 
-def improve_policy(ctrl) -> None:
+def damped(w: Tensor, target: Tensor, step: float) -> Tensor:
+    r"""``w + step (target - w)``: the policy-iteration step taken as a fraction ``step``
+    in ``(0, 1]`` (``trainer.improve_step``) from the current policy's weights ``w``
+    towards the greedy one's ``target`` (any shape; ``step = 1`` returns ``target``
+    itself, bit for bit).  Damped (optimistic) policy iteration, beyond the paper: the
+    fixed points are the undamped iteration's (``target = w``), and an iteration that
+    oscillates about one (policy oscillation and chattering, Bertsekas, J. Control
+    Theory Appl. 2011; the mixture step of conservative policy iteration, Kakade and
+    Langford, ICML 2002) converges to it where its Jacobian's eigenvalues ``lam`` have
+    ``|1 - step (1 - lam)| < 1``."""
+    return target if step == 1.0 else torch.lerp(w, target, step)
+
+
+def improve_policy(ctrl, step: float = 1.0) -> None:
     r"""The improvement step of policy iteration: the actor's weights ``[B, l]`` set to the
-    critic's, in place (the compiled loops read the same tensors), so that (62) becomes
+    critic's (with ``step < 1``, moved that fraction of the way, :func:`damped`), in
+    place (the compiled loops read the same tensors), so that (62) becomes
     ``u = -eps tanh(Xi (grad_z L_{w_c}(Gamma) + l1 sig(z)^{2b-1}))``, ``Xi = R^-1
     G_hat^T / (2 eps kappa)``: the greedy input of the value ``w_c^T phi`` learned for
     the policy so far (with ``controller.ft_value``, of ``w_c^T phi + V_ft``): the IRL
@@ -34,7 +48,7 @@ def improve_policy(ctrl) -> None:
     which the paper's (68) is the synchronous (gradient) form.  Needs the actor on the
     critic's basis (``actor_basis=null``, checked by the config)."""
     with torch.no_grad():
-        ctrl.actor.weight.copy_(ctrl.critic.weight)
+        ctrl.actor.weight.copy_(damped(ctrl.actor.weight, ctrl.critic.weight, step))
 
 
 def next_episode(
@@ -71,7 +85,7 @@ def next_episode(
     if improved and data is not None:
         improve_from_data(cfg, ctrl, data)
     elif improved:
-        improve_policy(ctrl)
+        improve_policy(ctrl, float(t.get("improve_step", 1.0)))
     n = run.plant.state_dim
     x0 = initial_states(t, n, sim.batch, float(t.x0_spread))
     s = float(t.episode_spread)
@@ -104,12 +118,14 @@ def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> 
     alone (the evaluation of the last policy, at the end of a run); with
     ``trainer.improve_shared`` one solution for the whole batch.  Logs how many of
     the ``l_c + l_a`` directions the windows excite.  Returns the greedy policy's weights
-    ``[B, l_a]`` (:func:`~ftadp_torch.off_policy.improve_off_policy`)."""
+    ``[B, l_a]`` (:func:`~ftadp_torch.off_policy.improve_off_policy`; the actor moves
+    ``trainer.improve_step`` of the way to them, :func:`damped`)."""
     from .off_policy import improve_off_policy
 
     c = cfg.controller.replay
     shared = bool(cfg.trainer.get("improve_shared", False))
-    rank, greedy = improve_off_policy(ctrl, data, int(c.every), float(c.rcond), actor, shared)
+    step = float(cfg.trainer.get("improve_step", 1.0))
+    rank, greedy = improve_off_policy(ctrl, data, int(c.every), float(c.rcond), actor, shared, step)
     what = "policy improved" if actor else "last policy evaluated"
     log.info(
         "off-policy %s from %d episodes: %s of %d directions excited",

@@ -49,6 +49,7 @@ import torch
 from torch import Tensor
 
 from .control import sig
+from .episodes import damped
 from .optim import tikhonov
 from .replay import point_terms, window_sums
 from .samples import Recorder
@@ -114,17 +115,25 @@ def normal_equations(ctrl, data: list, every: int, chunk: int = 200) -> tuple[Te
 
 
 def improve_off_policy(
-    ctrl, data: list, every: int, rcond: float, actor: bool = True, shared: bool = False
+    ctrl,
+    data: list,
+    every: int,
+    rcond: float,
+    actor: bool = True,
+    shared: bool = False,
+    step: float = 1.0,
 ) -> tuple[Tensor, Tensor]:
     r"""One policy-iteration step from the episodes ``data``: the least-squares solution
     nearest the current ``[w_c, w_a]`` (:func:`normal_equations`,
     :func:`~ftadp_torch.optim.tikhonov` at ``rcond``) into the critic and, with
-    ``actor``, the actor, in place.  ``shared``: one policy for the batch, the robots'
-    equations summed (robot 0's weights the current ones) and the one solution given to
-    every robot (``trainer.improve_shared``: the batch as parallel data collection).
-    Returns the number of directions the windows excite, per robot ``[B]`` (of ``l_c +
-    l_a``; with ``shared``, the batch's, repeated), and the greedy policy's weights
-    ``w_a'`` ``[B, l_a]`` (taken by the actor with ``actor``)."""
+    ``actor``, the actor, in place (``step < 1``: the actor moves that fraction of the
+    way from ``w_a`` to ``w_a'``, :func:`~ftadp_torch.episodes.damped`; the critic takes
+    ``w_c``, the value of the policy the data evaluated).  ``shared``: one policy for the
+    batch, the robots' equations summed (robot 0's weights the current ones) and the one
+    solution given to every robot (``trainer.improve_shared``: the batch as parallel
+    data collection).  Returns the number of directions the windows excite, per robot
+    ``[B]`` (of ``l_c + l_a``; with ``shared``, the batch's, repeated), and the greedy
+    policy's weights ``w_a'`` ``[B, l_a]`` (taken by the actor with ``actor``)."""
     if not data:
         raise ValueError("no recorded episodes to improve the policy from")
     lc = ctrl.critic.n_features
@@ -140,5 +149,5 @@ def improve_off_policy(
             w, rank = w.expand(B, -1), rank.expand(B)
         ctrl.critic.weight.copy_(w[:, :lc])
         if actor:
-            ctrl.actor.weight.copy_(w[:, lc:])
+            ctrl.actor.weight.copy_(damped(ctrl.actor.weight, w[:, lc:], step))
     return rank, w[:, lc:].clone()

@@ -169,6 +169,7 @@ class TrainerConfig:
     episode_probing: str = "same"  # same | redraw: the probing's phases of each exploring one
     improve_by: str = "critic"  # critic (its weights) | off_policy (ftadp_torch.off_policy)
     improve_shared: bool = False  # off_policy: one policy for the batch (equations summed)
+    improve_step: float = 1.0  # (0, 1]: the fraction of the step to the greedy policy taken
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
     compile_min_steps: int = 30000  # auto compiles from this many steps (run + value check)

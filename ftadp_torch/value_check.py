@@ -53,7 +53,8 @@ def frozen_config(cfg: DictConfig, samples: int, horizon: float, spread: float) 
     c.trainer.t_final = float(horizon)
     c.trainer.resume = None
     for key, off in (("episodes", 1), ("episode_spread", 0.0), ("improve_every", 0),
-                     ("improve_by", "critic"), ("improve_shared", False)):  # fmt: skip
+                     ("improve_by", "critic"), ("improve_shared", False),
+                     ("improve_step", 1.0)):  # fmt: skip
         if key in c.trainer:
             c.trainer[key] = off
     ctl = c.controller

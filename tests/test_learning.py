@@ -408,6 +408,26 @@ def test_policy_iteration_reaches_the_riccati_value(tmp_path):
     assert np.allclose(pi["actor_weights"][0], pi["critic_weights"][0], rtol=0.02)
 
 
+def test_the_damped_improvement_moves_the_actor_that_fraction_of_the_way():
+    """``trainer.improve_step``: the improvement step with ``improve_by=critic`` moves the
+    actor's weights ``[B, l]`` from ``w_a`` a fraction of the way to the critic's, in
+    place (the tensor the loops read); the full step copies the critic's exactly."""
+    from types import SimpleNamespace
+
+    from ftadp_torch.episodes import improve_policy
+
+    gen = torch.Generator().manual_seed(0)
+    w_a, w_c = (torch.randn(3, 5, generator=gen, dtype=torch.float64) for _ in range(2))
+    net = SimpleNamespace
+    ctrl = net(actor=net(weight=w_a.clone()), critic=net(weight=w_c.clone()))
+    held = ctrl.actor.weight
+    improve_policy(ctrl, 0.25)
+    assert ctrl.actor.weight is held
+    torch.testing.assert_close(held, w_a + 0.25 * (w_c - w_a), rtol=1e-15, atol=1e-15)
+    improve_policy(ctrl, 1.0)
+    assert torch.equal(held, w_c)
+
+
 @pytest.mark.slow
 @pytest.mark.compiler
 @pytest.mark.parametrize("backend", ["fused", "compiled"])

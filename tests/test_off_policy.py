@@ -54,10 +54,15 @@ def test_the_recorded_episode_gives_the_actors_input():
     assert not torch.equal(G[late, 0, 2 * n : 3 * n], G[0, 0, :n])
 
 
-def _kleinman(P_prev):
+def _value(K):
+    """The value ``P`` of the policy ``u = -K x`` on lqr_check's plant (Q1 = I, R = 1)."""
     A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
-    K = B.T @ P_prev  # R = 1
-    return K, solve_continuous_lyapunov((A - B @ K).T, -(np.eye(2) + K.T @ K))
+    return solve_continuous_lyapunov((A - B @ K).T, -(np.eye(2) + K.T @ K))
+
+
+def _kleinman(P_prev):
+    K = np.array([[0.0, 1.0]]) @ P_prev  # B^T P, R = 1
+    return K, _value(K)
 
 
 @pytest.mark.slow
@@ -103,6 +108,40 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
     w1 = np.array([P10[0, 0], 2 * P0[0, 1], P0[1, 1]])
     w2 = np.array([P10[0, 0], 2 * P1[0, 1], P1[1, 1]])
     gap = np.linalg.norm(w2 - w1) / np.linalg.norm(w1)
+    assert m["greedy_gap"] == pytest.approx(gap, abs=2e-3) and gap > 0.05
+
+
+@pytest.mark.slow
+def test_a_damped_off_policy_step_moves_that_fraction_of_the_way(tmp_path):
+    """``trainer.improve_step=0.25`` in the setting of
+    :func:`test_one_off_policy_step_is_kleinmans_step`: the actor moves a quarter of the
+    way from ``K0`` to Kleinman's ``K1``, to ``Kh = K0 + (K1 - K0) / 4`` (the identified
+    weights ``w2, w3`` a quarter of the way, the first kept), and the critic ends at the
+    value ``Ph`` of ``Kh`` (Lyapunov), not of ``K1``; the last evaluation's greedy policy
+    is ``B^T Ph``, and ``greedy_gap`` the move to it.  The same 1e-3 as there (the step
+    is the undamped one's, moved exactly; the critic's equations the same)."""
+    m = _lqr_run(
+        tmp_path, "damped", "learning=false", "controller.replay.size=0",
+        "trainer.episodes=2", "trainer.improve_every=1", "trainer.improve_by=off_policy",
+        "trainer.record_every=1", "trainer.t_final=20", "trainer.x0=[1.0,0.0]",
+        "trainer.improve_step=0.25",
+    )  # fmt: skip
+    assert m["status"] == "ok", m["status"]
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    K0, P0 = _kleinman(P10)  # the initial policy and its value
+    K1 = B.T @ P0  # Kleinman's step
+    Kh = K0 + (K1 - K0) / 4
+    Ph = _value(Kh)
+    w_a, w_c = np.array(m["actor_weights"][0]), np.array(m["critic_weights"][0])
+    np.testing.assert_allclose(w_a[1:], [2 * Kh[0, 0], Kh[0, 1]], rtol=1e-3)
+    assert w_a[0] == pytest.approx(P10[0, 0], rel=1e-6)
+    np.testing.assert_allclose(w_c, [Ph[0, 0], 2 * Ph[0, 1], Ph[1, 1]], rtol=1e-3)
+    # the undamped step's critic would be the value of K1: far from this one
+    assert np.abs(_value(K1) - Ph).max() > 0.05 * np.abs(Ph).max()
+    wh = np.array([P10[0, 0], 2 * Kh[0, 0], Kh[0, 1]])
+    w2 = np.array([P10[0, 0], 2 * Ph[0, 1], Ph[1, 1]])
+    gap = np.linalg.norm(w2 - wh) / np.linalg.norm(wh)
     assert m["greedy_gap"] == pytest.approx(gap, abs=2e-3) and gap > 0.05
 
 

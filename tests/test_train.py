@@ -174,6 +174,11 @@ def test_slurm_launcher_config_composes():
         ),
         ("trainer.episode_probing=fresh", "trainer.episode_probing"),
         ("trainer.improve_shared=true", "trainer.improve_shared"),  # improve_by critic
+        ("trainer.improve_step=0.5", "trainer.improve_step"),  # no improve_every
+        (
+            "trainer.episodes=3 trainer.improve_every=1 trainer.improve_step=0",
+            "trainer.improve_step",  # (0, 1]
+        ),
         (
             "experiment=paper trainer.improve_shared=true trainer.improve_by=off_policy "
             "trainer.improve_every=1 trainer.episodes=2 trainer.record_every=1 "
