@@ -155,6 +155,22 @@ def greedy_gap(ctrl, greedy: Tensor) -> dict:
     return {"greedy_gap": float(gap.mean()), "per_robot": gap.tolist()}
 
 
+def policy_moves(policies: list) -> dict:
+    r"""How far each improvement moved the policy: ``|w_{k+1} - w_k| / |w_k|`` of robot 0's
+    actor weights ``[l]`` as they were set (``{"policy_move": [K]}``; ``None`` where not
+    finite).  With ``improve_by=off_policy`` and the full step, ``policy_move[k]`` is the
+    greedy gap of policy ``k`` (:func:`greedy_gap`), so the list is the iteration's
+    approach to its fixed point, improvement by improvement; with ``trainer.improve_step
+    = s`` it is ``s`` times that gap."""
+    from .metrics import relative_gap
+
+    out = []
+    for a, b in zip(policies, policies[1:]):
+        v = float(relative_gap(b.double().cpu(), a.double().cpu()))
+        out.append(v if math.isfinite(v) else None)
+    return {"policy_move": out}
+
+
 def policy_costs(cfg: DictConfig, x0: list, policies: list) -> dict:
     """Policy iteration's learning curve (``trainer.improve_every``): the realised cost
     (8)-(9) from ``x0`` of the initial policy and of each improved one (robot 0's actor

@@ -27,6 +27,7 @@ from .episodes import (
     mean_cost,
     next_episode,
     policy_costs,
+    policy_moves,
     record_episode,
 )
 from .io import save_json, save_npz
@@ -278,6 +279,7 @@ def _train(cfg: DictConfig) -> dict:
         metrics.update(class_metrics(cfg, run.x0[0].tolist(), metrics))
         if policies:
             metrics.update(policy_costs(cfg, run.x0[0].tolist(), policies))
+            metrics.update(policy_moves(policies))
         metrics["status"] = status = judge(cfg, metrics, rec, status)
     if episodes > 1:  # the learning curve: each episode's mean cost, the last one's too
         metrics["episode_cost"] = episode_cost + [metrics.get("cost")]
@@ -287,6 +289,9 @@ def _train(cfg: DictConfig) -> dict:
                     logger.add_scalar("episode/cost", c, e)
             for i, c in enumerate(metrics.get("policy_cost", [])):
                 logger.add_scalar("policy/cost", c, i)
+            for i, v in enumerate(metrics.get("policy_move", [])):
+                if v is not None:
+                    logger.add_scalar("policy/move", v, i + 1)
     metrics["backend"] = backend
     metrics["layout"] = fused.layout if fused is not None else "batch"
     metrics["shards"] = fused.shards if fused is not None else 1

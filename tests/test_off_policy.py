@@ -109,6 +109,10 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
     w2 = np.array([P10[0, 0], 2 * P1[0, 1], P1[1, 1]])
     gap = np.linalg.norm(w2 - w1) / np.linalg.norm(w1)
     assert m["greedy_gap"] == pytest.approx(gap, abs=2e-3) and gap > 0.05
+    # the improvement's move, K0's weights to K1's (the first kept): the same 2e-3
+    w0 = np.array([P10[0, 0], 2 * P10[0, 1], P10[1, 1]])
+    move = np.linalg.norm(w1 - w0) / np.linalg.norm(w0)
+    assert len(m["policy_move"]) == 1 and m["policy_move"][0] == pytest.approx(move, abs=2e-3)
 
 
 @pytest.mark.slow
@@ -143,6 +147,11 @@ def test_a_damped_off_policy_step_moves_that_fraction_of_the_way(tmp_path):
     w2 = np.array([P10[0, 0], 2 * Ph[0, 1], Ph[1, 1]])
     gap = np.linalg.norm(w2 - wh) / np.linalg.norm(wh)
     assert m["greedy_gap"] == pytest.approx(gap, abs=2e-3) and gap > 0.05
+    # the move a quarter of the full step's (K0's weights to K1's), to the same 2e-3
+    w0 = np.array([P10[0, 0], 2 * K0[0, 0], K0[0, 1]])
+    w1 = np.array([P10[0, 0], 2 * K1[0, 0], K1[0, 1]])
+    move = np.linalg.norm(w1 - w0) / np.linalg.norm(w0) / 4
+    assert m["policy_move"][0] == pytest.approx(move, abs=2e-3)
 
 
 @pytest.mark.slow
