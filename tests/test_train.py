@@ -826,6 +826,26 @@ def test_episodes_restart_the_run_and_carry_the_weights(tmp_path):
         assert proc.returncode == 2 and key in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_policy_iterations_curves_are_in_tensorboard(tmp_path):
+    """Policy iteration (``experiment=lqr_check``, three episodes of 2 s, two
+    improvements): each policy's cost (``policy/cost``, steps 0-2) and each
+    improvement's move (``policy/move``, steps 1-2) in TensorBoard, as in metrics.json;
+    the moves are not zero (the critic learned between the improvements)."""
+    ftadp_train(
+        tmp_path / "pi", "experiment=lqr_check", "trainer.episodes=3", "trainer.improve_every=1",
+        "trainer.t_final=2", "controller.learn_actor=false", "controller.replay.size=0",
+        "trainer.figures=false",
+    )  # fmt: skip
+    m, tb = read_metrics(tmp_path / "pi"), tb_scalars(tmp_path / "pi")
+    assert len(m["policy_cost"]) == 3 and len(m["policy_move"]) == 2
+    assert all(v > 0 for v in m["policy_move"])
+    for tag, key, first in (("policy/cost", "policy_cost", 0), ("policy/move", "policy_move", 1)):
+        ev = tb.Scalars(tag)
+        assert [e.step for e in ev] == list(range(first, first + len(m[key])))
+        for e, v in zip(ev, m[key]):
+            assert math.isclose(e.value, v, rel_tol=1e-6)  # (stored as float32)
+
+
 def test_exploring_starts_move_the_middle_episodes_only(tmp_path):
     """``trainer.episode_spread=0.3`` with learning off (the policy fixed, so an episode's
     cost is a function of its start alone): the first and the last episode start at the
