@@ -140,16 +140,43 @@ def comparison_figure(curves: dict, rows):
     return fig
 
 
+def policy_panel(ax, cost: list, move: list, optimum: float | None) -> None:
+    """Policy iteration's curves on ``ax``: ``cost[k]`` (``policy_cost``, ``None`` for a
+    diverged policy: left out) against the policy's index, ``J*`` as a line where given,
+    and on a twin log axis ``move[k - 1]`` (``policy_move``), the move that made policy
+    ``k``."""
+    k = [i for i, v in enumerate(cost) if v is not None]
+    ax.plot(k, [cost[i] for i in k], "o-", color="C0", ms=4, label="policy_cost")
+    if optimum is not None:
+        ax.axhline(optimum, color="C2", ls="--", lw=1.0, label="J*")
+    ax.set_xlabel("policy (improvements)")
+    ax.set_ylabel("cost (8) from x0, policy alone")
+    ax.legend(fontsize=8, loc="upper left")
+    steps = [(i + 1, v) for i, v in enumerate(move) if v is not None and v > 0]
+    if steps:
+        tx = ax.twinx()
+        tx.semilogy(*zip(*steps), "s:", color="C3", ms=3, label="policy_move")
+        tx.set_ylabel("policy_move |w_k - w_{k-1}| / |w_{k-1}|", color="C3")
+        tx.legend(fontsize=8, loc="upper right")
+    ax.set_title("policy iteration", fontsize=9)
+
+
 def learning_figure(metrics: dict):
     """The measures of learning of a run (``metrics.json``): the final critic's value
     ``L_hat / kappa`` against the Monte Carlo cost-to-go of its frozen policy at the
     check's initial states (on the diagonal where the critic knows its policy's value),
     and the realised cost against ``J_class`` and ``J*`` (where computed) with the gaps;
+    with policy iteration (``policy_cost``) a third panel: each policy's cost from ``x0``
+    (the run's ``J*`` beside it, the same start) and each improvement's ``policy_move``.
     None without a value check."""
     vc = metrics.get("value_check")
     if not vc:
         return None
-    fig, (ax, bx) = subplots(1, 2, figsize=(10, 4))
+    pc = metrics.get("policy_cost")
+    fig, axes = subplots(1, 3 if pc else 2, figsize=(15 if pc else 10, 4))
+    ax, bx = axes[:2]
+    if pc:
+        policy_panel(axes[2], pc, metrics.get("policy_move") or [], metrics.get("optimal_cost"))
     pairs = [(a, b) for a, b in zip(vc["monte_carlo_value"], vc["critic_value"])
              if a is not None and b is not None]  # fmt: skip
     if pairs:

@@ -142,6 +142,26 @@ def test_value_error_is_small_where_the_value_is_known(tmp_path):
     assert m["value_check"]["negative_tails"] == 0
 
 
+def test_the_learning_figure_draws_policy_iterations_curves():
+    """With ``policy_cost`` the learning figure has a third panel: the policies' costs
+    (a diverged one left out), ``J*`` as a line, and the moves on a twin log axis at the
+    index of the policy each made; without it, the two panels as before."""
+    from ftadp_torch.plots import learning_figure
+
+    m = {"value_check": {"monte_carlo_value": [1.0, 2.0], "critic_value": [1.1, 1.9]},
+         "value_error": 0.07, "cost": 3.0, "optimal_cost": 1.0}  # fmt: skip
+    assert len(learning_figure(m).axes) == 2
+    m |= {"policy_cost": [3.0, 2.0, None, 1.5], "policy_move": [0.1, 0.2, 0.05]}
+    fig = learning_figure(m)
+    assert len(fig.axes) == 4  # value, bars, policy iteration and its twin
+    pi, twin = fig.axes[2], fig.axes[3]
+    cost, star = pi.get_lines()
+    assert list(cost.get_xdata()) == [0, 1, 3] and list(cost.get_ydata()) == [3.0, 2.0, 1.5]
+    assert list(star.get_ydata()) == [1.0, 1.0]
+    (move,) = twin.get_lines()
+    assert list(move.get_xdata()) == [1, 2, 3] and list(move.get_ydata()) == [0.1, 0.2, 0.05]
+
+
 def test_a_negative_tail_is_no_estimate_of_the_cost_to_go():
     """The Monte Carlo value is the integral to H plus the critic's tail; a cost-to-go is
     >= 0, so a negative tail (an indefinite critic far off) counts as 0: here the
