@@ -280,6 +280,9 @@ def _train(cfg: DictConfig) -> dict:
         if policies:
             metrics.update(policy_costs(cfg, run.x0[0].tolist(), policies))
             metrics.update(policy_moves(policies))
+            # each policy's actor weights [K + 1, l_a] (robot 0's), to run any of them again
+            actor = torch.stack(policies).double().cpu().numpy()
+            save_npz(run_dir / "policies.npz", actor=actor)
         metrics["status"] = status = judge(cfg, metrics, rec, status)
     if episodes > 1:  # the learning curve: each episode's mean cost, the last one's too
         metrics["episode_cost"] = episode_cost + [metrics.get("cost")]
