@@ -162,6 +162,27 @@ def test_the_learning_figure_draws_policy_iterations_curves():
     assert list(move.get_xdata()) == [1, 2, 3] and list(move.get_ydata()) == [0.1, 0.2, 0.05]
 
 
+@pytest.mark.parametrize("robots", [3, 20])
+def test_fig3_labels_each_robot_up_to_five(robots):
+    """Fig. 3's legend names each robot of a small batch; a batch of 20 (the shared
+    policy-iteration experiments) gets one entry for all, so the legend fits and the
+    layout is applied (matplotlib's tight-layout warning made an error)."""
+    import warnings
+
+    from ftadp_torch.plots import make_figures
+
+    K, n = 40, 2
+    t = np.linspace(0.0, 1.0, K)
+    traj = {"t": t, "x": np.zeros((K, robots, n + 1)), "xd": np.ones((K, n)),
+            "u": np.zeros((K, robots, 2)), "err": np.zeros((K, robots))}  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        figs = make_figures(traj, ["v", "w", "x"], ["m/s", "rad/s", "m"], 10.0)
+    labels = [x.get_text() for x in figs["fig3_states"].axes[0].get_legend().get_texts()]
+    want = [f"robot {r}" for r in range(robots)] if robots <= 5 else [f"{robots} robots"]
+    assert labels == [*want, "v_d"]
+
+
 def test_a_negative_tail_is_no_estimate_of_the_cost_to_go():
     """The Monte Carlo value is the integral to H plus the critic's tail; a cost-to-go is
     >= 0, so a negative tail (an indefinite critic far off) counts as 0: here the
