@@ -273,16 +273,16 @@ def _train(cfg: DictConfig) -> dict:
         state_names=np.array(plant.state_names),
         state_units=np.array(plant.state_units),
     )
+    if policies:  # each policy's actor weights [K + 1, l_a] (robot 0's), kept on a diverged
+        # run too, so that any of them can be run again; the moves between them
+        metrics.update(policy_moves(policies))
+        save_npz(run_dir / "policies.npz", actor=torch.stack(policies).double().cpu().numpy())
     if status in ("ok", "partially_diverged"):
         metrics.update(value_check(cfg, ctrl, build, fused, rec))
         metrics.update(optimum_metrics(cfg, run, metrics))
         metrics.update(class_metrics(cfg, run.x0[0].tolist(), metrics))
         if policies:
             metrics.update(policy_costs(cfg, run.x0[0].tolist(), policies))
-            metrics.update(policy_moves(policies))
-            # each policy's actor weights [K + 1, l_a] (robot 0's), to run any of them again
-            actor = torch.stack(policies).double().cpu().numpy()
-            save_npz(run_dir / "policies.npz", actor=actor)
         metrics["status"] = status = judge(cfg, metrics, rec, status)
     if episodes > 1:  # the learning curve: each episode's mean cost, the last one's too
         metrics["episode_cost"] = episode_cost + [metrics.get("cost")]
@@ -291,7 +291,8 @@ def _train(cfg: DictConfig) -> dict:
                 if c is not None:
                     logger.add_scalar("episode/cost", c, e)
             for i, c in enumerate(metrics.get("policy_cost", [])):
-                logger.add_scalar("policy/cost", c, i)
+                if c is not None:  # (a diverged policy's is None)
+                    logger.add_scalar("policy/cost", c, i)
             for i, v in enumerate(metrics.get("policy_move", [])):
                 if v is not None:
                     logger.add_scalar("policy/move", v, i + 1)

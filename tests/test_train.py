@@ -854,6 +854,22 @@ def test_policy_iterations_curves_are_in_tensorboard(tmp_path):
             assert math.isclose(e.value, v, rel_tol=1e-6)  # (stored as float32)
 
 
+def test_a_diverged_policy_iteration_keeps_its_policies(tmp_path):
+    """A policy-iteration run that diverges (a divergence threshold below the start's
+    |x0| = 1.41) still writes ``policies.npz``: the policies it had, here the initial
+    one (the actor's LQR weights, as in metrics.json), and no moves."""
+    proc = ftadp_train(
+        tmp_path / "dv", "experiment=lqr_check", "trainer.episodes=3", "trainer.improve_every=1",
+        "trainer.t_final=2", "controller.learn_actor=false", "controller.replay.size=0",
+        "trainer.divergence_threshold=0.5", "trainer.figures=false", check=False,
+    )  # fmt: skip
+    m = read_metrics(tmp_path / "dv")
+    assert m["status"] == "diverged", (m["status"], proc.stderr)
+    w = np.load(tmp_path / "dv" / "policies.npz")["actor"]
+    assert w.shape == (1, len(m["actor_weights"][0])) and list(w[0]) == m["actor_weights"][0]
+    assert m["policy_move"] == []
+
+
 def test_exploring_starts_move_the_middle_episodes_only(tmp_path):
     """``trainer.episode_spread=0.3`` with learning off (the policy fixed, so an episode's
     cost is a function of its start alone): the first and the last episode start at the
