@@ -49,9 +49,11 @@ def make_figures(traj: dict, names, units, eps: float | None = None) -> dict:
     fig, axes = subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
     for i in range(n):
         ax = axes[i, 0]
-        for r in range(R):  # a label per robot up to 5; beyond, one for all (the legend fits)
-            label = names[i] if R == 1 else f"robot {r}" if R <= 5 else f"{R} robots"
-            ax.plot(t, x[:, r, i], lw=1.2, label=label if R <= 5 or r == 0 else None)
+        labels = [names[i]] if R == 1 else [f"robot {r}" for r in range(R)]
+        if R > 5:  # one entry for the batch, so that the legend fits
+            labels = [f"{R} robots"] + [None] * (R - 1)
+        for r in range(R):
+            ax.plot(t, x[:, r, i], lw=1.2, label=labels[r])
         ax.plot(t, xd[:, i], "k--", lw=1.0, label=f"{names[i]}_d")
         ax.set_ylabel(f"{names[i]} [{units[i]}]")
         ax.legend(loc="best", fontsize=8)
