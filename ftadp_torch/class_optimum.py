@@ -34,7 +34,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .config import ConfigError, check_class_optimum, is_adp
-from .schemas import EPISODE_GUARD
+from .schemas import ONE_POLICY
 
 #: the share of the elite's spread in the next generation's (the rest is the last
 #: spread's): the plain method (1) collapses on a narrow valley before reaching its floor
@@ -77,10 +77,9 @@ def search_config(cfg: DictConfig, population: int, x0: list | None = None) -> D
         raise ConfigError("controller", target, "the search needs the FT-ADP controller")
     c = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     t, ctl = c.trainer, c.controller
-    t.batch_size, t.x0_spread, t.episodes, t.resume = int(population), 0.0, 1, None
-    t.episode_spread, t.improve_every, t.improve_by = 0.0, 0, "critic"
-    t.improve_shared, t.improve_step, t.episode_guard = False, 1.0, EPISODE_GUARD
-    t.improve_search = None
+    t.batch_size, t.x0_spread, t.resume = int(population), 0.0, None
+    for key, off in ONE_POLICY.items():
+        t[key] = off
     if x0 is not None:
         t.x0 = [float(v) for v in x0]
     ctl.learn_critic = ctl.learn_actor = False

@@ -287,6 +287,15 @@ def validate(
         _num("trainer.episode_guard", guard, 1)
         if guard != EPISODE_GUARD and by != "off_policy":
             raise ConfigError("trainer.episode_guard", guard, "needs trainer.improve_by=off_policy")
+    memory = t.get("episode_memory", 0)
+    if isinstance(memory, bool) or not isinstance(memory, int) or memory < 0:
+        raise ConfigError("trainer.episode_memory", memory, "must be an integer >= 0 (episodes)")
+    if memory and (by != "off_policy" or not k):
+        raise ConfigError(
+            "trainer.episode_memory",
+            memory,
+            "needs trainer.improve_by=off_policy and trainer.improve_every > 0",
+        )
     if k and by == "critic" and cfg.get("actor_basis") is not None:
         raise ConfigError(
             "trainer.improve_every",

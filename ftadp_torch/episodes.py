@@ -128,7 +128,8 @@ def next_episode(
     multiple of ``N`` starts with :func:`improve_policy`, or with ``trainer.improve_by=
     off_policy`` with :func:`~ftadp_torch.off_policy.improve_off_policy` from the
     episodes since the last improvement (``data``: the list of them, the episode just
-    ended appended here, emptied by the improvement; ``left_out``: the number of its
+    ended appended here, emptied by the improvement but for the last
+    ``trainer.episode_memory``; ``left_out``: the number of its
     robots left out of the improvement appended, :func:`record_episode`; ``search``:
     the step taken by :class:`LineSearch`, ``trainer.improve_search``); returns whether
     it did."""
@@ -191,8 +192,12 @@ def record_episode(ctrl, rec: Recorder, data: list, guard: float | None) -> int:
 def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> Tensor:
     """:func:`~ftadp_torch.off_policy.improve_off_policy` from the episodes ``data``
     (windows every ``controller.replay.every`` steps, Tikhonov at
-    ``controller.replay.rcond``), then ``data`` emptied; ``actor=False``: the critic
-    alone (the evaluation of the last policy, at the end of a run); with
+    ``controller.replay.rcond``), then ``data`` emptied but for its last
+    ``trainer.episode_memory`` episodes, kept for the next solves (the off-policy
+    equations hold on any applied input, and are formed for the policy being evaluated:
+    the earlier policies' episodes are data for the later ones, as in Jiang and Jiang,
+    who solve every step from one data set); ``actor=False``: the critic
+    alone (the evaluation of the last policy, at the end of a run; ``data`` emptied); with
     ``trainer.improve_shared`` one solution for the whole batch.  Logs how many of
     the ``l_c + l_a`` directions the windows excite.  Returns the greedy policy's weights
     ``[B, l_a]`` (:func:`~ftadp_torch.off_policy.improve_off_policy`; the actor moves
@@ -215,7 +220,8 @@ def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> 
         rank.tolist(),
         ctrl.critic.n_features + ctrl.actor.n_features,
     )
-    data.clear()
+    memory = int(cfg.trainer.get("episode_memory", 0)) if actor else 0
+    del data[: max(len(data) - memory, 0)]
     return greedy
 
 

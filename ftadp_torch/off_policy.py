@@ -39,7 +39,10 @@ probing, ``u = mu`` and ``Q = 0``: nothing identifies ``w_a'``, and the actor st
 (the Tikhonov term).  The windows start every ``controller.replay.every`` steps of each
 episode recorded at every step
 (``trainer.record_every=1``); the episodes since the last improvement are kept in memory
-(``(4n + m) (T / dt + 1) B`` numbers each: 1.2 MB for the default run).  The delay
+(``(4n + m) (T / dt + 1) B`` numbers each: 1.2 MB for the default run), and with
+``trainer.episode_memory`` up to that many earlier ones too: their equations are formed
+for the policy being evaluated (``mu`` at their recorded states), so they hold for its
+value whatever policy drove them.  The delay
 estimate must lie on the grid (``t1hat / dt`` whole; the config says so before the run).
 
 A robot's episode enters the solve only where it stayed in the tracking regime

@@ -13,6 +13,21 @@ import torch
 #: trainer.episode_guard's default: the error's factor of the large_transient status
 EPISODE_GUARD = 10.0
 
+#: The trainer's episode and policy-iteration keys at their "off" values: a frozen run
+#: (the value check's rollouts, the class search's population, ``policy_cost``) is one
+#: episode of one fixed policy, whatever the run it is made from.
+ONE_POLICY = {
+    "episodes": 1,
+    "episode_spread": 0.0,
+    "improve_every": 0,
+    "improve_by": "critic",
+    "improve_shared": False,
+    "improve_step": 1.0,
+    "episode_guard": EPISODE_GUARD,
+    "improve_search": None,
+    "episode_memory": 0,
+}
+
 
 @dataclass
 class ProbingConfig:
@@ -175,6 +190,7 @@ class TrainerConfig:
     improve_step: float = 1.0  # (0, 1]: the fraction of the step to the greedy policy taken
     improve_search: list | None = None  # fractions of the step, the cheapest-first taken
     episode_guard: float | None = EPISODE_GUARD  # off_policy: |z| <= max(g |z(0)|, 1) kept
+    episode_memory: int = 0  # off_policy: earlier policies' episodes kept for the next solves
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
     compile_min_steps: int = 30000  # auto compiles from this many steps (run + value check)

@@ -147,7 +147,8 @@ def _train(cfg: DictConfig) -> dict:
     episode_cost: list[float] = []  # the mean cost (8) of each episode before the last
     # policy iteration (trainer.improve_every): the policies, robot 0's actor weights
     policies = [ctrl.actor.weight[0].detach().clone()] if t_cfg.improve_every else []
-    # trainer.improve_by=off_policy: the episodes since the last improvement (Gamma, u)
+    # trainer.improve_by=off_policy: the episodes since the last improvement (Gamma, u,
+    # keep), and up to trainer.episode_memory earlier ones
     data: list | None = [] if t_cfg.get("improve_by", "critic") == "off_policy" else None
     left_out: list[int] = []  # per episode: the robots left out of the improvement
     fractions = t_cfg.get("improve_search")

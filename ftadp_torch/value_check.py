@@ -40,7 +40,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .metrics import add_step_cost
 from .samples import Recorder
-from .schemas import EPISODE_GUARD
+from .schemas import ONE_POLICY
 from .sim import n_steps
 
 
@@ -53,10 +53,7 @@ def frozen_config(cfg: DictConfig, samples: int, horizon: float, spread: float) 
     c.trainer.x0_spread = float(spread)
     c.trainer.t_final = float(horizon)
     c.trainer.resume = None
-    for key, off in (("episodes", 1), ("episode_spread", 0.0), ("improve_every", 0),
-                     ("improve_by", "critic"), ("improve_shared", False),
-                     ("improve_step", 1.0), ("episode_guard", EPISODE_GUARD),
-                     ("improve_search", None)):  # fmt: skip
+    for key, off in ONE_POLICY.items():
         if key in c.trainer:
             c.trainer[key] = off
     ctl = c.controller

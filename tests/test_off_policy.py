@@ -125,6 +125,65 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("memory, solved", [(1, [1, 2, 2]), (2, [1, 2, 3])])
+def test_the_earlier_policies_episodes_evaluate_the_current_policy(
+    tmp_path, caplog, memory, solved
+):
+    """``trainer.episode_memory``: three episodes in the setting of
+    :func:`test_one_off_policy_step_is_kleinmans_step`, an improvement after each of the
+    first two.  With ``memory`` earlier episodes kept, the solves use the episodes
+    ``solved`` (the log's count: the second improvement from ``K0``'s and ``K1``'s
+    episodes, the last evaluation from two or all three), and the steps are still
+    Kleinman's: the actor ends at ``K2 = B^T P1`` and the critic at the value ``P2`` of
+    ``K2``.  The equations of an episode that ``K0`` drove are formed for the policy
+    being evaluated and hold for its value exactly on this linear plant with its
+    quadratic basis, so the same 1e-3 as there."""
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
+        m = _lqr_run(
+            tmp_path, "memory", "learning=false", "controller.replay.size=0",
+            "trainer.episodes=3", "trainer.improve_every=1", "trainer.improve_by=off_policy",
+            "trainer.record_every=1", "trainer.t_final=20", "trainer.x0=[1.0,0.0]",
+            f"trainer.episode_memory={memory}",
+        )  # fmt: skip
+    assert m["status"] == "ok", m["status"]
+    logged = [r.getMessage() for r in caplog.records if r.getMessage().startswith("off-policy")]
+    assert [int(s.split(" from ")[1].split()[0]) for s in logged] == solved
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    _, P0 = _kleinman(P10)
+    _, P1 = _kleinman(P0)
+    _, P2 = _kleinman(P1)
+    w_a, w_c = np.array(m["actor_weights"][0]), np.array(m["critic_weights"][0])
+    np.testing.assert_allclose(w_a[1:], [2 * P1[0, 1], P1[1, 1]], rtol=1e-3)
+    np.testing.assert_allclose(w_c, [P2[0, 0], 2 * P2[0, 1], P2[1, 1]], rtol=1e-3)
+    assert m["policy_cost"][2] < m["policy_cost"][1] < m["policy_cost"][0]
+
+
+def test_the_memory_keeps_the_latest_episodes():
+    """After an improvement ``data`` holds its last ``trainer.episode_memory`` episodes
+    (the latest, the same tuples), and after the last evaluation nothing."""
+    from ftadp_torch.episodes import improve_from_data, record_episode
+
+    cfg = _config(
+        "experiment=lqr_check", "learning=false", "controller.replay.size=0",
+        "trainer.t_final=3", "trainer.record_every=1", "trainer.episodes=4",
+        "trainer.improve_every=1", "trainer.improve_by=off_policy",
+        "trainer.episode_memory=2",
+    )  # fmt: skip
+    run, rec, _ = _record(cfg)
+    ctrl, data = run.controller, []
+    for _ in range(3):
+        record_episode(ctrl, rec, data, 10.0)
+    latest = data[1:]
+    improve_from_data(cfg, ctrl, data)
+    assert len(data) == 2 and all(a is b for a, b in zip(data, latest))
+    improve_from_data(cfg, ctrl, data, actor=False)
+    assert data == []
+
+
+@pytest.mark.slow
 def test_a_damped_off_policy_step_moves_that_fraction_of_the_way(tmp_path):
     """``trainer.improve_step=0.25`` in the setting of
     :func:`test_one_off_policy_step_is_kleinmans_step`: the actor moves a quarter of the

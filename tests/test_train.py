@@ -199,6 +199,12 @@ def test_slurm_launcher_config_composes():
             "trainer.record_every=1 trainer.episode_guard=0.5",
             "trainer.episode_guard",  # [1, inf)
         ),
+        ("trainer.episode_memory=1", "trainer.episode_memory"),  # no policy iteration
+        (
+            "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2 "
+            "trainer.record_every=1 trainer.episode_memory=-1",
+            "trainer.episode_memory",  # an integer >= 0
+        ),
         (
             "experiment=paper trainer.improve_shared=true trainer.improve_by=off_policy "
             "trainer.improve_every=1 trainer.episodes=2 trainer.record_every=1 "
