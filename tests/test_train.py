@@ -225,6 +225,35 @@ def test_slurm_launcher_config_composes():
         ("trainer.class_optimum.generations=2.5", "trainer.class_optimum.generations"),
     ],
 )
+def test_bad_value_is_a_one_line_config_error(tmp_path, override, key):
+    """Each bad value stops :func:`~ftadp_torch.train.train` (what ``ftadp-train`` runs)
+    with a :class:`~ftadp_torch.config.ConfigError` of one line naming the key, before
+    the run writes anything; the command line turns that error into its one line and
+    exit 2 (:func:`test_bad_value_is_one_line_exit_2`, a process per case)."""
+    from ftadp_torch.config import ConfigError
+    from ftadp_torch.train import train
+
+    run = tmp_path / "bad"
+    extra = [] if any(o.startswith("experiment=") for o in override.split()) else [PAPER]
+    overrides = [*extra, *override.split(), "trainer.t_final=0.1", "trainer.progress=false"]
+    overrides += ["trainer.value_check.samples=0", f"+run_dir={run}"]
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    with pytest.raises(ConfigError) as err:
+        train(cfg)
+    assert "\n" not in str(err.value) and key in str(err.value), str(err.value)
+    assert not (run / "metrics.json").exists()
+
+
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        ("controller.b=0.3", "controller.b"),  # the config's check
+        ("+controller.bogus=1", "controller"),  # the schema
+        ("controller.n_lkf=0", "controller.n_lkf"),  # the controller's constructor
+        ("trainer.class_optimum.elite=128", "trainer.class_optimum.elite"),
+    ],
+)
 def test_bad_value_is_one_line_exit_2(tmp_path, override, key):
     proc = ftadp_train(tmp_path / "bad", *override.split(), "trainer.t_final=0.1", check=False)
     assert proc.returncode == 2, proc.stderr
