@@ -189,7 +189,9 @@ def record_episode(ctrl, rec: Recorder, data: list, guard: float | None) -> int:
     return len(out)
 
 
-def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> Tensor:
+def improve_from_data(
+    cfg: DictConfig, ctrl, data: list, actor: bool = True, final: bool = False
+) -> Tensor:
     """:func:`~ftadp_torch.off_policy.improve_off_policy` from the episodes ``data``
     (windows every ``controller.replay.every`` steps, Tikhonov at
     ``controller.replay.rcond``), then ``data`` emptied but for its last
@@ -197,7 +199,8 @@ def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> 
     equations hold on any applied input, and are formed for the policy being evaluated:
     the earlier policies' episodes are data for the later ones, as in Jiang and Jiang,
     who solve every step from one data set); ``actor=False``: the critic
-    alone (the evaluation of the last policy, at the end of a run; ``data`` emptied); with
+    alone (the actor's step left to the caller, :class:`LineSearch`, or none: ``final``,
+    the evaluation of the last policy at the end of a run, which empties ``data``); with
     ``trainer.improve_shared`` one solution for the whole batch.  Logs how many of
     the ``l_c + l_a`` directions the windows excite.  Returns the greedy policy's weights
     ``[B, l_a]`` (:func:`~ftadp_torch.off_policy.improve_off_policy`; the actor moves
@@ -220,7 +223,7 @@ def improve_from_data(cfg: DictConfig, ctrl, data: list, actor: bool = True) -> 
         rank.tolist(),
         ctrl.critic.n_features + ctrl.actor.n_features,
     )
-    memory = int(cfg.trainer.get("episode_memory", 0)) if actor else 0
+    memory = 0 if final else int(cfg.trainer.get("episode_memory", 0))
     del data[: max(len(data) - memory, 0)]
     return greedy
 

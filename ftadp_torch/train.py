@@ -255,7 +255,7 @@ def _train(cfg: DictConfig) -> dict:
     greedy = None
     if data is not None and status == "ok":  # the critic: the value of the last policy
         left_out.append(record_episode(ctrl, rec, data, t_cfg.get("episode_guard", EPISODE_GUARD)))
-        greedy = improve_from_data(cfg, ctrl, data, actor=False)
+        greedy = improve_from_data(cfg, ctrl, data, actor=False, final=True)
     if status != "diverged":
         checkpoint(k_done, wall_before + loop_wall)
     if bool(torch.isfinite(diverged_at).any()) and status == "ok":

@@ -163,7 +163,9 @@ def test_the_earlier_policies_episodes_evaluate_the_current_policy(
 
 def test_the_memory_keeps_the_latest_episodes():
     """After an improvement ``data`` holds its last ``trainer.episode_memory`` episodes
-    (the latest, the same tuples), and after the last evaluation nothing."""
+    (the latest, the same tuples), also where the caller takes the actor's step
+    (``actor=False``: :class:`~ftadp_torch.episodes.LineSearch`), and after the last
+    evaluation (``final``) nothing."""
     from ftadp_torch.episodes import improve_from_data, record_episode
 
     cfg = _config(
@@ -179,7 +181,11 @@ def test_the_memory_keeps_the_latest_episodes():
     latest = data[1:]
     improve_from_data(cfg, ctrl, data)
     assert len(data) == 2 and all(a is b for a, b in zip(data, latest))
-    improve_from_data(cfg, ctrl, data, actor=False)
+    record_episode(ctrl, rec, data, 10.0)
+    latest = data[1:]
+    improve_from_data(cfg, ctrl, data, actor=False)  # the line search's path
+    assert len(data) == 2 and all(a is b for a, b in zip(data, latest))
+    improve_from_data(cfg, ctrl, data, actor=False, final=True)
     assert data == []
 
 
