@@ -88,8 +88,11 @@ class RowsLayout:
                 value = getattr(ctrl, name)
                 return f"the robots-innermost step does not implement {name}={value!r}"
         for b in (ctrl.critic.basis, ctrl.actor.basis):
-            if type(b) is PolynomialBasis and not b.degree == b.min_degree == 2:
-                return "a polynomial basis of another degree than 2 (its Jacobian is [B, l, d])"
+            if type(b) is PolynomialBasis and not b.quadratic:
+                return (
+                    "a polynomial basis of another degree than 2 or with a level "
+                    "(its Jacobian is [B, l, d])"
+                )
         return ""
 
     def _rows_constants(self) -> None:

@@ -195,7 +195,7 @@ def compute_metrics(
             res[f"{name}_rel_error"] = per((w - w_star).norm(dim=-1) / w_star.norm())
             res[f"{name}_max_abs_error"] = per((w - w_star).abs().amax(-1))
         basis = ctrl.critic.basis
-        if getattr(basis, "degree", None) == getattr(basis, "min_degree", None) == 2:
+        if getattr(basis, "quadratic", False):
             # the optimum's value is positive definite: the learned one must be too
             P = basis.weights_to_matrix(ctrl.critic.weight.detach().cpu().to(torch.float64))
             res["critic_min_eigenvalue"] = per(torch.linalg.eigvalsh(P)[..., 0])

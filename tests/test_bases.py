@@ -10,6 +10,7 @@ CASES = [
     ("poly2", lambda: PolynomialBasis(4, 2)),
     ("poly1-3", lambda: PolynomialBasis(3, 3, min_degree=1)),
     ("poly2-3-required", lambda: PolynomialBasis(4, 3, min_degree=2, required=[0, 2])),
+    ("poly-level", lambda: PolynomialBasis(4, 3, min_degree=2, required=[0, 2], level=True)),
     ("rbf-grid", lambda: RBFBasis(2, centers="grid", per_dim=3, width=0.7)),
     ("rbf-sample", lambda: RBFBasis(3, centers="sample", n_centers=7, width=[0.5] * 7)),
     ("mlp-tanh", lambda: MLPBasis(3, hidden=(5, 4), activation="tanh")),
@@ -85,6 +86,38 @@ def test_polynomial_with_a_required_factor():
     P[2, 2] = 1.0
     with pytest.raises(ValueError, match="cannot hold"):
         quad.matrix_to_weights(P)
+
+
+def test_polynomial_level_is_a_constant_first_feature():
+    """``level``: the constant 1 before the monomials (kept with ``required`` too), with
+    a zero gradient, so the control (62) is the basis's without it, whatever its weight;
+    the LQR's ``x^T P x`` puts no weight on it; the quadratic closed forms do not apply
+    (the generic products, from the Jacobian, equal the basis's without the level)."""
+    plain, lev = PolynomialBasis(8, 3, 2, required=[0, 1]), PolynomialBasis(8, 3, 2, [0, 1], True)
+    assert lev.monomials == [()] + plain.monomials and lev.n_features == 80
+    G = torch.randn(6, 8, dtype=torch.float64)
+    (phi_p, J_p), (phi_l, J_l) = plain.features_and_jacobian(G), lev.features_and_jacobian(G)
+    assert torch.equal(phi_l[:, 0], torch.ones(6, dtype=torch.float64))
+    assert torch.equal(phi_l[:, 1:], phi_p) and torch.equal(J_l[:, 1:], J_p)
+    assert torch.count_nonzero(J_l[:, 0]) == 0
+    P = torch.zeros(8, 8, dtype=torch.float64)
+    P[:2, :2] = torch.tensor([[2.0, 0.5], [0.5, 1.0]])
+    w = lev.matrix_to_weights(P)
+    assert w[0] == 0 and torch.equal(w[1:], plain.matrix_to_weights(P))
+    quad = PolynomialBasis(8, 2, level=True)
+    assert not quad.quadratic and PolynomialBasis(8, 2).quadratic
+    with pytest.raises(ValueError, match="purely quadratic"):
+        quad.weights_to_matrix(torch.zeros(quad.n_features))
+    phi, vjp, jvp = quad.products(G, quad.plan([0, 1], G.dtype, G.device))
+    ref, rvjp, rjvp = PolynomialBasis(8, 2).products(
+        G, PolynomialBasis(8, 2).plan([0, 1], G.dtype, G.device)
+    )
+    wq = torch.randn(quad.n_features, dtype=torch.float64)
+    v = torch.randn(6, 2, dtype=torch.float64)
+    torch.testing.assert_close(phi[:, 1:], ref, rtol=1e-15, atol=0)
+    torch.testing.assert_close(vjp(wq.expand(6, -1)), rvjp(wq[1:].expand(6, -1)))
+    torch.testing.assert_close(jvp(v)[:, 1:], rjvp(v))
+    assert torch.count_nonzero(jvp(v)[:, 0]) == 0
 
 
 def test_registry_lists_names():

@@ -28,6 +28,12 @@ class PolynomialBasis(Basis):
     move the control (62); the others, functions of ``x_d`` and the delayed blocks
     alone, are nearly constant along a run, and in a critic they let the least squares
     trade the value's level for the transient's fit).
+
+    ``level``: the constant ``1`` as a first feature (the config's ``level: true``), the
+    value's level.  Its gradient is zero, so it moves no input; in a critic it holds the
+    cost-to-go of tracking itself (of the torque that holds the reference, a function of
+    ``x_d`` that varies little along a run), which without it the least squares spread
+    over the other monomials.
     """
 
     def __init__(
@@ -36,6 +42,7 @@ class PolynomialBasis(Basis):
         degree: int = 2,
         min_degree: int | None = None,
         required: Sequence[int] | None = None,
+        level: bool = False,
     ):
         super().__init__()
         min_degree = degree if min_degree is None else min_degree
@@ -50,7 +57,7 @@ class PolynomialBasis(Basis):
             )
 
         def keep(c: tuple) -> bool:
-            return req is None or any(i in req for i in c)
+            return req is None or not c or any(i in req for i in c)
 
         self.required = None if req is None else sorted(req)
         self.in_features, self.degree, self.min_degree = (
@@ -58,9 +65,10 @@ class PolynomialBasis(Basis):
             int(degree),
             int(min_degree),
         )
+        self.level = bool(level)
         self.groups: list[tuple[int, Tensor]] = []
         offset = 0
-        for k in range(min_degree, degree + 1):
+        for k in ([0] if level else []) + list(range(min_degree, degree + 1)):
             combos = [
                 c for c in itertools.combinations_with_replacement(range(in_features), k) if keep(c)
             ]
@@ -71,12 +79,17 @@ class PolynomialBasis(Basis):
             self.groups.append((k, offset))
             offset += len(combos)
         self.n_features = offset
-        self.monomials = [
+        self.monomials = [()] * self.level + [
             c
             for k in range(min_degree, degree + 1)
             for c in itertools.combinations_with_replacement(range(in_features), k)
             if keep(c)
         ]
+
+    @property
+    def quadratic(self) -> bool:
+        """The quadratic monomials alone (degree 2, no level): the closed forms apply."""
+        return self.degree == self.min_degree == 2 and not self.level
 
     def forward(self, G: Tensor) -> Tensor:
         parts = [G[:, getattr(self, f"idx{k}")].prod(-1) for k, _ in self.groups]
@@ -107,7 +120,7 @@ class PolynomialBasis(Basis):
         """The constants of :meth:`products`.  ``cols``: the columns of a wider input that
         hold the basis's inputs (the critic's selection from Gamma), folded into the
         factors' indices so that :meth:`products` reads the wider input directly."""
-        if not self.degree == self.min_degree == 2:
+        if not self.quadratic:
             if cols is not None:
                 raise ValueError("a plan with cols needs the quadratic basis (degree 2)")
             return super().plan(zpos, dtype, device)
@@ -139,7 +152,7 @@ class PolynomialBasis(Basis):
         ``phi [l, B]``, ``vjp(w [l, B]) [n, B]`` as sums of rows over each ``z_i``'s
         monomials (static indices: one pointwise loop over the robots where compiled),
         ``jvp(v [n, B]) [l, B]`` by :func:`~ftadp_torch.systems.base.small_matmul`."""
-        if not self.degree == self.min_degree == 2:
+        if not self.quadratic:
             if robots != 0:
                 raise ValueError("the robots-innermost products need the quadratic basis")
             return super().products(g, plan)
@@ -173,7 +186,7 @@ class PolynomialBasis(Basis):
 
     def weights_to_matrix(self, w: Tensor) -> Tensor:
         """``[..., l] -> [..., d, d]`` symmetric P with ``w^T phi(x) = x^T P x`` (degree 2 only)."""
-        if not (self.degree == self.min_degree == 2):
+        if not self.quadratic:
             raise ValueError("weights_to_matrix needs a purely quadratic basis (degree 2)")
         d = self.in_features
         P = w.new_zeros(*w.shape[:-1], d, d)
