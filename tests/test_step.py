@@ -70,6 +70,7 @@ def _basis(kind: str, d: int):
     return {
         "quadratic": lambda: PolynomialBasis(d, 2),
         "quadratic-z": lambda: PolynomialBasis(d, 2, required=[0, 1]),  # z leads the inputs
+        "quadratic-level": lambda: PolynomialBasis(d, 2, level=True),
         "cubic": lambda: PolynomialBasis(d, 3, 1),
         "rbf": lambda: RBFBasis(d, centers="sample", n_centers=12, low=-0.5, high=0.5, width=0.6),
         "mlp": lambda: MLPBasis(d, hidden=(8, 6), scale=0.5),
@@ -236,6 +237,7 @@ def test_the_rows_step_names_what_only_the_batch_step_takes():
     for kw, reason in (
         (dict(critic="cubic"), "another degree than 2"),
         (dict(critic="rbf", actor="cubic"), "another degree than 2"),
+        (dict(critic="quadratic-level"), "with a level"),
         (dict(plant="vl", critic="quadratic", inputs=("z",)), "G_const"),
     ):
         sim = _run(**kw)
