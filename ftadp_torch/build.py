@@ -48,10 +48,20 @@ def build_basis(cfg: DictConfig, n: int, key: str) -> tuple[Basis, tuple[str, ..
             list(inputs),
             f"must be distinct blocks among {', '.join(GAMMA_BLOCKS)}, with z",
         )
+    polynomial = str(node.get("_target_", "")).endswith("PolynomialBasis")
+
+    def flag(name: str) -> bool:  # an option of the polynomial basis: true or false
+        value = node.pop(name, False)
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}.{name}", value, "must be true or false")
+        if value and not polynomial:
+            raise ConfigError(f"{key}.{name}", True, "is an option of the polynomial basis")
+        return value
+
     extra = {}
-    if node.pop("z_factor", False):  # the monomials with a factor of z (PolynomialBasis)
-        if not str(node.get("_target_", "")).endswith("PolynomialBasis"):
-            raise ConfigError(f"{key}.z_factor", True, "is an option of the polynomial basis")
+    if flag("level"):  # the constant 1 as a first feature
+        extra["level"] = True
+    if flag("z_factor"):  # the monomials with a factor of z
         from .networks import gamma_columns
 
         cols = gamma_columns(inputs, n)

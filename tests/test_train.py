@@ -220,6 +220,12 @@ def test_slurm_launcher_config_composes():
             "experiment=paper basis@critic_basis=rbf +critic_basis.z_factor=true",
             "critic_basis.z_factor",
         ),  # an option of the polynomial basis  # fmt: skip
+        (
+            "experiment=paper basis@critic_basis=rbf +critic_basis.level=true",
+            "critic_basis.level",
+        ),  # an option of the polynomial basis  # fmt: skip
+        ("critic_basis.level=2", "critic_basis.level"),  # true or false
+        ("critic_basis.z_factor=yes", "critic_basis.z_factor"),  # true or false
         ("trainer.class_optimum.elite=128", "trainer.class_optimum.elite"),
         ("trainer.class_optimum.population=1", "trainer.class_optimum.population"),
         ("trainer.class_optimum.generations=2.5", "trainer.class_optimum.generations"),

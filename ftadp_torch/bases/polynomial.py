@@ -29,11 +29,12 @@ class PolynomialBasis(Basis):
     alone, are nearly constant along a run, and in a critic they let the least squares
     trade the value's level for the transient's fit).
 
-    ``level``: the constant ``1`` as a first feature (the config's ``level: true``), the
-    value's level.  Its gradient is zero, so it moves no input; in a critic it holds the
-    cost-to-go of tracking itself (of the torque that holds the reference, a function of
-    ``x_d`` that varies little along a run), which without it the least squares spread
-    over the other monomials.
+    ``level`` (beyond the paper, whose (48) has the monomials alone; default off): the
+    constant ``1`` as a first feature (the config's ``level: true``), the value's level.
+    Its gradient is zero, so it moves no input; in a critic it holds the cost-to-go of
+    tracking itself (of the torque that holds the reference, a function of ``x_d`` that
+    varies little along a run), which without it the least squares spread over the
+    other monomials.
     """
 
     def __init__(
