@@ -17,6 +17,7 @@ from .config import DTYPES, ConfigError, check_device, is_adp, validate
 from .controller import FTADPController, ProbingNoise
 from .networks import Actor, Critic
 from .sim import Simulator, n_steps
+from .systems.references import spread_times
 
 
 def plain(node: Any) -> Any:
@@ -118,6 +119,9 @@ def build(cfg: DictConfig) -> Run:
         ctrl = instantiate_node(
             OmegaConf.create(node), "controller", nominal=nominal, reference=reference, dt=t.dt
         )
+    spread = float(t.get("reference_spread", 0.0))
+    if spread > 0:  # robot b tracks x_d(t + b spread / B): the reference's course sampled
+        reference.shift(spread_times(B, spread))
     plant.to(device=device, dtype=dtype)
     ctrl.to(device=device, dtype=dtype)
     x0 = initial_states(t, n, B, float(t.x0_spread)).to(device=device, dtype=dtype)

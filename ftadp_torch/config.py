@@ -245,6 +245,18 @@ def validate(
             t.episode_spread,
             "> 0 needs trainer.episodes >= 3 (the first and the last start at x0)",
         )
+    spread = t.get("reference_spread", 0.0)
+    _num("trainer.reference_spread", spread, 0)
+    if spread > 0:
+        why = ""
+        if t.batch_size < 2:
+            why = "> 0 spreads the batch's robots over the reference: needs trainer.batch_size >= 2"
+        elif not is_adp(cfg):
+            why = "> 0 needs the learning controller (ftadp)"
+        elif not str(cfg.reference.get("_target_", "")).endswith("SinusoidReference"):
+            why = "> 0 needs a moving reference in closed form (reference=sinusoid)"
+        if why:
+            raise ConfigError("trainer.reference_spread", spread, why)
     k = t.improve_every
     if isinstance(k, bool) or not isinstance(k, int) or k < 0:
         raise ConfigError("trainer.improve_every", k, "must be an integer >= 0 (episodes)")

@@ -71,13 +71,20 @@ def episode_data(ctrl, rec: Recorder) -> tuple[Tensor, Tensor]:
     every step: ``([K, B, 4n], [K, B, m])``, the input at ``k`` the one held over
     ``[t_k, t_{k+1}]`` (the recorder's slot ``k + 1``; the last repeats).  The delayed
     ``psi(t - t1hat)`` is the recorded ``psi`` ``t1hat / dt`` steps back, before
-    ``t1hat`` the first, as the controller's ring gives it on the grid."""
+    ``t1hat`` the first, as the controller's ring gives it on the grid.  Where each robot
+    tracks a reference of its own (``trainer.reference_spread``: the recorder keeps robot
+    0's), each robot's ``x_d`` is its reference's closed form at the recorded times."""
     if rec.every != 1 or rec.R != rec.B:
         raise ValueError("off-policy improvement needs every step of every robot recorded")
     n, K = ctrl.n, rec.k
-    x, xd, u = rec.data["x"][:K, :, :n], rec.data["xd"][:K], rec.data["u"][:K]
-    z = x - xd[:, None, :]
-    psi = torch.cat((z, xd[:, None, :].expand_as(z)), -1)  # [K, B, 2n]
+    x, u = rec.data["x"][:K, :, :n], rec.data["u"][:K]
+    if ctrl.reference.robots > 1:
+        t = rec.data["t"][:K].to(device=x.device, dtype=x.dtype)
+        xd = ctrl.reference(t[:, None, None])  # [K, B, n]
+    else:
+        xd = rec.data["xd"][:K, None, :]  # [K, 1, n]
+    z = x - xd
+    psi = torch.cat((z, xd.expand_as(z)), -1)  # [K, B, 2n]
     lag = round(ctrl.delay_estimate / ctrl.dt)
     if abs(ctrl.delay_estimate - lag * ctrl.dt) > 1e-9 * max(ctrl.dt, ctrl.delay_estimate):
         raise ValueError(f"the delay estimate {ctrl.delay_estimate} s is not on the dt grid")

@@ -83,6 +83,8 @@ class RowsLayout:
         if why:
             return why
         ctrl = sim.controller
+        if ctrl.reference.robots > 1:
+            return "the robots track references of their own (its reference is one row)"
         for name, check in RowsLayout.ROWS_OPTIONS.items():
             if not check(getattr(ctrl, name)):
                 value = getattr(ctrl, name)

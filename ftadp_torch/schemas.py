@@ -26,6 +26,7 @@ ONE_POLICY = {
     "episode_guard": EPISODE_GUARD,
     "improve_search": None,
     "episode_memory": 0,
+    "reference_spread": 0.0,
 }
 
 
@@ -191,6 +192,7 @@ class TrainerConfig:
     improve_search: list | None = None  # fractions of the step, the cheapest-first taken
     episode_guard: float | None = EPISODE_GUARD  # off_policy: |z| <= max(g |z(0)|, 1) kept
     episode_memory: int = 0  # off_policy: earlier policies' episodes kept for the next solves
+    reference_spread: float = 0.0  # s: robot b tracks x_d(t + b/B * spread); 0 = one reference
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)
     compile_min_steps: int = 30000  # auto compiles from this many steps (run + value check)

@@ -19,7 +19,8 @@ error there enters the Monte Carlo value at a twentieth; a negative one counts a
 ``value_error = |V_hat - V_mc| / |V_mc|`` over the ``M`` samples (Euclidean norms),
 ``V_hat = L_hat(Gamma(0)) / kappa``.
 
-Where the run stepped on the compiled loop without probing noise, the check runs on
+Where the run stepped on the compiled loop without probing noise (and with one reference
+for its robots, not ``trainer.reference_spread``), the check runs on
 that loop itself (:meth:`~ftadp_torch.fused.FusedLoop.restart` from each batch of initial
 states, every weight set to robot 0's and the learning masked off, a scratch recorder of
 the run's shapes): the graph the run compiled, no second compilation, the same
@@ -80,7 +81,8 @@ def value_check(
     steps = n_steps(float(vc.horizon), float(cfg.trainer.dt))
     if steps < 2:
         return {}
-    if loop is not None and loop.compile and loop.ctrl is controller and not _probed(loop):
+    own = loop is not None and loop.compile and loop.ctrl is controller
+    if own and not _probed(loop) and controller.reference.robots == 1:
         return _report(vc, *_on_the_run_loop(cfg, loop, rec, steps), "compiled")
     from .fused import FusedLoop
 

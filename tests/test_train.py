@@ -211,6 +211,16 @@ def test_slurm_launcher_config_composes():
             "trainer.batch_size=2",
             "trainer.improve_shared",  # U(0, 1) initial weights: a policy per robot
         ),
+        ("trainer.reference_spread=-1.0", "trainer.reference_spread"),  # >= 0
+        ("trainer.reference_spread=10.0", "trainer.reference_spread"),  # one robot
+        (
+            "trainer.reference_spread=10.0 trainer.batch_size=2 reference=constant",
+            "trainer.reference_spread",  # a moving reference in closed form
+        ),
+        (
+            "trainer.reference_spread=10.0 trainer.batch_size=2 controller=lqr",
+            "trainer.reference_spread",  # the learning controller
+        ),
         # checked by the controller's constructor, named by the build
         ("controller.replay.keep=newest", "controller.replay.keep"),
         ("controller.n_lkf=0", "controller.n_lkf"),

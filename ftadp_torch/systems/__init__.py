@@ -3,7 +3,13 @@
 from .base import DelaySystem
 from .disturbances import SinusoidDisturbance
 from .linear import LinearSystem, VamvoudakisLewis2010
-from .references import ConstantReference, FunctionReference, Reference, SinusoidReference
+from .references import (
+    ConstantReference,
+    FunctionReference,
+    Reference,
+    SinusoidReference,
+    spread_times,
+)
 from .wmr import WheeledMobileRobot
 
 __all__ = [
@@ -14,6 +20,7 @@ __all__ = [
     "Reference",
     "SinusoidReference",
     "ConstantReference",
+    "spread_times",
     "FunctionReference",
     "SinusoidDisturbance",
 ]

@@ -12,16 +12,38 @@ from torch import Tensor, nn
 class Reference(nn.Module):
     """A desired trajectory ``x_d(t)`` in the units of the controlled states.
 
-    ``forward(t)`` returns ``[1, n]`` (broadcast over the batch); ``rate(t)`` is ``x_d'``.
+    ``forward(t)`` returns ``[1, n]`` (broadcast over the batch), or ``[B, n]`` once
+    :meth:`shift` has given each robot a time of its own; ``rate(t)`` is ``x_d'``.
     """
 
     dim: int
+
+    @property
+    def robots(self) -> int:
+        """How many robots' references it gives: 1 (the batch's one reference, ``[1,
+        n]``) unless :meth:`shift` gave each its own (``[B, n]``)."""
+        return 1
+
+    def shift(self, times: Tensor) -> None:
+        """Robot ``b`` tracks ``x_d(t + times[b])`` from now on (``times [B, 1]``, s):
+        the reference at spread points of its course (``trainer.reference_spread``).
+        Only a reference evaluated in closed form at a tensor time can; this one cannot."""
+        raise NotImplementedError(
+            f"{type(self).__name__} cannot shift its time per robot (a closed form can)"
+        )
 
     def forward(self, t: float) -> Tensor:
         raise NotImplementedError
 
     def rate(self, t: float) -> Tensor:
         raise NotImplementedError
+
+
+def spread_times(batch: int, span: float) -> Tensor:
+    """``T_b = b span / batch`` for ``b = 0 .. batch - 1`` ``[batch, 1]`` (s, float64): the
+    shifts of :meth:`Reference.shift` that spread a batch over ``span`` seconds of the
+    reference's course, robot 0 unshifted (``trainer.reference_spread``)."""
+    return torch.arange(batch, dtype=torch.float64).unsqueeze(1) * (float(span) / batch)
 
 
 class SinusoidReference(Reference):
@@ -55,8 +77,23 @@ class SinusoidReference(Reference):
         self.register_buffer("offset", off)
         self.register_buffer("amplitude", amp)
         self.register_buffer("phase", ph)
+        self.register_buffer("phase0", ph.clone(), persistent=False)  # the unshifted phase
 
-    def forward(self, t: float) -> Tensor:
+    @property
+    def robots(self) -> int:
+        return self.phase.shape[0]
+
+    def shift(self, times: Tensor) -> None:
+        """``x_d,i(t + T_b) = offset_i + amplitude_i sin(frequency t + phase_i +
+        frequency T_b)``: the shift is a phase per robot, ``phase [B, n]`` (exact), from
+        the configured (unshifted) ``phase`` whatever an earlier shift set."""
+        T = torch.as_tensor(times, dtype=self.phase0.dtype, device=self.phase0.device)
+        if T.ndim != 2 or T.shape[1] != 1:
+            raise ValueError(f"times must be [B, 1] (s), got {tuple(T.shape)}")
+        self.phase = self.phase0 + self.frequency * T
+
+    def forward(self, t: float | Tensor) -> Tensor:
+        """``[robots, n]`` at ``t`` (s); a tensor ``t [K, 1, 1]`` gives ``[K, robots, n]``."""
         return self.offset + self.amplitude * torch.sin(self.phase + self.frequency * t)
 
     def rate(self, t: float) -> Tensor:
@@ -71,6 +108,9 @@ class ConstantReference(Reference):
         v = torch.as_tensor(value, dtype=torch.float64).reshape(1, -1)
         self.dim = v.shape[1]
         self.register_buffer("value", v)
+
+    def shift(self, times: Tensor) -> None:
+        """The same at every time: a shift changes nothing (one reference)."""
 
     def forward(self, t: float) -> Tensor:
         return self.value
