@@ -135,3 +135,33 @@ def test_the_runs_made_from_a_spread_run_track_the_reference():
     for c in (frozen_config(cfg, 8, 1.0, 0.1), search_config(cfg, 3)):
         assert c.trainer.reference_spread == 0.0
         assert build(c).controller.reference.robots == 1
+
+
+@pytest.mark.parametrize("spread", [0.0, SPAN])
+def test_the_value_check_does_not_reuse_a_spread_runs_loop(monkeypatch, spread):
+    """The value check reuses a run's compiled loop (unprobed) only where its robots
+    share one reference: on a spread run's loop the rollouts would track shifted
+    references, so it builds a run of its own (which tracks ``x_d(t)``)."""
+    from types import SimpleNamespace
+
+    import ftadp_torch.value_check as vc
+
+    class Reused(Exception):
+        pass
+
+    def reused(*args):
+        raise Reused
+
+    monkeypatch.setattr(vc, "_on_the_run_loop", reused)
+    cfg = _config(
+        "trainer.batch_size=2", f"trainer.reference_spread={spread}",
+        "trainer.value_check.samples=2", "trainer.value_check.horizon=0.05",
+    )  # fmt: skip
+    ctrl = build(cfg).controller
+    loop = SimpleNamespace(compile=True, ctrl=ctrl, step=SimpleNamespace(probing=None))
+    if spread == 0.0:
+        with pytest.raises(Reused):
+            vc.value_check(cfg, ctrl, build, loop)
+    else:
+        out = vc.value_check(cfg, ctrl, build, loop)
+        assert math.isfinite(out["value_error"])
