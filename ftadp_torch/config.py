@@ -308,6 +308,17 @@ def validate(
             memory,
             "needs trainer.improve_by=off_policy and trainer.improve_every > 0",
         )
+    iters = t.get("improve_iterations", 1)
+    if isinstance(iters, bool) or not isinstance(iters, int) or iters < 1:
+        raise ConfigError("trainer.improve_iterations", iters, "must be an integer >= 1 (steps)")
+    if iters > 1 and (by != "off_policy" or not k):
+        raise ConfigError(
+            "trainer.improve_iterations",
+            iters,
+            "needs trainer.improve_by=off_policy and trainer.improve_every > 0",
+        )
+    if iters > 1 and search is not None:
+        raise ConfigError("trainer.improve_iterations", iters, "is not with trainer.improve_search")
     if k and by == "critic" and cfg.get("actor_basis") is not None:
         raise ConfigError(
             "trainer.improve_every",

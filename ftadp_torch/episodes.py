@@ -198,19 +198,30 @@ def improve_from_data(
     ``trainer.episode_memory`` episodes, kept for the next solves (the off-policy
     equations hold on any applied input, and are formed for the policy being evaluated:
     the earlier policies' episodes are data for the later ones, as in Jiang and Jiang,
-    who solve every step from one data set); ``actor=False``: the critic
+    who solve every step from one data set; ``trainer.improve_iterations = N``: ``N``
+    steps on ``data``, each formed for the policy the one before gave, their moves
+    logged, as Jiang and Jiang iterate on one data set); ``actor=False``: the critic
     alone (the actor's step left to the caller, :class:`LineSearch`, or none: ``final``,
     the evaluation of the last policy at the end of a run, which empties ``data``); with
     ``trainer.improve_shared`` one solution for the whole batch.  Logs how many of
     the ``l_c + l_a`` directions the windows excite.  Returns the greedy policy's weights
     ``[B, l_a]`` (:func:`~ftadp_torch.off_policy.improve_off_policy`; the actor moves
     ``trainer.improve_step`` of the way to them, :func:`damped`)."""
+    from .metrics import relative_gap
     from .off_policy import improve_off_policy
 
     c = cfg.controller.replay
     shared = bool(cfg.trainer.get("improve_shared", False))
     step = float(cfg.trainer.get("improve_step", 1.0))
-    rank, greedy = improve_off_policy(ctrl, data, int(c.every), float(c.rcond), actor, shared, step)
+    iters = int(cfg.trainer.get("improve_iterations", 1)) if actor and not final else 1
+    for i in range(iters):
+        w_a = ctrl.actor.weight.detach().clone()
+        rank, greedy = improve_off_policy(
+            ctrl, data, int(c.every), float(c.rcond), actor, shared, step
+        )
+        if iters > 1:
+            move = relative_gap(greedy.double().cpu(), w_a.double().cpu()).nanmean()
+            log.info("off-policy step %d of %d on the same episodes: move %.4g", i + 1, iters, move)
     what = "policy improved" if actor else "policy evaluated"
     kept = int(sum(int(keep.sum()) for *_, keep in data))
     log.info(

@@ -26,6 +26,7 @@ ONE_POLICY = {
     "episode_guard": EPISODE_GUARD,
     "improve_search": None,
     "episode_memory": 0,
+    "improve_iterations": 1,
     "reference_spread": 0.0,
 }
 
@@ -192,6 +193,7 @@ class TrainerConfig:
     improve_search: list | None = None  # fractions of the step, the cheapest-first taken
     episode_guard: float | None = EPISODE_GUARD  # off_policy: |z| <= max(g |z(0)|, 1) kept
     episode_memory: int = 0  # off_policy: earlier policies' episodes kept for the next solves
+    improve_iterations: int = 1  # off_policy: policy-iteration steps per improvement, one data set
     reference_spread: float = 0.0  # s: robot b tracks x_d(t + b/B * spread); 0 = one reference
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)

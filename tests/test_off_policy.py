@@ -161,6 +161,51 @@ def test_the_earlier_policies_episodes_evaluate_the_current_policy(
     assert m["policy_cost"][2] < m["policy_cost"][1] < m["policy_cost"][0]
 
 
+@pytest.mark.slow
+def test_iterations_on_one_episode_are_kleinmans_steps(tmp_path, caplog):
+    """``trainer.improve_iterations=3``: in the setting of
+    :func:`test_one_off_policy_step_is_kleinmans_step`, the one improvement takes three
+    policy-iteration steps on the first episode's data (driven by ``K0``), each step's
+    equations formed for the policy the step before gave, as Jiang and Jiang iterate on
+    one data set: the actor ends at Kleinman's ``K3 = B^T P2`` (the first weight kept at
+    ``K0``'s), and the last evaluation, on the episode ``K3`` drove, gives its value
+    ``P3``.  The three logged moves are Kleinman's: ``|w_{k+1} - w_k| / |w_k|``.  Each
+    step's equations hold to the 1e-3 of the one-step test for any policy evaluated
+    from these data (:func:`test_the_earlier_policies_episodes_evaluate_the_current_policy`),
+    and Kleinman's map is Newton's, which does not amplify an error in the policy it
+    starts from (its derivative vanishes at the fixed point; here 69 % off, 9.6 % and
+    0.24 % with a factor below 1, measured): so the same 1e-3."""
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
+        m = _lqr_run(
+            tmp_path, "iters", "learning=false", "controller.replay.size=0",
+            "trainer.episodes=2", "trainer.improve_every=1", "trainer.improve_by=off_policy",
+            "trainer.record_every=1", "trainer.t_final=20", "trainer.x0=[1.0,0.0]",
+            "trainer.improve_iterations=3",
+        )  # fmt: skip
+    assert m["status"] == "ok", m["status"]
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    Ps = [P10]
+    for _ in range(4):
+        Ps.append(_kleinman(Ps[-1])[1])  # the values of K0, K1, K2, K3
+    w_a, w_c = np.array(m["actor_weights"][0]), np.array(m["critic_weights"][0])
+    P2, P3 = Ps[3], Ps[4]
+    np.testing.assert_allclose(w_a[1:], [2 * P2[0, 1], P2[1, 1]], rtol=1e-3)
+    assert w_a[0] == pytest.approx(P10[0, 0], rel=1e-6)
+    np.testing.assert_allclose(w_c, [P3[0, 0], 2 * P3[0, 1], P3[1, 1]], rtol=1e-3)
+    logged = [r.getMessage() for r in caplog.records if "on the same episodes" in r.getMessage()]
+    assert len(logged) == 3
+    moves = [float(s.rsplit("move ", 1)[1]) for s in logged]
+    ws = [np.array([P10[0, 0], 2 * P[0, 1], P[1, 1]]) for P in Ps[:4]]  # K0 ... K3
+    want = [np.linalg.norm(b - a) / np.linalg.norm(a) for a, b in zip(ws, ws[1:])]
+    np.testing.assert_allclose(moves, want, atol=2e-3)  # each vector to 1e-3 of its norm
+    assert m["policy_move"][0] == pytest.approx(
+        np.linalg.norm(ws[3] - ws[0]) / np.linalg.norm(ws[0]), abs=2e-3
+    )
+
+
 def test_the_memory_keeps_the_latest_episodes():
     """After an improvement ``data`` holds its last ``trainer.episode_memory`` episodes
     (the latest, the same tuples), also where the caller takes the actor's step

@@ -211,6 +211,21 @@ def test_slurm_launcher_config_composes():
             "trainer.batch_size=2",
             "trainer.improve_shared",  # U(0, 1) initial weights: a policy per robot
         ),
+        ("trainer.improve_iterations=2", "trainer.improve_iterations"),  # no iteration
+        (
+            "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2 "
+            "trainer.record_every=1 trainer.improve_iterations=0",
+            "trainer.improve_iterations",  # an integer >= 1
+        ),
+        (
+            "trainer.improve_every=1 trainer.episodes=2 trainer.improve_iterations=2",
+            "trainer.improve_iterations",  # the off-policy step's
+        ),
+        (
+            "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2 "
+            "trainer.record_every=1 trainer.improve_iterations=2 trainer.improve_search=[1.0]",
+            "trainer.improve_iterations",  # not with the line search
+        ),
         ("trainer.reference_spread=-1.0", "trainer.reference_spread"),  # >= 0
         ("trainer.reference_spread=10.0", "trainer.reference_spread"),  # one robot
         (
