@@ -220,6 +220,8 @@ def improve_from_data(
             ctrl, data, int(c.every), float(c.rcond), actor, shared, step
         )
         if iters > 1:
+            if bool(greedy.isnan().all()):
+                break  # no robot's episode kept: nothing to iterate on (the weights stay)
             move = relative_gap(greedy.double().cpu(), w_a.double().cpu()).nanmean()
             log.info("off-policy step %d of %d on the same episodes: move %.4g", i + 1, iters, move)
     what = "policy improved" if actor else "policy evaluated"
