@@ -234,6 +234,47 @@ def test_the_memory_keeps_the_latest_episodes():
     assert data == []
 
 
+def test_the_iterations_take_their_steps_and_stop_where_no_episode_is_kept(caplog):
+    """``trainer.improve_iterations=3``: one improvement from an episode logs three steps,
+    each the move of the step before's policy, and ends where three single
+    improvements from the same data end (the same solves, in the same order, to the last
+    bit); where no robot's episode is kept there is nothing to iterate on: no step is
+    logged and the weights stay as they were."""
+    import logging
+
+    from ftadp_torch.episodes import improve_from_data, record_episode
+
+    over = ("experiment=lqr_check", "learning=false", "controller.replay.size=0",
+            "trainer.t_final=3", "trainer.record_every=1", "trainer.episodes=2",
+            "trainer.improve_every=1", "trainer.improve_by=off_policy")  # fmt: skip
+    cfg, one = _config(*over, "trainer.improve_iterations=3"), _config(*over)
+    run, rec, _ = _record(cfg)
+    ctrl = run.controller
+    w0 = [p.detach().clone() for p in (ctrl.critic.weight, ctrl.actor.weight)]
+    data = []
+    record_episode(ctrl, rec, data, 10.0)
+    episode = list(data)
+    with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
+        improve_from_data(cfg, ctrl, data)
+    steps = [r.getMessage() for r in caplog.records if "on the same episodes" in r.getMessage()]
+    assert len(steps) == 3 and steps[0].startswith("off-policy step 1 of 3")
+    w3 = [p.detach().clone() for p in (ctrl.critic.weight, ctrl.actor.weight)]
+    with torch.no_grad():
+        ctrl.critic.weight.copy_(w0[0])
+        ctrl.actor.weight.copy_(w0[1])
+    for _ in range(3):
+        improve_from_data(one, ctrl, list(episode))
+    assert torch.equal(ctrl.critic.weight, w3[0]) and torch.equal(ctrl.actor.weight, w3[1])
+
+    G, u, _ = episode[0]
+    none = [(G, u, torch.zeros_like(episode[0][2]))]
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
+        improve_from_data(cfg, ctrl, none)
+    assert not [r for r in caplog.records if "on the same episodes" in r.getMessage()]
+    assert torch.equal(ctrl.critic.weight, w3[0]) and torch.equal(ctrl.actor.weight, w3[1])
+
+
 @pytest.mark.slow
 def test_a_damped_off_policy_step_moves_that_fraction_of_the_way(tmp_path):
     """``trainer.improve_step=0.25`` in the setting of
