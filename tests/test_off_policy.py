@@ -73,6 +73,24 @@ def _kleinman(P_prev):
     return K, _value(K)
 
 
+def _kleinman_run(tmp_path, name, *overrides):
+    """lqr_check's plant, both laws off, from the LQR of 10 Q1: episodes of 20 s from
+    ``x0 = [1, 0]`` with the experiment's probing, an off-policy improvement after each
+    but the last (the metrics of :func:`~test_learning._lqr_run`)."""
+    return _lqr_run(
+        tmp_path, name, "learning=false", "controller.replay.size=0",
+        "trainer.improve_every=1", "trainer.improve_by=off_policy", "trainer.record_every=1",
+        "trainer.t_final=20", "trainer.x0=[1.0,0.0]", *overrides,
+    )  # fmt: skip
+
+
+def _lqr10():
+    """lqr_check's plant ``(A, B)`` and the Riccati solution ``P10`` of 10 Q1 (the
+    initial policy's ``K0 = B^T P10``)."""
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    return A, B, solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("shared", [False, True])
 def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
@@ -89,19 +107,15 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
     ``shared`` (``trainer.improve_shared``): two robots from other starts, their windows
     in one solve: the same step, and the same weights for both, to the last bit."""
     batch = ("trainer.batch_size=2", "trainer.x0_spread=0.5") if shared else ()
-    m = _lqr_run(
-        tmp_path, "op", "learning=false", "controller.replay.size=0", "trainer.episodes=2",
-        "trainer.improve_every=1", "trainer.improve_by=off_policy", "trainer.record_every=1",
-        "trainer.t_final=20", "trainer.x0=[1.0,0.0]", f"trainer.improve_shared={shared}",
-        *batch,
-    )  # fmt: skip
+    m = _kleinman_run(
+        tmp_path, "op", "trainer.episodes=2", f"trainer.improve_shared={shared}", *batch
+    )
     assert m["status"] == "ok", m["status"]
     assert m["episode_left_out"] == [0, 0]  # both episodes in the solves (the guard's 10)
     if shared:
         assert m["actor_weights"][0] == m["actor_weights"][1]
         assert m["critic_weights"][0] == m["critic_weights"][1]
-    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
-    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    A, B, P10 = _lqr10()
     K1, P0 = _kleinman(P10)
     _, P1 = _kleinman(P0)
     w_a, w_c = np.array(m["actor_weights"][0]), np.array(m["critic_weights"][0])
@@ -141,17 +155,13 @@ def test_the_earlier_policies_episodes_evaluate_the_current_policy(
     import logging
 
     with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
-        m = _lqr_run(
-            tmp_path, "memory", "learning=false", "controller.replay.size=0",
-            "trainer.episodes=3", "trainer.improve_every=1", "trainer.improve_by=off_policy",
-            "trainer.record_every=1", "trainer.t_final=20", "trainer.x0=[1.0,0.0]",
-            f"trainer.episode_memory={memory}",
-        )  # fmt: skip
+        m = _kleinman_run(
+            tmp_path, "memory", "trainer.episodes=3", f"trainer.episode_memory={memory}"
+        )
     assert m["status"] == "ok", m["status"]
     logged = [r.getMessage() for r in caplog.records if r.getMessage().startswith("off-policy")]
     assert [int(s.split(" from ")[1].split()[0]) for s in logged] == solved
-    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
-    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    A, B, P10 = _lqr10()
     _, P0 = _kleinman(P10)
     _, P1 = _kleinman(P0)
     _, P2 = _kleinman(P1)
@@ -178,15 +188,9 @@ def test_iterations_on_one_episode_are_kleinmans_steps(tmp_path, caplog):
     import logging
 
     with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
-        m = _lqr_run(
-            tmp_path, "iters", "learning=false", "controller.replay.size=0",
-            "trainer.episodes=2", "trainer.improve_every=1", "trainer.improve_by=off_policy",
-            "trainer.record_every=1", "trainer.t_final=20", "trainer.x0=[1.0,0.0]",
-            "trainer.improve_iterations=3",
-        )  # fmt: skip
+        m = _kleinman_run(tmp_path, "iters", "trainer.episodes=2", "trainer.improve_iterations=3")
     assert m["status"] == "ok", m["status"]
-    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
-    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    A, B, P10 = _lqr10()
     Ps = [P10]
     for _ in range(4):
         Ps.append(_kleinman(Ps[-1])[1])  # the values of K0, K1, K2, K3
@@ -284,15 +288,9 @@ def test_a_damped_off_policy_step_moves_that_fraction_of_the_way(tmp_path):
     value ``Ph`` of ``Kh`` (Lyapunov), not of ``K1``; the last evaluation's greedy policy
     is ``B^T Ph``, and ``greedy_gap`` the move to it.  The same 1e-3 as there (the step
     is the undamped one's, moved exactly; the critic's equations the same)."""
-    m = _lqr_run(
-        tmp_path, "damped", "learning=false", "controller.replay.size=0",
-        "trainer.episodes=2", "trainer.improve_every=1", "trainer.improve_by=off_policy",
-        "trainer.record_every=1", "trainer.t_final=20", "trainer.x0=[1.0,0.0]",
-        "trainer.improve_step=0.25",
-    )  # fmt: skip
+    m = _kleinman_run(tmp_path, "damped", "trainer.episodes=2", "trainer.improve_step=0.25")
     assert m["status"] == "ok", m["status"]
-    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
-    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    A, B, P10 = _lqr10()
     K0, P0 = _kleinman(P10)  # the initial policy and its value
     K1 = B.T @ P0  # Kleinman's step
     Kh = K0 + (K1 - K0) / 4
@@ -338,8 +336,7 @@ def test_the_off_policy_step_with_the_actor_on_a_basis_of_its_own(tmp_path, crit
     assert "actor_critic_gap" not in m  # not defined between two bases
     w_a, w_c = np.array(m["actor_weights"][0]), np.array(m["critic_weights"][0])
     assert w_a.shape == (3,) and w_c.shape == ({2: 3, 4: 12}[critic_degree],)
-    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
-    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    A, B, P10 = _lqr10()
     K1, P0 = _kleinman(P10)
     _, P1 = _kleinman(P0)
     np.testing.assert_allclose(w_a[1:], [2 * P0[0, 1], P0[1, 1]], rtol=1e-3)
@@ -530,8 +527,7 @@ def test_a_line_searched_step_takes_the_full_step_where_it_lowers_the_cost(tmp_p
         "trainer.t_final=20", "trainer.x0=[1.0,0.0]", "trainer.improve_search=[1.0,0.5]",
     )  # fmt: skip
     assert m["status"] == "ok" and m["policy_step"] == [1.0]
-    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
-    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    A, B, P10 = _lqr10()
     _, P0 = _kleinman(P10)
     np.testing.assert_allclose(m["actor_weights"][0][1:], [2 * P0[0, 1], P0[1, 1]], rtol=1e-3)
     assert m["policy_cost"][1] < m["policy_cost"][0]
@@ -548,8 +544,7 @@ def test_a_line_search_backs_off_a_step_that_raises_the_cost(tmp_path, fractions
     1e-4, as in the Kleinman tests); with ``[1]`` no step lowers the cost and the policy
     stays, bit for bit.  ``policy_cost`` never rises.  The value check and the policy
     costs run their frozen configs with the search reset (a config error otherwise)."""
-    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
-    P10 = solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    A, B, P10 = _lqr10()
     Ps = solve_continuous_are(A, B, np.eye(2), np.eye(1))
     K0, Ks = B.T @ P10, B.T @ Ps
     Kt, Kh = K0 + 1.5 * (Ks - K0), K0 + 0.75 * (Ks - K0)
