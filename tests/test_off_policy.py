@@ -182,9 +182,10 @@ def test_iterations_on_one_episode_are_kleinmans_steps(tmp_path, caplog):
     ``P3``.  The three logged moves are Kleinman's: ``|w_{k+1} - w_k| / |w_k|``.  Each
     step's equations hold to the 1e-3 of the one-step test for any policy evaluated
     from these data (:func:`test_the_earlier_policies_episodes_evaluate_the_current_policy`),
-    and Kleinman's map is Newton's, which does not amplify an error in the policy it
-    starts from (its derivative vanishes at the fixed point; here 69 % off, 9.6 % and
-    0.24 % with a factor below 1, measured): so the same 1e-3."""
+    and Kleinman's map is Newton's on the Riccati equation: an error in the policy a
+    step starts from enters its result to second order near the fixed point (its
+    derivative vanishes there), so the steps' errors do not add up and the last step's
+    1e-3 bounds the result (measured: 1.7e-4 on the actor, 9e-5 on the critic)."""
     import logging
 
     with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
