@@ -319,6 +319,10 @@ def validate(
         )
     if iters > 1 and search is not None:
         raise ConfigError("trainer.improve_iterations", iters, "is not with trainer.improve_search")
+    tol = t.get("improve_tol", 0.0)
+    _num("trainer.improve_tol", tol, 0)
+    if tol > 0 and iters == 1:
+        raise ConfigError("trainer.improve_tol", tol, "needs trainer.improve_iterations > 1")
     if k and by == "critic" and cfg.get("actor_basis") is not None:
         raise ConfigError(
             "trainer.improve_every",

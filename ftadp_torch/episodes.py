@@ -200,7 +200,8 @@ def improve_from_data(
     the earlier policies' episodes are data for the later ones, as in Jiang and Jiang,
     who solve every step from one data set; ``trainer.improve_iterations = N``: ``N``
     steps on ``data``, each formed for the policy the one before gave, their moves
-    logged, as Jiang and Jiang iterate on one data set); ``actor=False``: the critic
+    logged, as Jiang and Jiang iterate on one data set, stopping after the first whose
+    move is below ``trainer.improve_tol``); ``actor=False``: the critic
     alone (the actor's step left to the caller, :class:`LineSearch`, or none: ``final``,
     the evaluation of the last policy at the end of a run, which empties ``data``); with
     ``trainer.improve_shared`` one solution for the whole batch.  Logs how many of
@@ -214,6 +215,7 @@ def improve_from_data(
     shared = bool(cfg.trainer.get("improve_shared", False))
     step = float(cfg.trainer.get("improve_step", 1.0))
     iters = int(cfg.trainer.get("improve_iterations", 1)) if actor and not final else 1
+    tol = float(cfg.trainer.get("improve_tol", 0.0))
     for i in range(iters):
         w_a = ctrl.actor.weight.detach().clone()
         rank, greedy = improve_off_policy(
@@ -224,6 +226,8 @@ def improve_from_data(
                 break  # no robot's episode kept: nothing to iterate on (the weights stay)
             move = relative_gap(greedy.double().cpu(), w_a.double().cpu()).nanmean()
             log.info("off-policy step %d of %d on the same episodes: move %.4g", i + 1, iters, move)
+            if move < tol:
+                break  # settled (trainer.improve_tol)
     what = "policy improved" if actor else "policy evaluated"
     kept = int(sum(int(keep.sum()) for *_, keep in data))
     log.info(

@@ -27,6 +27,7 @@ ONE_POLICY = {
     "improve_search": None,
     "episode_memory": 0,
     "improve_iterations": 1,
+    "improve_tol": 0.0,
     "reference_spread": 0.0,
 }
 
@@ -194,6 +195,7 @@ class TrainerConfig:
     episode_guard: float | None = EPISODE_GUARD  # off_policy: |z| <= max(g |z(0)|, 1) kept
     episode_memory: int = 0  # off_policy: earlier policies' episodes kept for the next solves
     improve_iterations: int = 1  # off_policy: policy-iteration steps per improvement, one data set
+    improve_tol: float = 0.0  # those steps stop after the first whose move is below this; 0 = all
     reference_spread: float = 0.0  # s: robot b tracks x_d(t + b/B * spread); 0 = one reference
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)

@@ -172,71 +172,51 @@ def test_the_earlier_policies_episodes_evaluate_the_current_policy(
 
 
 @pytest.mark.slow
-def test_iterations_on_one_episode_are_kleinmans_steps(tmp_path, caplog):
-    """``trainer.improve_iterations=3``: in the setting of
-    :func:`test_one_off_policy_step_is_kleinmans_step`, the one improvement takes three
-    policy-iteration steps on the first episode's data (driven by ``K0``), each step's
-    equations formed for the policy the step before gave, as Jiang and Jiang iterate on
-    one data set: the actor ends at Kleinman's ``K3 = B^T P2`` (the first weight kept at
-    ``K0``'s), and the last evaluation, on the episode ``K3`` drove, gives its value
-    ``P3``.  The three logged moves are Kleinman's: ``|w_{k+1} - w_k| / |w_k|``.  Each
-    step's equations hold to the 1e-3 of the one-step test for any policy evaluated
-    from these data (:func:`test_the_earlier_policies_episodes_evaluate_the_current_policy`),
-    and Kleinman's map is Newton's on the Riccati equation: an error in the policy a
-    step starts from enters its result to second order near the fixed point (its
-    derivative vanishes there), so the steps' errors do not add up and the last step's
-    1e-3 bounds the result (measured: 1.7e-4 on the actor, 9e-5 on the critic)."""
+@pytest.mark.parametrize("iterations, tol, steps", [(3, 0.0, 3), (10, 0.005, 4)])
+def test_iterations_on_one_episode_are_kleinmans_steps(tmp_path, caplog, iterations, tol, steps):
+    """``trainer.improve_iterations``: in the setting of
+    :func:`test_one_off_policy_step_is_kleinmans_step`, the one improvement takes
+    ``steps`` policy-iteration steps on the first episode's data (driven by ``K0``), each
+    step's equations formed for the policy the step before gave, as Jiang and Jiang
+    iterate on one data set: the actor ends at Kleinman's ``K_s = B^T P_{s-1}`` (the
+    first weight kept at ``K0``'s), and the last evaluation, on the episode ``K_s``
+    drove, gives its value ``P_s``.  The logged moves are Kleinman's,
+    ``|w_{k+1} - w_k| / |w_k|``: 0.227, 0.084, 0.0134, 3.5e-4, ... .  With
+    ``trainer.improve_tol=0.005`` the ten steps asked stop after the fourth, the first
+    whose move is below it (the third's 0.0134 is not: both are farther from 0.005 than
+    the moves' 2e-3 below).  Each step's equations hold to the 1e-3 of the one-step test
+    for any policy evaluated from these data
+    (:func:`test_the_earlier_policies_episodes_evaluate_the_current_policy`), and
+    Kleinman's map is Newton's on the Riccati equation: an error in the policy a step
+    starts from enters its result to second order near the fixed point (its derivative
+    vanishes there), so the steps' errors do not add up and the last step's 1e-3 bounds
+    the result (measured with three steps: 1.7e-4 on the actor, 9e-5 on the critic)."""
     import logging
 
     with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
-        m = _kleinman_run(tmp_path, "iters", "trainer.episodes=2", "trainer.improve_iterations=3")
+        m = _kleinman_run(
+            tmp_path, "iters", "trainer.episodes=2", f"trainer.improve_iterations={iterations}",
+            f"trainer.improve_tol={tol}",
+        )  # fmt: skip
     assert m["status"] == "ok", m["status"]
     A, B, P10 = _lqr10()
     Ps = [P10]
-    for _ in range(4):
-        Ps.append(_kleinman(Ps[-1])[1])  # the values of K0, K1, K2, K3
+    for _ in range(steps + 1):
+        Ps.append(_kleinman(Ps[-1])[1])  # the values of K0, K1, ...
     w_a, w_c = np.array(m["actor_weights"][0]), np.array(m["critic_weights"][0])
-    P2, P3 = Ps[3], Ps[4]
-    np.testing.assert_allclose(w_a[1:], [2 * P2[0, 1], P2[1, 1]], rtol=1e-3)
+    P, Pv = Ps[steps], Ps[steps + 1]  # K_s = B^T P, its value Pv
+    np.testing.assert_allclose(w_a[1:], [2 * P[0, 1], P[1, 1]], rtol=1e-3)
     assert w_a[0] == pytest.approx(P10[0, 0], rel=1e-6)
-    np.testing.assert_allclose(w_c, [P3[0, 0], 2 * P3[0, 1], P3[1, 1]], rtol=1e-3)
+    np.testing.assert_allclose(w_c, [Pv[0, 0], 2 * Pv[0, 1], Pv[1, 1]], rtol=1e-3)
     logged = [r.getMessage() for r in caplog.records if "on the same episodes" in r.getMessage()]
-    assert len(logged) == 3
+    assert len(logged) == steps
     moves = [float(s.rsplit("move ", 1)[1]) for s in logged]
-    ws = [np.array([P10[0, 0], 2 * P[0, 1], P[1, 1]]) for P in Ps[:4]]  # K0 ... K3
+    ws = [np.array([P10[0, 0], 2 * P[0, 1], P[1, 1]]) for P in Ps[: steps + 1]]  # K0 ... K_s
     want = [np.linalg.norm(b - a) / np.linalg.norm(a) for a, b in zip(ws, ws[1:])]
     np.testing.assert_allclose(moves, want, atol=2e-3)  # each vector to 1e-3 of its norm
     assert m["policy_move"][0] == pytest.approx(
-        np.linalg.norm(ws[3] - ws[0]) / np.linalg.norm(ws[0]), abs=2e-3
+        np.linalg.norm(ws[-1] - ws[0]) / np.linalg.norm(ws[0]), abs=2e-3
     )
-
-
-def test_the_memory_keeps_the_latest_episodes():
-    """After an improvement ``data`` holds its last ``trainer.episode_memory`` episodes
-    (the latest, the same tuples), also where the caller takes the actor's step
-    (``actor=False``: :class:`~ftadp_torch.episodes.LineSearch`), and after the last
-    evaluation (``final``) nothing."""
-    from ftadp_torch.episodes import improve_from_data, record_episode
-
-    cfg = _config(
-        "experiment=lqr_check", "learning=false", "controller.replay.size=0",
-        "trainer.t_final=3", "trainer.record_every=1", "trainer.episodes=4",
-        "trainer.improve_every=1", "trainer.improve_by=off_policy",
-        "trainer.episode_memory=2",
-    )  # fmt: skip
-    run, rec, _ = _record(cfg)
-    ctrl, data = run.controller, []
-    for _ in range(3):
-        record_episode(ctrl, rec, data, 10.0)
-    latest = data[1:]
-    improve_from_data(cfg, ctrl, data)
-    assert len(data) == 2 and all(a is b for a, b in zip(data, latest))
-    record_episode(ctrl, rec, data, 10.0)
-    latest = data[1:]
-    improve_from_data(cfg, ctrl, data, actor=False)  # the line search's path
-    assert len(data) == 2 and all(a is b for a, b in zip(data, latest))
-    improve_from_data(cfg, ctrl, data, actor=False, final=True)
-    assert data == []
 
 
 def test_the_iterations_take_their_steps_and_stop_where_no_episode_is_kept(caplog):

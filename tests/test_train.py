@@ -226,6 +226,16 @@ def test_slurm_launcher_config_composes():
             "trainer.record_every=1 trainer.improve_iterations=2 trainer.improve_search=[1.0]",
             "trainer.improve_iterations",  # not with the line search
         ),
+        (
+            "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2 "
+            "trainer.record_every=1 trainer.improve_tol=0.01",
+            "trainer.improve_tol",  # only with improve_iterations > 1
+        ),
+        (
+            "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2 "
+            "trainer.record_every=1 trainer.improve_iterations=2 trainer.improve_tol=-1",
+            "trainer.improve_tol",  # >= 0
+        ),
         ("trainer.reference_spread=-1.0", "trainer.reference_spread"),  # >= 0
         ("trainer.reference_spread=10.0", "trainer.reference_spread"),  # one robot
         (
