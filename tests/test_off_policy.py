@@ -219,6 +219,34 @@ def test_iterations_on_one_episode_are_kleinmans_steps(tmp_path, caplog, iterati
     )
 
 
+def test_the_memory_keeps_the_latest_episodes():
+    """After an improvement ``data`` holds its last ``trainer.episode_memory`` episodes
+    (the latest, the same tuples), also where the caller takes the actor's step
+    (``actor=False``: :class:`~ftadp_torch.episodes.LineSearch`), and after the last
+    evaluation (``final``) nothing."""
+    from ftadp_torch.episodes import improve_from_data, record_episode
+
+    cfg = _config(
+        "experiment=lqr_check", "learning=false", "controller.replay.size=0",
+        "trainer.t_final=3", "trainer.record_every=1", "trainer.episodes=4",
+        "trainer.improve_every=1", "trainer.improve_by=off_policy",
+        "trainer.episode_memory=2",
+    )  # fmt: skip
+    run, rec, _ = _record(cfg)
+    ctrl, data = run.controller, []
+    for _ in range(3):
+        record_episode(ctrl, rec, data, 10.0)
+    latest = data[1:]
+    improve_from_data(cfg, ctrl, data)
+    assert len(data) == 2 and all(a is b for a, b in zip(data, latest))
+    record_episode(ctrl, rec, data, 10.0)
+    latest = data[1:]
+    improve_from_data(cfg, ctrl, data, actor=False)  # the line search's path
+    assert len(data) == 2 and all(a is b for a, b in zip(data, latest))
+    improve_from_data(cfg, ctrl, data, actor=False, final=True)
+    assert data == []
+
+
 def test_the_iterations_take_their_steps_and_stop_where_no_episode_is_kept(caplog):
     """``trainer.improve_iterations=3``: one improvement from an episode logs three steps,
     each the move of the step before's policy, and ends where three single
