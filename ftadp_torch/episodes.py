@@ -190,7 +190,12 @@ def record_episode(ctrl, rec: Recorder, data: list, guard: float | None) -> int:
 
 
 def improve_from_data(
-    cfg: DictConfig, ctrl, data: list, actor: bool = True, final: bool = False
+    cfg: DictConfig,
+    ctrl,
+    data: list,
+    actor: bool = True,
+    final: bool = False,
+    equations: tuple[Tensor, Tensor] | None = None,
 ) -> Tensor:
     """:func:`~ftadp_torch.off_policy.improve_off_policy` from the episodes ``data``
     (windows every ``controller.replay.every`` steps, Tikhonov at
@@ -207,7 +212,8 @@ def improve_from_data(
     ``trainer.improve_shared`` one solution for the whole batch.  Logs how many of
     the ``l_c + l_a`` directions the windows excite.  Returns the greedy policy's weights
     ``[B, l_a]`` (:func:`~ftadp_torch.off_policy.improve_off_policy`; the actor moves
-    ``trainer.improve_step`` of the way to them, :func:`damped`)."""
+    ``trainer.improve_step`` of the way to them, :func:`damped`).  ``equations``: the
+    normal equations of ``data`` where the caller has formed them (one step only)."""
     from .metrics import relative_gap
     from .off_policy import improve_off_policy
 
@@ -216,10 +222,12 @@ def improve_from_data(
     step = float(cfg.trainer.get("improve_step", 1.0))
     iters = int(cfg.trainer.get("improve_iterations", 1)) if actor and not final else 1
     tol = float(cfg.trainer.get("improve_tol", 0.0))
+    if equations is not None and iters > 1:
+        raise ValueError("the normal equations of one data set hold for one step only")
     for i in range(iters):
         w_a = ctrl.actor.weight.detach().clone()
         rank, greedy = improve_off_policy(
-            ctrl, data, int(c.every), float(c.rcond), actor, shared, step
+            ctrl, data, int(c.every), float(c.rcond), actor, shared, step, equations
         )
         if iters > 1:
             if bool(greedy.isnan().all()):
@@ -243,6 +251,27 @@ def improve_from_data(
     memory = 0 if final else int(cfg.trainer.get("episode_memory", 0))
     del data[: max(len(data) - memory, 0)]
     return greedy
+
+
+def evaluate_last_policy(cfg: DictConfig, ctrl, data: list) -> tuple[Tensor, float | None]:
+    """The last evaluation of an off-policy run (:func:`improve_from_data` with
+    ``final``): the critic solved for the last policy from its episodes, and the greedy
+    policy of that value ``[B, l_a]`` (:func:`greedy_gap`).  With
+    ``trainer.improve_shared`` and two robots or more, also the split-half standard
+    error of the greedy step (:func:`~ftadp_torch.off_policy.greedy_step_noise`,
+    ``NaN`` where a half keeps no episode; ``None`` otherwise), from the same normal
+    equations, formed once."""
+    from .off_policy import greedy_step_noise, normal_equations
+
+    shared = bool(cfg.trainer.get("improve_shared", False))
+    if not (shared and ctrl.actor.weight.shape[0] >= 2):
+        return improve_from_data(cfg, ctrl, data, actor=False, final=True), None
+    c = cfg.controller.replay
+    H, b = normal_equations(ctrl, data, int(c.every))
+    noise = greedy_step_noise(ctrl, data, H, b, float(c.rcond))  # before the critic's solve
+    log.info("the greedy step's standard error by split halves of the batch: %.4g", noise)
+    greedy = improve_from_data(cfg, ctrl, data, actor=False, final=True, equations=(H, b))
+    return greedy, noise
 
 
 def greedy_gap(ctrl, greedy: Tensor) -> dict:

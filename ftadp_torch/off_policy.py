@@ -56,6 +56,8 @@ keeps its weights, and its greedy policy is not defined (``NaN``).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -151,6 +153,46 @@ def normal_equations(ctrl, data: list, every: int, chunk: int = 200) -> tuple[Te
     return H, b
 
 
+def nearest_solution(H: Tensor, b: Tensor, w: Tensor, rcond: float) -> tuple[Tensor, Tensor]:
+    """The least-squares solution of the normal equations ``(H [B, L, L], b [B, L])``
+    nearest ``w`` ``[B, L]`` (:func:`~ftadp_torch.optim.tikhonov` at ``rcond``), and the
+    number of directions excited ``[B]``."""
+    A, c, rank = tikhonov(H, b, rcond)
+    return w - ((A @ w.unsqueeze(-1)).squeeze(-1) + c), rank
+
+
+def greedy_step_noise(ctrl, data: list, H: Tensor, b: Tensor, rcond: float) -> float:
+    r"""The sampling error of the shared greedy step (``trainer.improve_shared``), by
+    split halves: the robots' equations ``H [B, L, L], b [B, L]`` (:func:`normal_equations`
+    of ``data``) summed over the even robots and over the odd ones, each half solved as
+    :func:`improve_off_policy` solves the batch (Tikhonov towards the current weights,
+    robot 0's), and ``s = |w_a'^even - w_a'^odd| sqrt(n_e n_o) / (n_e + n_o) / |w_a|``,
+    ``n_e, n_o`` the robot episodes each half keeps.  For halves of independent robots
+    (own starts, own probing phases) the two estimates differ by noise of variance
+    ``sigma^2 (1 / n_e + 1 / n_o)`` where the batch's has ``sigma^2 / (n_e + n_o)``, so
+    ``s`` estimates the standard error of ``greedy_gap``'s step (relative to ``|w_a|``;
+    with equal halves, half their distance).  A ``greedy_gap`` several times ``s`` is a
+    step the data resolve, not noise.  ``NaN`` where a half keeps no episode.  Interleaved
+    halves, so that a batch spread over the reference (``trainer.reference_spread``)
+    gives both halves the whole spread.  Call it before the solve changes the
+    weights."""
+    keep = torch.stack([k for *_, k in data])  # [E, B]
+    lc = ctrl.critic.n_features
+    with torch.no_grad():
+        w = torch.cat((ctrl.critic.weight, ctrl.actor.weight), -1)[:1]
+        g, n = [], []
+        for half in (slice(0, None, 2), slice(1, None, 2)):
+            s, _ = nearest_solution(
+                H[half].sum(0, keepdim=True), b[half].sum(0, keepdim=True), w, rcond
+            )
+            g.append(s[0, lc:])
+            n.append(int(keep[:, half].sum()))
+        if min(n) == 0:
+            return float("nan")
+        d = torch.linalg.vector_norm(g[0] - g[1]) / torch.linalg.vector_norm(w[0, lc:])
+        return float(d) * math.sqrt(n[0] * n[1]) / (n[0] + n[1])
+
+
 def improve_off_policy(
     ctrl,
     data: list,
@@ -159,6 +201,7 @@ def improve_off_policy(
     actor: bool = True,
     shared: bool = False,
     step: float = 1.0,
+    equations: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     r"""One policy-iteration step from the episodes ``data``: the least-squares solution
     nearest the current ``[w_c, w_a]`` (:func:`normal_equations`,
@@ -172,19 +215,19 @@ def improve_off_policy(
     ``[B]`` (of ``l_c + l_a``; with ``shared``, the batch's, repeated), and the greedy
     policy's weights ``w_a'`` ``[B, l_a]`` (taken by the actor with ``actor``; ``NaN``
     for a robot with no episode kept, with ``shared`` for all where no robot has one:
-    its weights stay as they are)."""
+    its weights stay as they are).  ``equations``: the episodes' normal equations
+    ``(H, b)`` where the caller has formed them (:func:`normal_equations` of ``data``)."""
     if not data:
         raise ValueError("no recorded episodes to improve the policy from")
     lc = ctrl.critic.n_features
-    H, b = normal_equations(ctrl, data, every)
+    H, b = normal_equations(ctrl, data, every) if equations is None else equations
     used = torch.stack([keep for *_, keep in data]).any(0)  # [B]
     with torch.no_grad():
         w = torch.cat((ctrl.critic.weight, ctrl.actor.weight), -1)
         if shared:
             B = w.shape[0]
             H, b, w = H.sum(0, keepdim=True), b.sum(0, keepdim=True), w[:1]
-        A, c, rank = tikhonov(H, b, rcond)
-        w = w - ((A @ w.unsqueeze(-1)).squeeze(-1) + c)
+        w, rank = nearest_solution(H, b, w, rcond)
         if shared:
             w, rank, used = w.expand(B, -1), rank.expand(B), used.any().expand(B)
         ctrl.critic.weight.copy_(w[:, :lc])  # (unchanged where no data: H = 0)

@@ -208,6 +208,7 @@ def learning_figure(metrics: dict):
         "class_gap",
         "actor_critic_gap",
         "greedy_gap",
+        "greedy_gap_noise",
         "critic_drift",
         "actor_drift",
     )

@@ -56,6 +56,7 @@ FINAL_METRICS = (
     "value_error",
     "actor_critic_gap",
     "greedy_gap",
+    "greedy_gap_noise",
     "critic_drift",
     "actor_drift",
     "n_diverged",

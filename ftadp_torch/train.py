@@ -23,8 +23,8 @@ from .config import ConfigError, validate
 from .controller import FTADPController
 from .episodes import (
     LineSearch,
+    evaluate_last_policy,
     greedy_gap,
-    improve_from_data,
     mean_cost,
     next_episode,
     policy_costs,
@@ -252,10 +252,10 @@ def _train(cfg: DictConfig) -> dict:
             signal.signal(s, h)
     k_done = sim.n
     loop_wall = _elapsed(loop_t0)
-    greedy = None
+    greedy = noise = None
     if data is not None and status == "ok":  # the critic: the value of the last policy
         left_out.append(record_episode(ctrl, rec, data, t_cfg.get("episode_guard", EPISODE_GUARD)))
-        greedy = improve_from_data(cfg, ctrl, data, actor=False, final=True)
+        greedy, noise = evaluate_last_policy(cfg, ctrl, data)
     if status != "diverged":
         checkpoint(k_done, wall_before + loop_wall)
     if bool(torch.isfinite(diverged_at).any()) and status == "ok":
@@ -275,6 +275,8 @@ def _train(cfg: DictConfig) -> dict:
         g = greedy_gap(ctrl, greedy)
         metrics["greedy_gap"] = nan_to_none(g["greedy_gap"])
         metrics["per_robot"]["greedy_gap"] = [nan_to_none(v) for v in g["per_robot"]]
+        if noise is not None:  # the step's sampling error, by split halves of the batch
+            metrics["greedy_gap_noise"] = nan_to_none(noise)
     traj = rec.numpy()
     save_npz(
         run_dir / "trajectory.npz",

@@ -136,6 +136,14 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
     w0 = np.array([P10[0, 0], 2 * P10[0, 1], P10[1, 1]])
     move = np.linalg.norm(w1 - w0) / np.linalg.norm(w0)
     assert len(m["policy_move"]) == 1 and m["policy_move"][0] == pytest.approx(move, abs=2e-3)
+    if not shared:
+        assert "greedy_gap_noise" not in m  # one solve per robot: no halves to compare
+        return
+    # the split halves are the two robots, each alone the same Kleinman's step: each
+    # greedy vector within 1e-3 of |w_K2| of K2's, so their distance within 2e-3 |w_K2|
+    # and the standard error (half of it, relative to |w_K1|) within 1e-3 |w_K2| / |w_K1|
+    bound = 1e-3 * np.linalg.norm(w2) / np.linalg.norm(w1)
+    assert 0 <= m["greedy_gap_noise"] < bound, (m["greedy_gap_noise"], bound)
 
 
 @pytest.mark.slow
@@ -419,6 +427,47 @@ def _solve(ctrl, data, w0):
     _, greedy = improve_off_policy(ctrl, data, 5, 1e-10, shared=True)
     w = torch.cat((ctrl.critic.weight[0], ctrl.actor.weight[0])).clone()
     return w, greedy
+
+
+def test_the_greedy_steps_noise_is_the_distance_of_the_split_halves():
+    """:func:`~ftadp_torch.off_policy.greedy_step_noise` on normal equations whose
+    solutions are known: each even robot's equations solved by ``s_e``, each odd one's by
+    ``s_o`` (``H_r = X_r^T X_r`` of full rank, ``b_r = -H_r s``), so the halves' solves
+    give ``s_e`` and ``s_o`` but for the Tikhonov term (``rcond`` 1e-12 of the largest
+    eigenvalue, its pull ``mu / lam_min`` under 1e-9 of the distance to the weights:
+    1e-8) and the noise is ``|s_e[l_c:] - s_o[l_c:]| sqrt(n_e n_o) / (n_e + n_o) /
+    |w_a|``. Five robots (three even, two odd), then robot 3's episode left out (two of
+    three against one), then every odd robot's (``NaN``)."""
+    from types import SimpleNamespace as net
+
+    from ftadp_torch.off_policy import greedy_step_noise
+
+    gen = torch.Generator().manual_seed(0)
+    lc, la, B = 3, 4, 5
+    X = torch.randn(B, 40, lc + la, generator=gen, dtype=torch.float64)
+    H = X.transpose(1, 2) @ X
+    s_e, s_o = (torch.randn(lc + la, generator=gen, dtype=torch.float64) for _ in range(2))
+    sol = torch.stack([s_e if r % 2 == 0 else s_o for r in range(B)])
+    b = -(H @ sol.unsqueeze(-1)).squeeze(-1)
+    w = torch.randn(B, lc + la, generator=gen, dtype=torch.float64)
+    ctrl = net(critic=net(n_features=lc, weight=w[:, :lc]), actor=net(weight=w[:, lc:]))
+    d = float(torch.linalg.vector_norm(s_e[lc:] - s_o[lc:]) / torch.linalg.vector_norm(w[0, lc:]))
+    keep = torch.ones(B, dtype=torch.bool)
+    assert greedy_step_noise(ctrl, [(None, None, keep)], H, b, 1e-12) == pytest.approx(
+        d * np.sqrt(3 * 2) / 5, rel=1e-8
+    )
+    # robot 3 left out: its equations are zero (normal_equations' where), n_o = 1; two
+    # episodes of the same robots count twice
+    out = keep.clone()
+    out[3] = False
+    H3, b3 = H.clone(), b.clone()
+    H3[3], b3[3] = 0.0, 0.0
+    data = [(None, None, out), (None, None, out)]
+    assert greedy_step_noise(ctrl, data, H3, b3, 1e-12) == pytest.approx(
+        d * np.sqrt(6 * 2) / 8, rel=1e-8
+    )
+    odd_out = torch.tensor([True, False, True, False, True])
+    assert np.isnan(greedy_step_noise(ctrl, [(None, None, odd_out)], H, b, 1e-12))
 
 
 def test_an_episode_that_left_the_tracking_regime_is_left_out_of_the_solve():
