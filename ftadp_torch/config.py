@@ -323,6 +323,23 @@ def validate(
     _num("trainer.improve_tol", tol, 0)
     if tol > 0 and iters == 1:
         raise ConfigError("trainer.improve_tol", tol, "needs trainer.improve_iterations > 1")
+    shrink = t.get("improve_shrink", False)
+    if not isinstance(shrink, bool):
+        raise ConfigError("trainer.improve_shrink", shrink, "must be true or false")
+    if shrink:
+        if by != "off_policy" or not k or not t.get("improve_shared", False) or t.batch_size < 2:
+            raise ConfigError(
+                "trainer.improve_shrink",
+                shrink,
+                "needs trainer.improve_by=off_policy, trainer.improve_every > 0, "
+                "trainer.improve_shared and trainer.batch_size >= 2 (two halves to compare)",
+            )
+        if search is not None or iters > 1:
+            raise ConfigError(
+                "trainer.improve_shrink",
+                shrink,
+                "is not with trainer.improve_search or trainer.improve_iterations > 1",
+            )
     if k and by == "critic" and cfg.get("actor_basis") is not None:
         raise ConfigError(
             "trainer.improve_every",

@@ -115,6 +115,7 @@ def next_episode(
     data: list | None = None,
     left_out: list | None = None,
     search: LineSearch | None = None,
+    steps: list | None = None,
 ) -> bool:
     """Start the next episode of ``trainer.episodes``: the run from its initial states
     again (:meth:`FusedLoop.restart <ftadp_torch.fused.FusedLoop.restart>`: the same
@@ -131,8 +132,9 @@ def next_episode(
     ended appended here, emptied by the improvement but for the last
     ``trainer.episode_memory``; ``left_out``: the number of its
     robots left out of the improvement appended, :func:`record_episode`; ``search``:
-    the step taken by :class:`LineSearch`, ``trainer.improve_search``); returns whether
-    it did."""
+    the step taken by :class:`LineSearch`, ``trainer.improve_search``; ``steps``: the
+    fraction of each step taken with ``trainer.improve_shrink`` appended); returns
+    whether it did."""
     from .build import initial_states
 
     sim, ctrl, t = run.sim, run.controller, cfg.trainer
@@ -143,7 +145,7 @@ def next_episode(
         if left_out is not None:
             left_out.append(n_out)
     if improved and data is not None:
-        greedy = improve_from_data(cfg, ctrl, data, actor=search is None)
+        greedy = improve_from_data(cfg, ctrl, data, actor=search is None, steps=steps)
         if search is not None:
             search.take(ctrl, greedy[0])
     elif improved and search is not None:
@@ -196,6 +198,7 @@ def improve_from_data(
     actor: bool = True,
     final: bool = False,
     equations: tuple[Tensor, Tensor] | None = None,
+    steps: list | None = None,
 ) -> Tensor:
     """:func:`~ftadp_torch.off_policy.improve_off_policy` from the episodes ``data``
     (windows every ``controller.replay.every`` steps, Tikhonov at
@@ -213,9 +216,12 @@ def improve_from_data(
     the ``l_c + l_a`` directions the windows excite.  Returns the greedy policy's weights
     ``[B, l_a]`` (:func:`~ftadp_torch.off_policy.improve_off_policy`; the actor moves
     ``trainer.improve_step`` of the way to them, :func:`damped`).  ``equations``: the
-    normal equations of ``data`` where the caller has formed them (one step only)."""
+    normal equations of ``data`` where the caller has formed them (one step only).
+    ``trainer.improve_shrink`` (an improvement, shared): the actor's step shrunk by its
+    standard error (:func:`~ftadp_torch.off_policy.improve_shrunk`), the fraction taken
+    logged and appended to ``steps``."""
     from .metrics import relative_gap
-    from .off_policy import improve_off_policy
+    from .off_policy import improve_off_policy, improve_shrunk
 
     c = cfg.controller.replay
     shared = bool(cfg.trainer.get("improve_shared", False))
@@ -224,8 +230,22 @@ def improve_from_data(
     tol = float(cfg.trainer.get("improve_tol", 0.0))
     if equations is not None and iters > 1:
         raise ValueError("the normal equations of one data set hold for one step only")
+    shrink = bool(cfg.trainer.get("improve_shrink", False)) and actor and not final
     for i in range(iters):
         w_a = ctrl.actor.weight.detach().clone()
+        if shrink:  # (one step, shared: the config's checks)
+            rank, greedy, fraction, move, noise = improve_shrunk(
+                ctrl, data, int(c.every), float(c.rcond), step
+            )
+            log.info(
+                "off-policy step shrunk to %.4g of the way: move %.4g, its standard error %.4g",
+                fraction,
+                move,
+                noise,
+            )
+            if steps is not None:
+                steps.append(fraction)
+            continue
         rank, greedy = improve_off_policy(
             ctrl, data, int(c.every), float(c.rcond), actor, shared, step, equations
         )

@@ -193,6 +193,41 @@ def greedy_step_noise(ctrl, data: list, H: Tensor, b: Tensor, rcond: float) -> f
         return float(d) * math.sqrt(n[0] * n[1]) / (n[0] + n[1])
 
 
+def shrinkage(move: float, noise: float) -> float:
+    r"""The fraction of the greedy step taken with ``trainer.improve_shrink``:
+    ``max(0, 1 - (s / m)^2)`` for the step's move ``m = |w_a' - w_a| / |w_a|`` and its
+    standard error ``s`` (:func:`greedy_step_noise`), the positive-part James-Stein
+    estimator of the step (James and Stein 1961; Baranchik 1964) in its form with the
+    total variance ``(s |w_a|)^2``, shrunk towards the current policy: a step several
+    times its error is taken nearly whole, one within its error not at all.  Beyond the
+    paper, as a guard of approximate policy iteration against the evaluation's error.
+    ``1`` where ``s`` is not known (``NaN``: a half kept no episode), ``0`` where there is
+    no step (``m = 0`` or not finite)."""
+    if not math.isfinite(move) or move <= 0:
+        return 0.0
+    if math.isnan(noise):
+        return 1.0
+    return max(0.0, 1.0 - (noise / move) ** 2)
+
+
+def improve_shrunk(ctrl, data: list, every: int, rcond: float, step: float = 1.0):
+    r""":func:`improve_off_policy` shared over the batch with the actor's step shrunk by
+    its standard error (``trainer.improve_shrink``): the normal equations formed once,
+    :func:`greedy_step_noise` from them before the solve, the critic and the greedy
+    policy ``w_a'`` solved, and the actor moved :func:`shrinkage` times ``step`` of the
+    way to ``w_a'``.  Returns ``(rank [B], w_a' [B, l_a], fraction, move, noise)``."""
+    H, b = normal_equations(ctrl, data, every)
+    noise = greedy_step_noise(ctrl, data, H, b, rcond)
+    w_a = ctrl.actor.weight.detach().clone()
+    rank, greedy = improve_off_policy(ctrl, data, every, rcond, False, True, step, (H, b))
+    move = float(torch.linalg.vector_norm(greedy[0] - w_a[0]) / torch.linalg.vector_norm(w_a[0]))
+    fraction = shrinkage(move, noise)
+    if fraction > 0:  # (no robot kept: greedy NaN, move NaN, the weights stay)
+        with torch.no_grad():
+            ctrl.actor.weight.copy_(damped(w_a, greedy, fraction * step))
+    return rank, greedy, fraction, move, noise
+
+
 def improve_off_policy(
     ctrl,
     data: list,

@@ -28,6 +28,7 @@ ONE_POLICY = {
     "episode_memory": 0,
     "improve_iterations": 1,
     "improve_tol": 0.0,
+    "improve_shrink": False,
     "reference_spread": 0.0,
 }
 
@@ -196,6 +197,7 @@ class TrainerConfig:
     episode_memory: int = 0  # off_policy: earlier policies' episodes kept for the next solves
     improve_iterations: int = 1  # off_policy: policy-iteration steps per improvement, one data set
     improve_tol: float = 0.0  # those steps stop after the first whose move is below this; 0 = all
+    improve_shrink: bool = False  # off_policy, shared: each step shrunk by its standard error
     reference_spread: float = 0.0  # s: robot b tracks x_d(t + b/B * spread); 0 = one reference
     num_threads: int | None = None  # torch intra-op threads; None = 1 below 256 robots
     backend: str = "auto"  # auto | eager | fused | compiled (see ftadp_torch.fused)

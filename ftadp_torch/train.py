@@ -153,6 +153,7 @@ def _train(cfg: DictConfig) -> dict:
     left_out: list[int] = []  # per episode: the robots left out of the improvement
     fractions = t_cfg.get("improve_search")
     search = LineSearch(cfg, run.x0[0].tolist(), fractions) if fractions is not None else None
+    shrunk = [] if t_cfg.get("improve_shrink", False) else None  # each step's fraction taken
     if episodes > 1 and fused is None:
         from .fused import FusedLoop
 
@@ -198,7 +199,18 @@ def _train(cfg: DictConfig) -> dict:
                 last = episode == episodes - 1
                 explore = not last
                 if next_episode(
-                    cfg, run, fused, rec, acc, max_u, explore, episode, data, left_out, search
+                    cfg,
+                    run,
+                    fused,
+                    rec,
+                    acc,
+                    max_u,
+                    explore,
+                    episode,
+                    data,
+                    left_out,
+                    search,
+                    shrunk,
                 ):
                     policies.append(ctrl.actor.weight[0].detach().clone())
             step = start if episode == 0 else 0
@@ -289,6 +301,8 @@ def _train(cfg: DictConfig) -> dict:
         metrics.update(policy_moves(policies))
         if search is not None:  # the fraction of each improvement's step taken
             metrics["policy_step"] = search.steps
+        elif shrunk is not None:
+            metrics["policy_step"] = shrunk
         save_npz(run_dir / "policies.npz", actor=torch.stack(policies).double().cpu().numpy())
     if status in ("ok", "partially_diverged"):
         metrics.update(value_check(cfg, ctrl, build, fused, rec))

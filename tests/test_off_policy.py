@@ -92,8 +92,8 @@ def _lqr10():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("shared", [False, True])
-def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
+@pytest.mark.parametrize("shared, shrink", [(False, False), (True, False), (True, True)])
+def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared, shrink):
     """lqr_check's plant, both laws off: from the LQR of 10 Q1 (``K0``), one episode of
     20 s with the experiment's probing, then one off-policy improvement, one more
     episode with the improved policy and, at the end, the critic solved for it alone.
@@ -105,11 +105,15 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
     the continuous ones to the trapezoid's second order in dt (0.01 s, windows of 0.5 s)
     and U(u) is ``u'Ru`` to ``(u / eps)^2 / 6 < 1e-4`` (eps = 100, |u| < 2.5): 1e-3.
     ``shared`` (``trainer.improve_shared``): two robots from other starts, their windows
-    in one solve: the same step, and the same weights for both, to the last bit."""
+    in one solve: the same step, and the same weights for both, to the last bit.
+    ``shrink`` (``trainer.improve_shrink``): the step's standard error is the split
+    halves' (below), so the step is taken whole but for ``(s / m)^2``, under 1e-6 of it:
+    Kleinman's step all the same."""
     batch = ("trainer.batch_size=2", "trainer.x0_spread=0.5") if shared else ()
     m = _kleinman_run(
-        tmp_path, "op", "trainer.episodes=2", f"trainer.improve_shared={shared}", *batch
-    )
+        tmp_path, "op", "trainer.episodes=2", f"trainer.improve_shared={shared}",
+        f"trainer.improve_shrink={shrink}", *batch,
+    )  # fmt: skip
     assert m["status"] == "ok", m["status"]
     assert m["episode_left_out"] == [0, 0]  # both episodes in the solves (the guard's 10)
     if shared:
@@ -144,6 +148,10 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared):
     # and the standard error (half of it, relative to |w_K1|) within 1e-3 |w_K2| / |w_K1|
     bound = 1e-3 * np.linalg.norm(w2) / np.linalg.norm(w1)
     assert 0 <= m["greedy_gap_noise"] < bound, (m["greedy_gap_noise"], bound)
+    if shrink:  # the fraction taken: 1 - (s / m)^2, s < 1e-3 m / 0.05 at the move above
+        assert len(m["policy_step"]) == 1 and 1 - 1e-6 < m["policy_step"][0] <= 1
+    else:
+        assert "policy_step" not in m
 
 
 @pytest.mark.slow
@@ -468,6 +476,61 @@ def test_the_greedy_steps_noise_is_the_distance_of_the_split_halves():
     )
     odd_out = torch.tensor([True, False, True, False, True])
     assert np.isnan(greedy_step_noise(ctrl, [(None, None, odd_out)], H, b, 1e-12))
+
+
+def test_the_shrinkage_is_the_positive_part_james_stein_factor():
+    """:func:`~ftadp_torch.off_policy.shrinkage`: ``max(0, 1 - (s / m)^2)``; the whole
+    step where ``s`` is not known, none where there is no step."""
+    from ftadp_torch.off_policy import shrinkage
+
+    assert shrinkage(0.1, 0.05) == pytest.approx(0.75, rel=1e-15)
+    assert shrinkage(0.08, 0.031) == pytest.approx(1 - (0.031 / 0.08) ** 2, rel=1e-15)
+    assert shrinkage(0.1, 0.1) == 0.0 and shrinkage(0.754, 0.951) == 0.0
+    assert shrinkage(0.1, float("nan")) == 1.0
+    assert shrinkage(0.0, 0.1) == 0.0 and shrinkage(float("nan"), 0.1) == 0.0
+
+
+def test_a_shrunk_step_moves_the_actor_that_fraction_of_the_greedy_step(caplog):
+    """``trainer.improve_shrink`` on one episode of the robot (four robots, 1 s, the
+    shared experiment's probing, so that the halves disagree): the critic is the full
+    step's (the same solve, to the last bit), and the actor moves ``f = 1 - (s / m)^2``
+    of the way to the greedy policy, ``m`` the full step's move and ``s``
+    :func:`~ftadp_torch.off_policy.greedy_step_noise` of the same equations, each
+    computed here from a second recording of the same run (deterministic); ``f``, in
+    (0, 1) here, is appended to ``steps`` and logged."""
+    import logging
+
+    from ftadp_torch.episodes import improve_from_data, record_episode
+    from ftadp_torch.off_policy import greedy_step_noise, improve_off_policy, normal_equations
+
+    cfg = _config(
+        "experiment=policy_iteration_shared", "trainer.t_final=1", "trainer.batch_size=4",
+        "trainer.episodes=2", "trainer.improve_shrink=true",
+    )  # fmt: skip
+    runs = [_record(cfg) for _ in range(2)]
+    (a, rec_a, _), (b, rec_b, _) = runs
+    data_a, data_b = [], []
+    record_episode(a.controller, rec_a, data_a, 10.0)
+    record_episode(b.controller, rec_b, data_b, 10.0)
+    ctrl = b.controller
+    w_a = ctrl.actor.weight.detach().clone()
+    H, bb = normal_equations(ctrl, data_b, int(cfg.controller.replay.every))
+    s = greedy_step_noise(ctrl, data_b, H, bb, float(cfg.controller.replay.rcond))
+    improve_off_policy(ctrl, data_b, int(cfg.controller.replay.every),
+                       float(cfg.controller.replay.rcond), shared=True)  # fmt: skip
+    g = ctrl.actor.weight.detach().clone()
+    m = float(torch.linalg.vector_norm(g[0] - w_a[0]) / torch.linalg.vector_norm(w_a[0]))
+    f = 1 - (s / m) ** 2
+    assert 0 < f < 1, (s, m)
+    steps = []
+    with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
+        improve_from_data(cfg, a.controller, data_a, steps=steps)
+    assert steps == [pytest.approx(f, rel=1e-12)]
+    assert torch.equal(a.controller.critic.weight, ctrl.critic.weight)
+    torch.testing.assert_close(
+        a.controller.actor.weight, w_a + f * (g - w_a), rtol=1e-12, atol=1e-12
+    )
+    assert "off-policy step shrunk to" in caplog.text
 
 
 def test_an_episode_that_left_the_tracking_regime_is_left_out_of_the_solve():

@@ -236,6 +236,21 @@ def test_slurm_launcher_config_composes():
             "trainer.record_every=1 trainer.improve_iterations=2 trainer.improve_tol=-1",
             "trainer.improve_tol",  # >= 0
         ),
+        (
+            "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2 "
+            "trainer.record_every=1 trainer.improve_shrink=1",
+            "trainer.improve_shrink",  # true or false
+        ),
+        (
+            "trainer.improve_by=off_policy trainer.improve_every=1 trainer.episodes=2 "
+            "trainer.record_every=1 trainer.improve_shrink=true",
+            "trainer.improve_shrink",  # one robot: no halves
+        ),
+        (
+            "experiment=policy_iteration_shared trainer.improve_shrink=true "
+            "trainer.improve_search=[1.0]",
+            "trainer.improve_shrink",  # not with the line search
+        ),
         ("trainer.reference_spread=-1.0", "trainer.reference_spread"),  # >= 0
         ("trainer.reference_spread=10.0", "trainer.reference_spread"),  # one robot
         (
