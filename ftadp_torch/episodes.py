@@ -228,9 +228,12 @@ def improve_from_data(
     step = float(cfg.trainer.get("improve_step", 1.0))
     iters = int(cfg.trainer.get("improve_iterations", 1)) if actor and not final else 1
     tol = float(cfg.trainer.get("improve_tol", 0.0))
-    if equations is not None and iters > 1:
-        raise ValueError("the normal equations of one data set hold for one step only")
     shrink = bool(cfg.trainer.get("improve_shrink", False)) and actor and not final
+    if equations is not None and (iters > 1 or shrink):
+        raise ValueError(
+            "the normal equations of one data set hold for one step only, and the shrunk "
+            "step forms its own"
+        )
     for i in range(iters):
         w_a = ctrl.actor.weight.detach().clone()
         if shrink:  # (one step, shared: the config's checks)

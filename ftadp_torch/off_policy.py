@@ -63,6 +63,7 @@ from torch import Tensor
 
 from .control import sig
 from .episodes import damped
+from .metrics import relative_gap
 from .optim import tikhonov
 from .replay import point_terms, window_sums
 from .samples import Recorder
@@ -175,7 +176,8 @@ def greedy_step_noise(ctrl, data: list, H: Tensor, b: Tensor, rcond: float) -> f
     step the data resolve, not noise.  ``NaN`` where a half keeps no episode.  Interleaved
     halves, so that a batch spread over the reference (``trainer.reference_spread``)
     gives both halves the whole spread.  Call it before the solve changes the
-    weights."""
+    weights.  Beyond the paper, which has no such solve: a measure of the off-policy
+    step's evaluation error (split-half resampling), no equation of its own."""
     keep = torch.stack([k for *_, k in data])  # [E, B]
     lc = ctrl.critic.n_features
     with torch.no_grad():
@@ -220,7 +222,7 @@ def improve_shrunk(ctrl, data: list, every: int, rcond: float, step: float = 1.0
     noise = greedy_step_noise(ctrl, data, H, b, rcond)
     w_a = ctrl.actor.weight.detach().clone()
     rank, greedy = improve_off_policy(ctrl, data, every, rcond, False, True, step, (H, b))
-    move = float(torch.linalg.vector_norm(greedy[0] - w_a[0]) / torch.linalg.vector_norm(w_a[0]))
+    move = float(relative_gap(greedy[:1], w_a[:1]))  # greedy_gap's measure, robot 0's
     fraction = shrinkage(move, noise)
     if fraction > 0:  # (no robot kept: greedy NaN, move NaN, the weights stay)
         with torch.no_grad():
