@@ -145,13 +145,13 @@ def test_the_trainer_runs_a_baseline_on_its_fused_loop(tmp_path):
     """``trainer.backend=fused`` runs a baseline on :class:`BaselineLoop` with the metrics
     of the eager loop (the same numbers: the same law and plant, to rounding); ``auto``
     keeps a short baseline run on the generic step (eagerly the faster)."""
-    from test_train import ftadp_train, read_metrics
+    from test_train import read_metrics, train_here
 
     common = ["controller=lqr", "experiment=paper", "trainer.t_final=0.5", "logger=none"]
     common += ["trainer.figures=false", "cost={Q: 10.0, R: 1.0, chi: 0.1}"]
     out = {}
     for backend in ("eager", "fused", "auto"):
-        ftadp_train(tmp_path / backend, f"trainer.backend={backend}", *common)
+        train_here(tmp_path / backend, f"trainer.backend={backend}", *common)
         out[backend] = read_metrics(tmp_path / backend)
     assert [out[b]["backend"] for b in ("eager", "fused", "auto")] == ["eager", "fused", "eager"]
     for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u", "cost"):

@@ -11,7 +11,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from scipy.linalg import expm, solve_continuous_are
-from test_train import CONF, ftadp_train, read_metrics
+from test_train import CONF, ftadp_train, read_metrics, train_here
 
 from ftadp_torch.baselines import LQRController, PIController, linearize
 from ftadp_torch.build import build
@@ -266,7 +266,7 @@ BASELINES = ["pi", "lqr", "undelayed", "asymptotic", "asymptotic_l1zero"]
 def test_baseline_through_ftadp_train(tmp_path, name):
     run = tmp_path / name
     tb = ["logger.histograms_every=100"] if name == "pi" else ["logger=none"]
-    ftadp_train(run, f"controller={name}", "trainer.t_final=0.2", "trainer.batch_size=2", *tb)
+    train_here(run, f"controller={name}", "trainer.t_final=0.2", "trainer.batch_size=2", *tb)
     m = read_metrics(run)
     # under the paper's Q1 = I the LQR-like gain of asymptotic_l1zero (no finite-time term)
     # lets the error grow from 1.30 to 1.34 in 0.2 s: a bounded run that does not track
@@ -292,16 +292,28 @@ def test_baseline_through_ftadp_train(tmp_path, name):
         assert ctrl.delay_estimate == 0.0 and ctrl.critic.inputs == ("z",)
 
 
-@pytest.mark.parametrize(
-    "override,key",
-    [
-        ("controller.kp=-1", "controller.kp"),
-        ("controller.ki=[1,2,3]", "controller.ki"),
-        ("+controller.b=0.7", "controller.b"),
-        ("controller.eps=0", "controller.eps"),
-    ],
-)
+BAD_BASELINE_VALUES = [
+    ("controller.kp=-1", "controller.kp"),
+    ("controller.ki=[1,2,3]", "controller.ki"),
+    ("+controller.b=0.7", "controller.b"),
+    ("controller.eps=0", "controller.eps"),
+]
+
+
+@pytest.mark.parametrize("override,key", BAD_BASELINE_VALUES)
+def test_bad_baseline_value_is_a_one_line_config_error(tmp_path, override, key):
+    """What ``ftadp-train`` runs stops a baseline's bad value with a one-line
+    :class:`ConfigError` naming the key, before the run writes anything."""
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")) as err:
+        train_here(tmp_path / "r", "controller=pi", override)
+    assert "\n" not in str(err.value)
+    assert not (tmp_path / "r" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("override,key", BAD_BASELINE_VALUES[:1])
 def test_bad_baseline_value_is_one_line_exit_2(tmp_path, override, key):
+    """The command line turns that error into its one line and exit 2 (one case: the
+    others are the same path, :func:`test_bad_baseline_value_is_a_one_line_config_error`)."""
     proc = ftadp_train(tmp_path / "r", "controller=pi", override, check=False)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()

@@ -70,10 +70,10 @@ def test_the_search_starts_at_the_run_cost(tmp_path):
     """The first candidate is the initial weights: its cost is the run's ``cost`` with
     learning off, to rounding (the same loop and accumulator), and the command writes
     ``class_optimum.json``."""
-    from test_train import ftadp_train
+    from test_train import train_here
 
     run = tmp_path / "run"
-    ftadp_train(run, *LINEAR, "learning=false")
+    train_here(run, *LINEAR, "learning=false")
     want = json.loads((run / "metrics.json").read_text())["cost"]
     out = tmp_path / "co"
     main = "from ftadp_torch.cli import class_optimum_main; class_optimum_main()"
@@ -88,7 +88,7 @@ def test_the_search_starts_at_the_run_cost(tmp_path):
     assert len(got["history"]) == 2 and len(got["weights"]) == 3
     # the same search after a run (trainer.class_optimum.enabled): its cost and the gap
     again = tmp_path / "again"
-    ftadp_train(again, *LINEAR, "learning=false", "trainer.class_optimum.enabled=true",
+    train_here(again, *LINEAR, "learning=false", "trainer.class_optimum.enabled=true",
                 *(f"trainer.class_optimum.{s}" for s in sizes))  # fmt: skip
     m = json.loads((again / "metrics.json").read_text())
     assert m["class_optimum"] == got["class_optimum"]

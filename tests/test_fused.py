@@ -516,14 +516,14 @@ def test_supports_names_what_it_cannot_run():
 
 @pytest.mark.compiler
 def test_trainer_backends_agree_and_report(tmp_path):
-    from test_train import ftadp_train, read_metrics
+    """The eager loop and ``trainer.backend=auto`` (the fused loop here) give the same run;
+    a run the fused loop cannot take falls back under ``auto`` (an explicit request is
+    refused: :func:`test_train.test_bad_value_is_a_one_line_config_error`)."""
+    from test_train import train_here
 
     common = ["trainer.t_final=0.1", "trainer.batch_size=2", "logger=none"]
     common += ["trainer.figures=false", "trainer.x0_spread=0.1"]
-    out = {}
-    for backend in ("eager", "auto"):
-        ftadp_train(tmp_path / backend, f"trainer.backend={backend}", *common)
-        out[backend] = read_metrics(tmp_path / backend)
+    out = {b: train_here(tmp_path / b, f"trainer.backend={b}", *common) for b in ("eager", "auto")}
     assert out["eager"]["backend"] == "eager" and out["auto"]["backend"] == "fused"
     assert out["eager"]["shards"] == out["auto"]["shards"] == 1
     for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u", "cost"):
@@ -534,20 +534,8 @@ def test_trainer_backends_agree_and_report(tmp_path):
         rtol=1e-12,
         atol=1e-12,
     )
-    # a run the fused loop cannot take: auto falls back, an explicit request is refused
-    ftadp_train(tmp_path / "probe", "controller.replay.size=5", *common)
-    assert read_metrics(tmp_path / "probe")["backend"] == "eager"
-    for bad, key in (
-        (["trainer.backend=fused", "controller.replay.size=5"], "trainer.backend"),
-        (["trainer.backend=compiled", "trainer.compile_chunk=3"], "trainer.compile_chunk"),
-        (["trainer.backend=jit"], "trainer.backend"),
-        (["trainer.shards=0"], "trainer.shards"),
-        (["trainer.shards=2"], "trainer.shards"),  # not the compiled loop
-        (["trainer.backend=compiled", "trainer.shards=3"], "trainer.shards"),  # 3 of 2 robots
-    ):
-        proc = ftadp_train(tmp_path / "bad", *bad, *common, check=False)
-        lines = proc.stderr.strip().splitlines()
-        assert proc.returncode == 2 and len(lines) == 1 and key in lines[0], proc.stderr
+    # a run the fused loop cannot take: auto falls back
+    assert train_here(tmp_path / "probe", "controller.replay.size=5", *common)["backend"] == "eager"
 
 
 @pytest.mark.compiler

@@ -126,10 +126,10 @@ def test_value_error_is_small_where_the_value_is_known(tmp_path):
     of the cost, both O(dt): at dt = 5 ms about dt/2 * r(0)/V(0) ~ 0.3 %, so 1 % (the
     figure asked of the check) holds with room, and a wrong kappa, discount or tail
     would be off by far more."""
-    from test_train import ftadp_train, read_metrics
+    from test_train import read_metrics, train_here
 
     run = tmp_path / "v"
-    ftadp_train(
+    train_here(
         run, "experiment=lqr_check", "controller.critic_init.q_scale=1",
         "controller.actor_init.q_scale=1", "learning=false", "controller.probing.amplitude=0",
         "trainer.dt=0.005", "trainer.t_final=0.5", "trainer.value_check.horizon=20",
@@ -413,17 +413,19 @@ def test_policy_iteration_reaches_the_riccati_value(tmp_path):
     critic law (65) evaluates the policy, and the next starts from its greedy policy.
     From the LQR of 10 Q1 this is Kleinman's iteration, whose values are 69 %, 9.6 %,
     0.24 % and 2e-6 off the Riccati solution (matrix norms), so after three
-    improvements the critic ends within the 2 % of kappa * CARE of the LQR check; the
-    same episodes without improvement leave it at the initial policy's value, far off,
-    and the actor where it started.  ``policy_cost``, each policy run alone from x0 =
-    [1, 0] (not [1, -1], at which every policy of this sequence has the value 1), falls
-    with Kleinman's ``x0' P_k x0``: 1.960, 1.490, 1.416, 1.414."""
+    improvements the critic ends within the 2 % of kappa * CARE of the LQR check; an
+    episode of the same length without improvement (the first episode of the iteration,
+    which the later ones without improvement would repeat) leaves it at the initial
+    policy's value, far off, and the actor where it started.  ``policy_cost``, each
+    policy run alone from x0 = [1, 0] (not [1, -1], at which every policy of this
+    sequence has the value 1), falls with Kleinman's ``x0' P_k x0``: 1.960, 1.490,
+    1.416, 1.414."""
     from scipy.linalg import solve_continuous_lyapunov
 
     args = ("controller.learn_actor=false", "controller.replay.size=0",
-            "trainer.episodes=4", "trainer.t_final=40", "trainer.x0=[1.0,0.0]")  # fmt: skip
-    pi = _lqr_run(tmp_path, "pi", *args, "trainer.improve_every=1")
-    fixed = _lqr_run(tmp_path, "fixed", *args)
+            "trainer.t_final=40", "trainer.x0=[1.0,0.0]")  # fmt: skip
+    pi = _lqr_run(tmp_path, "pi", *args, "trainer.episodes=4", "trainer.improve_every=1")
+    fixed = _lqr_run(tmp_path, "fixed", *args, "trainer.episodes=1")
     assert pi["status"] == fixed["status"] == "ok"
     assert pi["optimum"]["critic_rel_error"][0] < 0.02, pi["optimum"]
     assert fixed["optimum"]["critic_rel_error"][0] > 0.5, fixed["optimum"]

@@ -590,10 +590,10 @@ def test_a_run_leaves_out_the_episodes_that_left_the_tracking_regime(tmp_path):
     left out has no greedy gap and the run's is the mean of the others'.  The value
     check and the policy costs run their frozen configs with the guard reset (a config
     error otherwise)."""
-    from test_train import ftadp_train, read_metrics, tb_scalars
+    from test_train import read_metrics, tb_scalars, train_here
 
     run = tmp_path / "guard"
-    ftadp_train(
+    train_here(
         run, "experiment=lqr_check", "learning=false", "controller.replay.size=0",
         "trainer.episodes=2", "trainer.improve_every=1", "trainer.improve_by=off_policy",
         "trainer.record_every=1", "trainer.t_final=5", "trainer.x0=[0.0,0.0]",

@@ -40,6 +40,23 @@ def ftadp_train(run_dir: Path, *overrides: str, check: bool = True, **kw):
     return proc
 
 
+def train_here(run_dir: Path, *overrides: str) -> dict:
+    """What :func:`ftadp_train` runs, in this process (no interpreter start, no imports:
+    for the tests of what a run does, not of the command line): the config composed with
+    the same defaults, :func:`~ftadp_torch.train.train` writing into ``run_dir``; returns
+    the metrics.  A bad value raises its :class:`~ftadp_torch.config.ConfigError`."""
+    from ftadp_torch.train import train
+
+    extra = [] if any("value_check" in o for o in overrides) else ["trainer.value_check.samples=0"]
+    if not any(o.startswith("experiment=") for o in overrides):
+        extra.append(PAPER)
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        over = [*extra, "trainer.progress=false", *overrides, f"+run_dir={run_dir}"]
+        cfg = compose("config", over)
+    train(cfg)
+    return read_metrics(run_dir)
+
+
 def read_metrics(run_dir: Path) -> dict:
     return json.loads((run_dir / "metrics.json").read_text())
 
@@ -279,6 +296,13 @@ def test_slurm_launcher_config_composes():
         ("trainer.class_optimum.elite=128", "trainer.class_optimum.elite"),
         ("trainer.class_optimum.population=1", "trainer.class_optimum.population"),
         ("trainer.class_optimum.generations=2.5", "trainer.class_optimum.generations"),
+        # the loops (on two robots, as trainer.shards needs)
+        ("trainer.backend=fused controller.replay.size=5 trainer.batch_size=2", "trainer.backend"),
+        ("trainer.backend=compiled trainer.compile_chunk=3", "trainer.compile_chunk"),
+        ("trainer.backend=jit", "trainer.backend"),
+        ("trainer.shards=0 trainer.batch_size=2", "trainer.shards"),
+        ("trainer.shards=2 trainer.batch_size=2", "trainer.shards"),  # not the compiled loop
+        ("trainer.backend=compiled trainer.shards=3 trainer.batch_size=2", "trainer.shards"),
     ],
 )
 def test_bad_value_is_a_one_line_config_error(tmp_path, override, key):
@@ -323,7 +347,7 @@ def test_finite_time_beats_asymptotic(tmp_path):
     out = {}
     for b in ("0.75", "1.0"):
         run = tmp_path / f"b{b}"
-        ftadp_train(
+        train_here(
             run, f"controller.b={b}", "trainer.t_final=3.0", "logger=none", "trainer.figures=false"
         )
         out[b] = read_metrics(run)
@@ -526,7 +550,7 @@ def test_one_robot_of_two_blows_up_at_the_default_threshold(tmp_path):
     ln((1e6 - 0.2)/(x0 - 0.2))/5, and the guard sees it at the next check (every 0.1 s).
     An interrupted and resumed run that crosses it keeps all of this, bit for bit."""
     full = tmp_path / "full"
-    ftadp_train(full, *ONE_OF_TWO)
+    train_here(full, *ONE_OF_TWO)
     m = read_metrics(full)
     assert m["status"] == "partially_diverged" and m["n_diverged"] == 1
     x0 = float(np.load(full / "trajectory.npz")["x"][0, 0, 0])
@@ -539,7 +563,7 @@ def test_one_robot_of_two_blows_up_at_the_default_threshold(tmp_path):
     for key in ("rms_error_tail", "max_error_tail", "control_energy", "max_abs_u"):
         assert m[key] == per[key][1], key  # the mean of the one robot left
     # the fused loop (auto) sees the same divergence in the same bracket
-    ftadp_train(tmp_path / "fused", *ONE_OF_TWO, "trainer.backend=auto")
+    train_here(tmp_path / "fused", *ONE_OF_TWO, "trainer.backend=auto")
     f = read_metrics(tmp_path / "fused")
     assert f["backend"] == "fused" and f["status"] == "partially_diverged"
     t_f = f["per_robot"]["diverged_at"][0]
@@ -827,7 +851,7 @@ def test_a_float32_run_keeps_u_below_eps_and_follows_the_float64_run(tmp_path):
     in the cost, 7.6e-6 in the critic's weights)."""
     runs = {}
     for dtype in ("float32", "float64"):
-        ftadp_train(tmp_path / dtype, f"trainer.dtype={dtype}", "trainer.t_final=1.0",
+        train_here(tmp_path / dtype, f"trainer.dtype={dtype}", "trainer.t_final=1.0",
                     "trainer.batch_size=2", "trainer.x0_spread=0.2", "logger=none",
                     "trainer.figures=false")  # fmt: skip
         runs[dtype] = read_metrics(tmp_path / dtype)
@@ -898,13 +922,13 @@ def test_episodes_restart_the_run_and_carry_the_weights(tmp_path):
     metrics.json and TensorBoard (``episode/cost``); the outputs are the last episode's.
     What cannot run episodes says so before the run: a loop the fused step refuses, a
     resume, periodic checkpoints."""
+    from ftadp_torch.config import ConfigError
     from ftadp_torch.fused import FusedLoop
 
     short = ["trainer.t_final=0.3", "trainer.backend=fused", "trainer.figures=false"]
-    ftadp_train(tmp_path / "one", *short)
-    ftadp_train(tmp_path / "three", *short, "trainer.episodes=3")
-    ftadp_train(tmp_path / "off", *short, "trainer.episodes=3", "learning=false")
-    one, three, off = (read_metrics(tmp_path / d) for d in ("one", "three", "off"))
+    one = train_here(tmp_path / "one", *short)
+    three = train_here(tmp_path / "three", *short, "trainer.episodes=3")
+    off = train_here(tmp_path / "off", *short, "trainer.episodes=3", "learning=false")
     curve = three["episode_cost"]
     assert len(curve) == 3 and curve[0] == one["cost"] and curve[2] == three["cost"]
     assert curve[1] != curve[0]
@@ -933,8 +957,8 @@ def test_episodes_restart_the_run_and_carry_the_weights(tmp_path):
         (["trainer.checkpoint_every=100"], "trainer.episodes"),
         ([f"trainer.resume={tmp_path / 'one'}"], "trainer.episodes"),
     ):
-        proc = ftadp_train(tmp_path / "bad", *short, "trainer.episodes=2", *extra, check=False)
-        assert proc.returncode == 2 and key in proc.stderr and "Traceback" not in proc.stderr
+        with pytest.raises(ConfigError, match=key):
+            train_here(tmp_path / "bad", *short, "trainer.episodes=2", *extra)
 
 
 def test_policy_iterations_curves_are_in_tensorboard(tmp_path):
@@ -943,7 +967,7 @@ def test_policy_iterations_curves_are_in_tensorboard(tmp_path):
     improvement's move (``policy/move``, steps 1-2) in TensorBoard, as in metrics.json;
     the moves are not zero (the critic learned between the improvements); each policy's
     weights in ``policies.npz``."""
-    ftadp_train(
+    train_here(
         tmp_path / "pi", "experiment=lqr_check", "trainer.episodes=3", "trainer.improve_every=1",
         "trainer.t_final=2", "controller.learn_actor=false", "controller.replay.size=0",
         "trainer.figures=false",
@@ -969,13 +993,15 @@ def test_a_diverged_policy_iteration_keeps_its_policies(tmp_path):
     """A policy-iteration run that diverges (a divergence threshold below the start's
     |x0| = 1.41) still writes ``policies.npz``: the policies it had, here the initial
     one (the actor's LQR weights, as in metrics.json), and no moves."""
-    proc = ftadp_train(
-        tmp_path / "dv", "experiment=lqr_check", "trainer.episodes=3", "trainer.improve_every=1",
-        "trainer.t_final=2", "controller.learn_actor=false", "controller.replay.size=0",
-        "trainer.divergence_threshold=0.5", "trainer.figures=false", check=False,
-    )  # fmt: skip
+    with pytest.raises(SystemExit) as stop:  # (what ftadp-train exits with: 3)
+        train_here(
+            tmp_path / "dv", "experiment=lqr_check", "trainer.episodes=3",
+            "trainer.improve_every=1", "trainer.t_final=2", "controller.learn_actor=false",
+            "controller.replay.size=0", "trainer.divergence_threshold=0.5",
+            "trainer.figures=false",
+        )  # fmt: skip
     m = read_metrics(tmp_path / "dv")
-    assert m["status"] == "diverged", (m["status"], proc.stderr)
+    assert m["status"] == "diverged" and stop.value.code == 3, (m["status"], stop.value.code)
     w = np.load(tmp_path / "dv" / "policies.npz")["actor"]
     assert w.shape == (1, len(m["actor_weights"][0])) and list(w[0]) == m["actor_weights"][0]
     assert m["policy_move"] == []
@@ -989,11 +1015,11 @@ def test_exploring_starts_move_the_middle_episodes_only(tmp_path):
     curve)."""
     short = ["trainer.t_final=0.3", "trainer.backend=fused", "trainer.figures=false",
              "logger=none", "learning=false", "trainer.episodes=3"]  # fmt: skip
-    ftadp_train(tmp_path / "plain", *short)
-    ftadp_train(tmp_path / "spread", *short, "trainer.episode_spread=0.3")
-    ftadp_train(tmp_path / "again", *short, "trainer.episode_spread=0.3")
-    plain, spread, again = (read_metrics(tmp_path / d)["episode_cost"] for d in
-                            ("plain", "spread", "again"))  # fmt: skip
+    plain, spread, again = (
+        train_here(tmp_path / d, *short, *extra)["episode_cost"]
+        for d, extra in (("plain", []), ("spread", ["trainer.episode_spread=0.3"]),
+                         ("again", ["trainer.episode_spread=0.3"]))
+    )  # fmt: skip
     assert spread[0] == plain[0] == spread[2] and spread[2] == plain[2]
     assert spread[1] != plain[1]
     assert again == spread
