@@ -116,6 +116,7 @@ def next_episode(
     left_out: list | None = None,
     search: LineSearch | None = None,
     steps: list | None = None,
+    noises: list | None = None,
 ) -> bool:
     """Start the next episode of ``trainer.episodes``: the run from its initial states
     again (:meth:`FusedLoop.restart <ftadp_torch.fused.FusedLoop.restart>`: the same
@@ -133,7 +134,8 @@ def next_episode(
     ``trainer.episode_memory``; ``left_out``: the number of its
     robots left out of the improvement appended, :func:`record_episode`; ``search``:
     the step taken by :class:`LineSearch`, ``trainer.improve_search``; ``steps``: the
-    fraction of each step taken with ``trainer.improve_shrink`` appended); returns
+    fraction of each step taken with ``trainer.improve_shrink`` appended; ``noises``:
+    each shared step's standard error appended, :func:`improve_from_data`); returns
     whether it did."""
     from .build import initial_states
 
@@ -145,7 +147,9 @@ def next_episode(
         if left_out is not None:
             left_out.append(n_out)
     if improved and data is not None:
-        greedy = improve_from_data(cfg, ctrl, data, actor=search is None, steps=steps)
+        greedy = improve_from_data(
+            cfg, ctrl, data, actor=search is None, steps=steps, noises=noises
+        )
         if search is not None:
             search.take(ctrl, greedy[0])
     elif improved and search is not None:
@@ -199,6 +203,7 @@ def improve_from_data(
     final: bool = False,
     equations: tuple[Tensor, Tensor] | None = None,
     steps: list | None = None,
+    noises: list | None = None,
 ) -> Tensor:
     """:func:`~ftadp_torch.off_policy.improve_off_policy` from the episodes ``data``
     (windows every ``controller.replay.every`` steps, Tikhonov at
@@ -219,9 +224,12 @@ def improve_from_data(
     normal equations of ``data`` where the caller has formed them (one step only).
     ``trainer.improve_shrink`` (an improvement, shared): the actor's step shrunk by its
     standard error (:func:`~ftadp_torch.off_policy.improve_shrunk`), the fraction taken
-    logged and appended to ``steps``."""
+    logged and appended to ``steps``.  ``noises`` (an improvement of one step, shared,
+    two robots or more): the greedy step's split-half standard error
+    (:func:`~ftadp_torch.off_policy.greedy_step_noise`, from the normal equations the
+    step solves, formed once) logged and appended (``metrics.json`` ``policy_move_noise``)."""
     from .metrics import relative_gap
-    from .off_policy import improve_off_policy, improve_shrunk
+    from .off_policy import greedy_step_noise, improve_off_policy, improve_shrunk, normal_equations
 
     c = cfg.controller.replay
     shared = bool(cfg.trainer.get("improve_shared", False))
@@ -248,7 +256,17 @@ def improve_from_data(
             )
             if steps is not None:
                 steps.append(fraction)
+            if noises is not None:
+                noises.append(noise)
             continue
+        if noises is not None and iters == 1 and actor and not final and shared:
+            if ctrl.actor.weight.shape[0] < 2:
+                raise ValueError("the split halves of the batch need two robots or more")
+            if equations is None:
+                equations = normal_equations(ctrl, data, int(c.every))
+            noise = greedy_step_noise(ctrl, data, *equations, float(c.rcond))  # (before the solve)
+            log.info("the greedy step's standard error by split halves of the batch: %.4g", noise)
+            noises.append(noise)
         rank, greedy = improve_off_policy(
             ctrl, data, int(c.every), float(c.rcond), actor, shared, step, equations
         )

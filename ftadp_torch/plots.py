@@ -143,11 +143,14 @@ def comparison_figure(curves: dict, rows):
     return fig
 
 
-def policy_panel(ax, cost: list, move: list, optimum: float | None) -> None:
+def policy_panel(
+    ax, cost: list, move: list, optimum: float | None, noise: list | None = None
+) -> None:
     """Policy iteration's curves on ``ax``: ``cost[k]`` (``policy_cost``, ``None`` for a
     diverged policy: left out) against the policy's index, ``J*`` as a line where given,
     and on a twin log axis ``move[k - 1]`` (``policy_move``), the move that made policy
-    ``k``."""
+    ``k``, and where given its greedy step's standard error ``noise[k - 1]``
+    (``policy_move_noise``)."""
     k = [i for i, v in enumerate(cost) if v is not None]
     ax.plot(k, [cost[i] for i in k], "o-", color="C0", ms=4, label="policy_cost")
     if optimum is not None:
@@ -159,6 +162,9 @@ def policy_panel(ax, cost: list, move: list, optimum: float | None) -> None:
     if steps:
         tx = ax.twinx()
         tx.semilogy(*zip(*steps), "s:", color="C3", ms=3, label="policy_move")
+        errs = [(i + 1, v) for i, v in enumerate(noise or []) if v is not None and v > 0]
+        if errs:
+            tx.semilogy(*zip(*errs), "v--", color="C7", ms=3, label="its standard error")
         tx.set_ylabel("policy_move |w_k - w_{k-1}| / |w_{k-1}|", color="C3")
         tx.legend(fontsize=8, loc="upper right")
     ax.set_title("policy iteration", fontsize=9)
@@ -179,7 +185,13 @@ def learning_figure(metrics: dict):
     fig, axes = subplots(1, 3 if pc else 2, figsize=(15 if pc else 10, 4))
     ax, bx = axes[:2]
     if pc:
-        policy_panel(axes[2], pc, metrics.get("policy_move") or [], metrics.get("optimal_cost"))
+        policy_panel(
+            axes[2],
+            pc,
+            metrics.get("policy_move") or [],
+            metrics.get("optimal_cost"),
+            metrics.get("policy_move_noise"),
+        )
     pairs = [(a, b) for a, b in zip(vc["monte_carlo_value"], vc["critic_value"])
              if a is not None and b is not None]  # fmt: skip
     if pairs:

@@ -154,6 +154,10 @@ def _train(cfg: DictConfig) -> dict:
     fractions = t_cfg.get("improve_search")
     search = LineSearch(cfg, run.x0[0].tolist(), fractions) if fractions is not None else None
     shrunk = [] if t_cfg.get("improve_shrink", False) else None  # each step's fraction taken
+    # each shared one-step improvement's greedy step: its standard error by split halves
+    one_step = search is None and int(t_cfg.get("improve_iterations", 1)) == 1
+    shared = data is not None and bool(t_cfg.get("improve_shared", False)) and sim.batch >= 2
+    step_noise: list | None = [] if shared and one_step else None
     if episodes > 1 and fused is None:
         from .fused import FusedLoop
 
@@ -211,6 +215,7 @@ def _train(cfg: DictConfig) -> dict:
                     left_out,
                     search,
                     shrunk,
+                    step_noise,
                 ):
                     policies.append(ctrl.actor.weight[0].detach().clone())
             step = start if episode == 0 else 0
@@ -303,6 +308,8 @@ def _train(cfg: DictConfig) -> dict:
             metrics["policy_step"] = search.steps
         elif shrunk is not None:
             metrics["policy_step"] = shrunk
+        if step_noise is not None:  # each greedy step's standard error (policy_move's, whole)
+            metrics["policy_move_noise"] = [nan_to_none(v) for v in step_noise]
         save_npz(run_dir / "policies.npz", actor=torch.stack(policies).double().cpu().numpy())
     if status in ("ok", "partially_diverged"):
         metrics.update(value_check(cfg, ctrl, build, fused, rec))
@@ -325,6 +332,9 @@ def _train(cfg: DictConfig) -> dict:
             for i, v in enumerate(metrics.get("policy_move", [])):
                 if v is not None:
                     logger.add_scalar("policy/move", v, i + 1)
+            for i, v in enumerate(metrics.get("policy_move_noise", [])):
+                if v is not None:
+                    logger.add_scalar("policy/move_noise", v, i + 1)
             for e, v in enumerate(metrics.get("episode_left_out", [])):
                 logger.add_scalar("episode/left_out", v, e)
     metrics["backend"] = backend

@@ -145,7 +145,8 @@ def test_value_error_is_small_where_the_value_is_known(tmp_path):
 def test_the_learning_figure_draws_policy_iterations_curves():
     """With ``policy_cost`` the learning figure has a third panel: the policies' costs
     (a diverged one left out), ``J*`` as a line, and the moves on a twin log axis at the
-    index of the policy each made; without it, the two panels as before."""
+    index of the policy each made, with their standard errors where given; without it,
+    the two panels as before."""
     from ftadp_torch.plots import learning_figure
 
     m = {"value_check": {"monte_carlo_value": [1.0, 2.0], "critic_value": [1.1, 1.9]},
@@ -160,6 +161,10 @@ def test_the_learning_figure_draws_policy_iterations_curves():
     assert list(star.get_ydata()) == [1.0, 1.0]
     (move,) = twin.get_lines()
     assert list(move.get_xdata()) == [1, 2, 3] and list(move.get_ydata()) == [0.1, 0.2, 0.05]
+    # each move's standard error where the run has it (policy_move_noise; None left out)
+    m["policy_move_noise"] = [0.03, None, 0.01]
+    move, noise = learning_figure(m).axes[3].get_lines()
+    assert list(noise.get_xdata()) == [1, 3] and list(noise.get_ydata()) == [0.03, 0.01]
 
 
 @pytest.mark.parametrize("robots", [3, 20])

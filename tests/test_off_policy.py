@@ -142,7 +142,13 @@ def test_one_off_policy_step_is_kleinmans_step(tmp_path, shared, shrink):
     assert len(m["policy_move"]) == 1 and m["policy_move"][0] == pytest.approx(move, abs=2e-3)
     if not shared:
         assert "greedy_gap_noise" not in m  # one solve per robot: no halves to compare
+        assert "policy_move_noise" not in m
         return
+    # the improvement's step by halves: each robot alone Kleinman's step to K1, each
+    # greedy vector within 1e-3 of |w_K1| of K1's, so the standard error (half their
+    # distance, relative to |w_K0|) within 1e-3 |w_K1| / |w_K0|
+    (s1,) = m["policy_move_noise"]
+    assert 0 <= s1 < 1e-3 * np.linalg.norm(w1) / np.linalg.norm(w0), s1
     # the split halves are the two robots, each alone the same Kleinman's step: each
     # greedy vector within 1e-3 of |w_K2| of K2's, so their distance within 2e-3 |w_K2|
     # and the standard error (half of it, relative to |w_K1|) within 1e-3 |w_K2| / |w_K1|
@@ -522,15 +528,66 @@ def test_a_shrunk_step_moves_the_actor_that_fraction_of_the_greedy_step(caplog):
     m = float(torch.linalg.vector_norm(g[0] - w_a[0]) / torch.linalg.vector_norm(w_a[0]))
     f = 1 - (s / m) ** 2
     assert 0 < f < 1, (s, m)
-    steps = []
+    steps, noises = [], []
     with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
-        improve_from_data(cfg, a.controller, data_a, steps=steps)
-    assert steps == [pytest.approx(f, rel=1e-12)]
+        improve_from_data(cfg, a.controller, data_a, steps=steps, noises=noises)
+    assert steps == [pytest.approx(f, rel=1e-12)] and noises == [pytest.approx(s, rel=1e-12)]
     assert torch.equal(a.controller.critic.weight, ctrl.critic.weight)
     torch.testing.assert_close(
         a.controller.actor.weight, w_a + f * (g - w_a), rtol=1e-12, atol=1e-12
     )
     assert "off-policy step shrunk to" in caplog.text
+
+
+def test_each_shared_step_records_its_standard_error(tmp_path, caplog):
+    """``policy_move_noise``: each shared one-step improvement appends its greedy step's
+    :func:`~ftadp_torch.off_policy.greedy_step_noise` from the normal equations that the
+    step then solves (formed once: the step is the one without the figure, to the last
+    bit; the robot's shared experiment on four robots, 1 s, as above, where the halves
+    disagree).  Through the trainer (lqr_check's plant, two robots, two improvements) the
+    list is in metrics.json and TensorBoard (``policy/move_noise``, steps 1 and 2);
+    absent where an improvement is more than one step (``trainer.improve_iterations``)."""
+    import logging
+
+    from test_train import tb_scalars, train_here
+
+    from ftadp_torch.episodes import improve_from_data, record_episode
+    from ftadp_torch.off_policy import greedy_step_noise, improve_off_policy, normal_equations
+
+    cfg = _config(
+        "experiment=policy_iteration_shared", "trainer.t_final=1", "trainer.batch_size=4",
+        "trainer.episodes=2",
+    )  # fmt: skip
+    (a, rec_a, _), (b, rec_b, _) = (_record(cfg) for _ in range(2))
+    data_a, data_b = [], []
+    record_episode(a.controller, rec_a, data_a, 10.0)
+    record_episode(b.controller, rec_b, data_b, 10.0)
+    every, rcond = int(cfg.controller.replay.every), float(cfg.controller.replay.rcond)
+    H, bb = normal_equations(b.controller, data_b, every)
+    s = greedy_step_noise(b.controller, data_b, H, bb, rcond)
+    improve_off_policy(b.controller, data_b, every, rcond, shared=True)
+    noises = []
+    with caplog.at_level(logging.INFO, logger="ftadp_torch.episodes"):
+        improve_from_data(cfg, a.controller, data_a, noises=noises)
+    assert noises == [pytest.approx(s, rel=1e-12)] and s > 0
+    assert "standard error by split halves" in caplog.text
+    for net in ("critic", "actor"):
+        assert torch.equal(getattr(a.controller, net).weight, getattr(b.controller, net).weight)
+    # through the trainer
+    args = ["experiment=lqr_check", "learning=false", "controller.replay.size=0",
+            "trainer.episodes=3", "trainer.improve_every=1", "trainer.improve_by=off_policy",
+            "trainer.record_every=1", "trainer.t_final=2", "trainer.x0=[1.0,0.0]",
+            "trainer.batch_size=2", "trainer.x0_spread=0.5", "trainer.improve_shared=true",
+            "trainer.figures=false"]  # fmt: skip
+    m = train_here(tmp_path / "pi", *args)
+    noise = m["policy_move_noise"]
+    assert len(noise) == len(m["policy_move"]) == 2 and all(v > 0 for v in noise), noise
+    ev = tb_scalars(tmp_path / "pi").Scalars("policy/move_noise")
+    assert [e.step for e in ev] == [1, 2]
+    for e, v in zip(ev, noise):
+        assert e.value == pytest.approx(v, rel=1e-6)  # (stored as float32)
+    m = train_here(tmp_path / "it", *args, "trainer.improve_iterations=2", "logger=none")
+    assert "policy_move_noise" not in m and len(m["policy_move"]) == 2
 
 
 def test_an_episode_that_left_the_tracking_regime_is_left_out_of_the_solve():
