@@ -15,6 +15,8 @@ from .samples import Recorder
 from .schemas import EPISODE_GUARD
 
 log = logging.getLogger(__name__)
+#: the log line of a shared step's standard error (an improvement's and the last evaluation's)
+NOISE_LOG = "the greedy step's standard error by split halves of the batch: %.4g"
 
 
 def mean_cost(acc, diverged_at) -> float | None:
@@ -229,7 +231,7 @@ def improve_from_data(
     (:func:`~ftadp_torch.off_policy.greedy_step_noise`, from the normal equations the
     step solves, formed once) logged and appended (``metrics.json`` ``policy_move_noise``)."""
     from .metrics import relative_gap
-    from .off_policy import greedy_step_noise, improve_off_policy, improve_shrunk, normal_equations
+    from .off_policy import equations_and_noise, improve_off_policy, improve_shrunk
 
     c = cfg.controller.replay
     shared = bool(cfg.trainer.get("improve_shared", False))
@@ -260,12 +262,10 @@ def improve_from_data(
                 noises.append(noise)
             continue
         if noises is not None and iters == 1 and actor and not final and shared:
-            if ctrl.actor.weight.shape[0] < 2:
-                raise ValueError("the split halves of the batch need two robots or more")
-            if equations is None:
-                equations = normal_equations(ctrl, data, int(c.every))
-            noise = greedy_step_noise(ctrl, data, *equations, float(c.rcond))  # (before the solve)
-            log.info("the greedy step's standard error by split halves of the batch: %.4g", noise)
+            equations, noise = equations_and_noise(
+                ctrl, data, int(c.every), float(c.rcond), equations
+            )
+            log.info(NOISE_LOG, noise)
             noises.append(noise)
         rank, greedy = improve_off_policy(
             ctrl, data, int(c.every), float(c.rcond), actor, shared, step, equations
@@ -302,16 +302,15 @@ def evaluate_last_policy(cfg: DictConfig, ctrl, data: list) -> tuple[Tensor, flo
     error of the greedy step (:func:`~ftadp_torch.off_policy.greedy_step_noise`,
     ``NaN`` where a half keeps no episode; ``None`` otherwise), from the same normal
     equations, formed once."""
-    from .off_policy import greedy_step_noise, normal_equations
+    from .off_policy import equations_and_noise
 
     shared = bool(cfg.trainer.get("improve_shared", False))
     if not (shared and ctrl.actor.weight.shape[0] >= 2):
         return improve_from_data(cfg, ctrl, data, actor=False, final=True), None
     c = cfg.controller.replay
-    H, b = normal_equations(ctrl, data, int(c.every))
-    noise = greedy_step_noise(ctrl, data, H, b, float(c.rcond))  # before the critic's solve
-    log.info("the greedy step's standard error by split halves of the batch: %.4g", noise)
-    greedy = improve_from_data(cfg, ctrl, data, actor=False, final=True, equations=(H, b))
+    equations, noise = equations_and_noise(ctrl, data, int(c.every), float(c.rcond))
+    log.info(NOISE_LOG, noise)
+    greedy = improve_from_data(cfg, ctrl, data, actor=False, final=True, equations=equations)
     return greedy, noise
 
 

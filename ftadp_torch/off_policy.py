@@ -195,6 +195,17 @@ def greedy_step_noise(ctrl, data: list, H: Tensor, b: Tensor, rcond: float) -> f
         return float(d) * math.sqrt(n[0] * n[1]) / (n[0] + n[1])
 
 
+def equations_and_noise(
+    ctrl, data: list, every: int, rcond: float, equations: tuple[Tensor, Tensor] | None = None
+) -> tuple[tuple[Tensor, Tensor], float]:
+    """The normal equations ``(H, b)`` of ``data`` (:func:`normal_equations`, formed here
+    unless given) and the shared greedy step's split-half standard error from them
+    (:func:`greedy_step_noise`, at the current weights: call it before the solve), so
+    that the step that follows solves the same equations, formed once."""
+    H, b = normal_equations(ctrl, data, every) if equations is None else equations
+    return (H, b), greedy_step_noise(ctrl, data, H, b, rcond)
+
+
 def shrinkage(move: float, noise: float) -> float:
     r"""The fraction of the greedy step taken with ``trainer.improve_shrink``:
     ``max(0, 1 - (s / m)^2)`` for the step's move ``m = |w_a' - w_a| / |w_a|`` and its
@@ -218,10 +229,9 @@ def improve_shrunk(ctrl, data: list, every: int, rcond: float, step: float = 1.0
     :func:`greedy_step_noise` from them before the solve, the critic and the greedy
     policy ``w_a'`` solved, and the actor moved :func:`shrinkage` times ``step`` of the
     way to ``w_a'``.  Returns ``(rank [B], w_a' [B, l_a], fraction, move, noise)``."""
-    H, b = normal_equations(ctrl, data, every)
-    noise = greedy_step_noise(ctrl, data, H, b, rcond)
+    equations, noise = equations_and_noise(ctrl, data, every, rcond)
     w_a = ctrl.actor.weight.detach().clone()
-    rank, greedy = improve_off_policy(ctrl, data, every, rcond, False, True, step, (H, b))
+    rank, greedy = improve_off_policy(ctrl, data, every, rcond, False, True, step, equations)
     move = float(relative_gap(greedy[:1], w_a[:1]))  # greedy_gap's measure, robot 0's
     fraction = shrinkage(move, noise)
     if fraction > 0:  # (no robot kept: greedy NaN, move NaN, the weights stay)
