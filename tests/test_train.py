@@ -1,4 +1,6 @@
-"""End-to-end: the real Hydra entry point into temporary directories."""
+"""End-to-end: the real Hydra entry point into temporary directories (:func:`ftadp_train`),
+and what it runs in this process (:func:`train_here`) where the subject is the run, not the
+command line."""
 
 import json
 import math
