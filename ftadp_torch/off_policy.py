@@ -198,10 +198,12 @@ def greedy_step_noise(ctrl, data: list, H: Tensor, b: Tensor, rcond: float) -> f
 def equations_and_noise(
     ctrl, data: list, every: int, rcond: float, equations: tuple[Tensor, Tensor] | None = None
 ) -> tuple[tuple[Tensor, Tensor], float]:
-    """The normal equations ``(H, b)`` of ``data`` (:func:`normal_equations`, formed here
-    unless given) and the shared greedy step's split-half standard error from them
-    (:func:`greedy_step_noise`, at the current weights: call it before the solve), so
-    that the step that follows solves the same equations, formed once."""
+    """The normal equations ``(H [B, L, L], b [B, L])`` of ``data``
+    (:func:`normal_equations`, formed here unless given) and the shared greedy step's
+    split-half standard error from them (:func:`greedy_step_noise`, a float relative to
+    ``|w_a|``, at the current weights: call it before the solve), so that the step that
+    follows solves the same equations, formed once.  Beyond the paper, as
+    :func:`greedy_step_noise`."""
     H, b = normal_equations(ctrl, data, every) if equations is None else equations
     return (H, b), greedy_step_noise(ctrl, data, H, b, rcond)
 

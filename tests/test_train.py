@@ -27,15 +27,22 @@ EXE = [sys.executable, "-m", "ftadp_torch.cli"]
 PAPER = "experiment=paper"
 
 
-def ftadp_train(run_dir: Path, *overrides: str, check: bool = True, **kw):
-    """``ftadp-train`` into ``run_dir``; the Monte Carlo value check is off unless the
-    overrides set it (its rollouts take longer than most of these runs), and the
-    experiment is ``paper`` (Q1 = I, the basis on [z, z_delayed]: the settings these
-    tests of the machinery were written for) unless they name one."""
-    extra = [] if any("value_check" in o for o in overrides) else ["trainer.value_check.samples=0"]
+def _with_defaults(overrides) -> list[str]:
+    """The tests' defaults before ``overrides``: no progress bar, the Monte Carlo value
+    check off unless the overrides set it (its rollouts take longer than most of these
+    runs), and the experiment ``paper`` (Q1 = I, the basis on [z, z_delayed]: the settings
+    these tests of the machinery were written for) unless they name one."""
+    extra = ["trainer.progress=false"]
+    if not any("value_check" in o for o in overrides):
+        extra.append("trainer.value_check.samples=0")
     if not any(o.startswith("experiment=") for o in overrides):
         extra.append(PAPER)
-    cmd = EXE + [f"hydra.run.dir={run_dir}", "trainer.progress=false", *extra, *overrides]
+    return [*extra, *overrides]
+
+
+def ftadp_train(run_dir: Path, *overrides: str, check: bool = True, **kw):
+    """``ftadp-train`` into ``run_dir`` with the tests' defaults (:func:`_with_defaults`)."""
+    cmd = EXE + [f"hydra.run.dir={run_dir}", *_with_defaults(overrides)]
     proc = subprocess.run(cmd, capture_output=True, text=True, **kw)
     if check and proc.returncode != 0:
         raise AssertionError(f"exit {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
@@ -49,12 +56,8 @@ def train_here(run_dir: Path, *overrides: str) -> dict:
     the metrics.  A bad value raises its :class:`~ftadp_torch.config.ConfigError`."""
     from ftadp_torch.train import train
 
-    extra = [] if any("value_check" in o for o in overrides) else ["trainer.value_check.samples=0"]
-    if not any(o.startswith("experiment=") for o in overrides):
-        extra.append(PAPER)
     with initialize_config_dir(str(CONF), version_base="1.3"):
-        over = [*extra, "trainer.progress=false", *overrides, f"+run_dir={run_dir}"]
-        cfg = compose("config", over)
+        cfg = compose("config", [*_with_defaults(overrides), f"+run_dir={run_dir}"])
     train(cfg)
     return read_metrics(run_dir)
 
