@@ -36,8 +36,13 @@ def instantiate_node(node: Any, key: str, **kwargs) -> Any:
         raise _named(key, node, cause) from None
 
 
-def build_basis(cfg: DictConfig, n: int, key: str) -> tuple[Basis, tuple[str, ...]]:
-    """A basis from its config node (``_target_`` + kwargs + ``inputs``: the Gamma blocks)."""
+def build_basis(
+    cfg: DictConfig, n: int, key: str
+) -> tuple[Basis, tuple[str, ...], list[bool] | None]:
+    """A basis from its config node (``_target_`` + kwargs + ``inputs``: the Gamma blocks),
+    its inputs and, with ``nuisance: true`` (the critic's), which of its monomials are the
+    nuisance regressors of :class:`~ftadp_torch.networks.Critic` (those without a factor
+    of ``z``; else ``None``)."""
     node = OmegaConf.to_container(cfg, resolve=True)
     inputs = tuple(node.pop("inputs", ("z", "xd", "z_delayed", "xd_delayed")))
     from .networks import GAMMA_BLOCKS
@@ -62,13 +67,21 @@ def build_basis(cfg: DictConfig, n: int, key: str) -> tuple[Basis, tuple[str, ..
     extra = {}
     if flag("level"):  # the constant 1 as a first feature
         extra["level"] = True
-    if flag("z_factor"):  # the monomials with a factor of z
-        from .networks import gamma_columns
+    from .networks import gamma_columns
 
-        cols = gamma_columns(inputs, n)
-        extra["required"] = [cols.index(c) for c in range(n)]  # where z sits in the inputs
+    zpos = [gamma_columns(inputs, n).index(c) for c in range(n)]  # where z sits in the inputs
+    nuisance = flag("nuisance")  # the monomials without a factor of z: nuisance regressors
+    if flag("z_factor"):  # the monomials with a factor of z
+        if nuisance:
+            raise ConfigError(
+                f"{key}.nuisance", True, f"is not with {key}.z_factor (which drops those monomials)"
+            )
+        extra["required"] = zpos
+    if nuisance and key != "critic_basis":
+        raise ConfigError(f"{key}.nuisance", True, "is an option of the critic's basis")
     basis = instantiate_node(OmegaConf.create(node), key, in_features=n * len(inputs), **extra)
-    return basis, inputs
+    mask = [not any(i in zpos for i in c) for c in basis.monomials] if nuisance else None
+    return basis, inputs, mask
 
 
 @dataclass
@@ -179,11 +192,11 @@ def _lqr_weights(
 def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPController:
     """Bases, critic, actor, laws and the :class:`FTADPController` of an ADP config."""
     t, c = cfg.trainer, cfg.controller
-    critic_basis, c_inputs = build_basis(cfg.critic_basis, n, "critic_basis")
+    critic_basis, c_inputs, nuisance = build_basis(cfg.critic_basis, n, "critic_basis")
     if cfg.get("actor_basis") is None:
         actor_basis, a_inputs = critic_basis, c_inputs
     else:
-        actor_basis, a_inputs = build_basis(cfg.actor_basis, n, "actor_basis")
+        actor_basis, a_inputs, _ = build_basis(cfg.actor_basis, n, "actor_basis")
     lqr: dict = {}  # one Riccati solution per (basis, inputs, scale): shared ones solve once
 
     def init_of(node, basis: Basis, inputs: tuple, key: str):
@@ -217,6 +230,8 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
             ),
         )
     )
+    if nuisance is not None:
+        critic.set_nuisance(nuisance)
     probing = None
     if c.probing.amplitude > 0:
         probing = ProbingNoise(

@@ -34,7 +34,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .config import ConfigError, check_class_optimum, is_adp
-from .schemas import ONE_POLICY
+from .schemas import one_policy
 
 #: the share of the elite's spread in the next generation's (the rest is the last
 #: spread's): the plain method (1) collapses on a narrow valley before reaching its floor
@@ -78,8 +78,7 @@ def search_config(cfg: DictConfig, population: int, x0: list | None = None) -> D
     c = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     t, ctl = c.trainer, c.controller
     t.batch_size, t.x0_spread, t.resume = int(population), 0.0, None
-    for key, off in ONE_POLICY.items():
-        t[key] = off
+    one_policy(c)
     if x0 is not None:
         t.x0 = [float(v) for v in x0]
     ctl.learn_critic = ctl.learn_actor = False

@@ -383,6 +383,15 @@ def validate(
                 by,
                 f"needs every robot recorded: logger.robots_logged >= {t.batch_size}",
             )
+    nuisance = (cfg.get("critic_basis") or {}).get("nuisance", False)
+    if nuisance is True and (by != "off_policy" or cfg.controller.get("learn_critic", False)):
+        raise ConfigError(
+            "critic_basis.nuisance",
+            True,
+            "needs trainer.improve_by=off_policy and controller.learn_critic=false "
+            "(the nuisance weights are the off-policy solve's; the critic law would move "
+            "the value's zeros)",
+        )
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)
     vc = t.value_check

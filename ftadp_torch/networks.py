@@ -103,7 +103,55 @@ class _BasisNetwork(nn.Module):
 
 
 class Critic(_BasisNetwork):
-    r"""The critic ``L_hat_1(Gamma) = w_c^T phi_c(Gamma)`` of (48), weights ``[B, l]``."""
+    r"""The critic ``L_hat_1(Gamma) = w_c^T phi_c(Gamma)`` of (48), weights ``[B, l]``.
+
+    :meth:`set_nuisance` (``[l]`` bools, the config's ``critic_basis.nuisance``; beyond
+    the paper): features that enter the off-policy least squares
+    (:mod:`~ftadp_torch.off_policy`) as nuisance regressors and not the value.  Their
+    weights are held apart, in the buffer ``nuisance`` ``[B, l]`` (zero elsewhere; the
+    ``weight`` zero at those features), so that the value ``w_c^T phi_c`` that the step,
+    the value check and the logs read is the rest.  :meth:`fit_weight` is the two
+    together, the unknowns of the solve, and :meth:`take_fit` splits a solution again:
+    the solve is the one on the whole basis, bitwise (each position holds one non-zero).
+    For the monomials without a factor of ``z``: they move no input (their z-gradient is
+    zero) and their level along a run enters each window only through the discount
+    (``1 - e^{-chi T}``), so the least squares give them what the transient's fit leaves
+    over, not a value."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.register_buffer("nuisance_mask", None, persistent=False)  # [l] bool
+        self.register_buffer("nuisance", None)  # [B, l], in the state (a checkpoint)
+
+    def set_nuisance(self, nuisance: Sequence[bool]) -> None:
+        """Hold the features ``nuisance`` (``[l]`` bools) apart, their current weights
+        moved into the buffer ``nuisance`` (so :meth:`fit_weight` is the weights as they
+        were)."""
+        mask = torch.tensor([bool(v) for v in nuisance], dtype=torch.bool)
+        mask = mask.to(self.weight.device)
+        if mask.numel() != self.n_features:
+            raise ValueError(
+                f"nuisance must have one entry per feature ({self.n_features}), got {mask.numel()}"
+            )
+        self.nuisance_mask = mask
+        self.nuisance = torch.where(mask, self.weight.detach(), 0.0)
+        with torch.no_grad():
+            self.weight.copy_(torch.where(mask, 0.0, self.weight))
+
+    def fit_weight(self) -> Tensor:
+        """The weights of the off-policy solve ``[B, l]``: the value's and, with
+        ``nuisance``, the nuisance features' (a new tensor there, else ``weight``)."""
+        return self.weight if self.nuisance_mask is None else self.weight + self.nuisance
+
+    def take_fit(self, w: Tensor) -> None:
+        """Set the weights from a solution ``w`` ``[B, l]`` of the solve: the value's
+        into ``weight``, the nuisance features' into ``nuisance``."""
+        with torch.no_grad():
+            if self.nuisance_mask is None:
+                self.weight.copy_(w)
+                return
+            self.weight.copy_(torch.where(self.nuisance_mask, 0.0, w))
+            self.nuisance.copy_(torch.where(self.nuisance_mask, w, 0.0))
 
 
 class Actor(_BasisNetwork):

@@ -34,7 +34,10 @@ one equation, linear in both unknowns ``[w_c, w_a']`` ``[l_c + l_a]``:
 :func:`window_sums`, ``Q_ft`` the finite-time gradient's input term, ``Delta V_ft`` the
 finite-time value's share with ``controller.ft_value``).  They are solved in least
 squares, Tikhonov towards the current weights (:func:`~ftadp_torch.optim.tikhonov`,
-``controller.replay.rcond``): the critic takes ``w_c``, the actor ``w_a'``.  Without
+``controller.replay.rcond``): the critic takes ``w_c``, the actor ``w_a'``.  With
+``critic_basis.nuisance`` the critic's monomials without a factor of ``z`` stay in
+``w_c`` as nuisance regressors and leave its value (:class:`~ftadp_torch.networks.Critic`:
+the solve is the whole basis's, the value its part that depends on ``z``).  Without
 probing, ``u = mu`` and ``Q = 0``: nothing identifies ``w_a'``, and the actor stays
 (the Tikhonov term).  The windows start every ``controller.replay.every`` steps of each
 episode recorded at every step
@@ -181,7 +184,7 @@ def greedy_step_noise(ctrl, data: list, H: Tensor, b: Tensor, rcond: float) -> f
     keep = torch.stack([k for *_, k in data])  # [E, B]
     lc = ctrl.critic.n_features
     with torch.no_grad():
-        w = torch.cat((ctrl.critic.weight, ctrl.actor.weight), -1)[:1]
+        w = torch.cat((ctrl.critic.fit_weight(), ctrl.actor.weight), -1)[:1]
         g, n = [], []
         for half in (slice(0, None, 2), slice(1, None, 2)):
             s, _ = nearest_solution(
@@ -272,14 +275,14 @@ def improve_off_policy(
     H, b = normal_equations(ctrl, data, every) if equations is None else equations
     used = torch.stack([keep for *_, keep in data]).any(0)  # [B]
     with torch.no_grad():
-        w = torch.cat((ctrl.critic.weight, ctrl.actor.weight), -1)
+        w = torch.cat((ctrl.critic.fit_weight(), ctrl.actor.weight), -1)
         if shared:
             B = w.shape[0]
             H, b, w = H.sum(0, keepdim=True), b.sum(0, keepdim=True), w[:1]
         w, rank = nearest_solution(H, b, w, rcond)
         if shared:
             w, rank, used = w.expand(B, -1), rank.expand(B), used.any().expand(B)
-        ctrl.critic.weight.copy_(w[:, :lc])  # (unchanged where no data: H = 0)
+        ctrl.critic.take_fit(w[:, :lc])  # (unchanged where no data: H = 0)
         if actor:
             ctrl.actor.weight.copy_(damped(ctrl.actor.weight, w[:, lc:], step))
         greedy = torch.where(used.unsqueeze(-1), w[:, lc:], float("nan"))

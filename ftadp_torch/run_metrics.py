@@ -167,6 +167,9 @@ def compute_metrics(
         w_c, w_a = ctrl.critic.weight.detach().cpu(), ctrl.actor.weight.detach().cpu()
         out["critic_weights"] = w_c.tolist()
         out["actor_weights"] = w_a.tolist()
+        nuisance = getattr(ctrl.critic, "nuisance", None)
+        if nuisance is not None:  # critic_basis.nuisance: the solve's weights beside the value
+            out["critic_nuisance_weights"] = nuisance.detach().cpu().tolist()
         rank = ctrl.replay_rank()
         if rank is not None:
             out["replay_rank"] = per(rank.cpu())

@@ -33,6 +33,18 @@ ONE_POLICY = {
 }
 
 
+def one_policy(c) -> None:
+    """Set a copied run config ``c`` (a ``DictConfig``) to run one policy, in place:
+    :data:`ONE_POLICY` on the trainer's keys it has, and no nuisance regressors in the
+    critic (``critic_basis.nuisance``, the off-policy solve's; the policy's value is the
+    critic's weights)."""
+    for key, off in ONE_POLICY.items():
+        if key in c.trainer:
+            c.trainer[key] = off
+    if c.get("critic_basis") is not None and "nuisance" in c.critic_basis:
+        c.critic_basis.nuisance = False
+
+
 @dataclass
 class ProbingConfig:
     amplitude: float = 0.0  # input units (N m for the robot)

@@ -41,7 +41,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .metrics import add_step_cost
 from .samples import Recorder
-from .schemas import ONE_POLICY
+from .schemas import one_policy
 from .sim import n_steps
 
 
@@ -54,9 +54,7 @@ def frozen_config(cfg: DictConfig, samples: int, horizon: float, spread: float) 
     c.trainer.x0_spread = float(spread)
     c.trainer.t_final = float(horizon)
     c.trainer.resume = None
-    for key, off in ONE_POLICY.items():
-        if key in c.trainer:
-            c.trainer[key] = off
+    one_policy(c)
     ctl = c.controller
     ctl.learn_critic = False
     ctl.learn_actor = False

@@ -749,3 +749,60 @@ def test_a_line_search_backs_off_a_step_that_raises_the_cost(tmp_path, fractions
         assert m["policy_step"] == [0.0]
         w_init = np.load(tmp_path / "back" / "policies.npz")["actor"][0]
         assert w_a.tolist() == w_init.tolist() and c[1] == c[0]
+
+
+def test_nuisance_monomials_stay_in_the_solve_and_leave_the_value(tmp_path):
+    """``critic_basis.nuisance``: the critic's monomials without a factor of ``z`` (on the
+    cubic Gamma of the robot, ``n = 2``: those of the other six inputs alone, 21 + 56 =
+    77 of 156) are held apart.  One shared step from the same recorded episode (the
+    robot's shared experiment, four robots, 0.5 s) is the whole basis's step to the last
+    bit: the same greedy policy and its standard error, the critic's weights and the
+    nuisance ones together the plain critic's; the critic's ``weight`` zero at those
+    monomials and the nuisance weights zero elsewhere, so its value is the plain
+    critic's sum over the monomials with a factor of ``z`` alone.  Through the trainer
+    the split is in ``metrics.json`` and the nuisance weights in the checkpoint."""
+    from test_train import train_here
+
+    from ftadp_torch.episodes import record_episode
+    from ftadp_torch.off_policy import greedy_step_noise, improve_off_policy, normal_equations
+
+    args = ("experiment=policy_iteration_shared_cubic_nuisance", "trainer.t_final=0.5",
+            "trainer.batch_size=4", "trainer.episodes=2")  # fmt: skip
+    cfg = _config(*args)
+    runs = [_record(cfg), _record(_config(*args, "critic_basis.nuisance=false"))]
+    (a, rec_a, _), (b, rec_b, _) = runs
+    data_a, data_b = [], []
+    record_episode(a.controller, rec_a, data_a, 10.0)
+    record_episode(b.controller, rec_b, data_b, 10.0)
+    for x, y in zip(data_a[0], data_b[0]):
+        assert torch.equal(x, y)  # (the critic drives nothing with the laws off)
+    ca, cb = a.controller.critic, b.controller.critic
+    mask = torch.tensor([all(i >= 2 for i in c) for c in ca.basis.monomials])
+    assert int(mask.sum()) == 77 and ca.n_features == 156
+    assert torch.equal(ca.nuisance_mask.cpu(), mask) and cb.nuisance_mask is None
+    assert torch.equal(ca.fit_weight(), cb.weight)  # the initial weights, split
+    every, rcond = int(cfg.controller.replay.every), float(cfg.controller.replay.rcond)
+    noise = []
+    for run, data in ((a, data_a), (b, data_b)):
+        H, bb = normal_equations(run.controller, data, every)
+        noise.append(greedy_step_noise(run.controller, data, H, bb, rcond))
+        improve_off_policy(run.controller, data, every, rcond, shared=True)
+    assert noise[0] == noise[1] and noise[0] > 0
+    assert torch.equal(a.controller.actor.weight, b.controller.actor.weight)
+    assert torch.equal(ca.fit_weight(), cb.weight)
+    assert torch.all(ca.weight[:, mask] == 0) and torch.all(ca.nuisance[:, ~mask] == 0)
+    for k in (0, 250, 500):  # the four robots' Gamma [4, 8] at 0, 0.25 and 0.5 s
+        G = data_a[0][0][k]
+        part = (cb.weight * cb.features(G))[:, ~mask].sum(-1)
+        assert torch.allclose(ca.value(G), part, rtol=1e-12, atol=0)
+        assert (cb.value(G) - part).abs().min() > 1e-6  # the nuisance weights hold a part
+    # through the trainer: the split in metrics.json, the nuisance weights in the checkpoint
+    m = train_here(tmp_path / "run", "experiment=policy_iteration_shared_cubic_nuisance",
+                   "trainer.t_final=0.3", "trainer.batch_size=4", "trainer.episodes=2",
+                   "trainer.figures=false", "logger=none", "trainer.value_check.samples=2",
+                   "trainer.value_check.horizon=0.2")  # fmt: skip
+    w, nu = torch.tensor(m["critic_weights"]), torch.tensor(m["critic_nuisance_weights"])
+    assert torch.all(w[:, mask] == 0) and torch.all(nu[:, ~mask] == 0) and nu.abs().sum() > 0
+    assert m["value_error"] is not None and m["greedy_gap"] > 0
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert torch.equal(ckpt["controller"]["critic.nuisance"].cpu().to(nu.dtype), nu)

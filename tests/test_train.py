@@ -298,6 +298,21 @@ def test_slurm_launcher_config_composes():
         ),  # an option of the polynomial basis  # fmt: skip
         ("critic_basis.level=2", "critic_basis.level"),  # true or false
         ("critic_basis.z_factor=yes", "critic_basis.z_factor"),  # true or false
+        ("critic_basis.nuisance=3", "critic_basis.nuisance"),  # true or false
+        ("critic_basis.nuisance=true", "critic_basis.nuisance"),  # needs the off-policy solve
+        (
+            "experiment=policy_iteration_shared_cubic_nuisance learning=true",
+            "critic_basis.nuisance",
+        ),  # the critic law would move the value's zeros  # fmt: skip
+        (
+            "experiment=policy_iteration_shared_cubic_nuisance critic_basis.z_factor=true",
+            "critic_basis.nuisance",
+        ),  # z_factor drops those monomials  # fmt: skip
+        (
+            "experiment=policy_iteration_shared +basis@actor_basis=polynomial "
+            "actor_basis.nuisance=true",
+            "actor_basis.nuisance",
+        ),  # the critic's option  # fmt: skip
         ("trainer.class_optimum.elite=128", "trainer.class_optimum.elite"),
         ("trainer.class_optimum.population=1", "trainer.class_optimum.population"),
         ("trainer.class_optimum.generations=2.5", "trainer.class_optimum.generations"),
