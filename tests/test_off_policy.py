@@ -464,7 +464,8 @@ def test_the_greedy_steps_noise_is_the_distance_of_the_split_halves():
     sol = torch.stack([s_e if r % 2 == 0 else s_o for r in range(B)])
     b = -(H @ sol.unsqueeze(-1)).squeeze(-1)
     w = torch.randn(B, lc + la, generator=gen, dtype=torch.float64)
-    ctrl = net(critic=net(n_features=lc, weight=w[:, :lc]), actor=net(weight=w[:, lc:]))
+    critic = net(n_features=lc, weight=w[:, :lc], fit_weight=lambda: w[:, :lc])
+    ctrl = net(critic=critic, actor=net(weight=w[:, lc:]))
     d = float(torch.linalg.vector_norm(s_e[lc:] - s_o[lc:]) / torch.linalg.vector_norm(w[0, lc:]))
     keep = torch.ones(B, dtype=torch.bool)
     assert greedy_step_noise(ctrl, [(None, None, keep)], H, b, 1e-12) == pytest.approx(
