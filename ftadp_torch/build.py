@@ -93,16 +93,20 @@ class Run:
     x0: torch.Tensor
 
 
+def base_state(t: DictConfig, n: int) -> torch.Tensor:
+    """``trainer.x0`` ``[n]`` (float64; zeros if null): the start the robots spread about
+    (``t``: the trainer's config)."""
+    if t.x0 is None:
+        return torch.zeros(n, dtype=torch.float64)
+    return torch.tensor(list(t.x0), dtype=torch.float64)
+
+
 def initial_states(t: DictConfig, n: int, batch: int, spread: float) -> torch.Tensor:
     """The initial (constant-history) states of ``batch`` robots ``[batch, n]`` (float64):
-    ``trainer.x0`` (zeros if null) plus ``U(-spread, spread)`` per state, drawn from a
-    generator seeded with ``trainer.seed`` (``t``: the trainer's config)."""
+    :func:`base_state` plus ``U(-spread, spread)`` per state, drawn from a generator
+    seeded with ``trainer.seed`` (``t``: the trainer's config)."""
     gen = torch.Generator().manual_seed(int(t.seed))
-    base = (
-        torch.zeros(n, dtype=torch.float64)
-        if t.x0 is None
-        else torch.tensor(list(t.x0), dtype=torch.float64)
-    )
+    base = base_state(t, n)
     return base + (2 * torch.rand(batch, n, generator=gen, dtype=torch.float64) - 1) * spread
 
 

@@ -349,15 +349,17 @@ def policy_moves(policies: list) -> dict:
     return {"policy_move": out}
 
 
-def policy_costs(cfg: DictConfig, x0: list, policies: list) -> dict:
+def policy_costs(cfg: DictConfig, x0: list, policies: list, key: str = "policy_cost") -> dict:
     """Policy iteration's learning curve (``trainer.improve_every``): the realised cost
-    (8)-(9) from ``x0`` of the initial policy and of each improved one (robot 0's actor
-    weights ``[l]`` as they were set), each held constant with learning, probing and
-    replay off, one robot each in one batch
-    (:class:`~ftadp_torch.class_optimum.Population`): ``{"policy_cost": [K + 1]}`` (a
-    diverged policy's ``None``).  The episodes' own costs (``episode_cost``) carry the
-    probing noise and the exploring starts; these do not."""
+    (8)-(9) from ``x0`` ``[n]`` of the initial policy and of each improved one (robot 0's
+    actor weights ``[l]`` as they were set), each held constant with learning, probing
+    and replay off, one robot each in one batch
+    (:class:`~ftadp_torch.class_optimum.Population`): ``{key: [K + 1]}`` (a diverged
+    policy's ``None``).  The episodes' own costs (``episode_cost``) carry the probing
+    noise and the exploring starts; these do not.  ``key``: ``"policy_cost"`` from robot
+    0's start, ``"policy_cost_x0"`` from ``trainer.x0`` itself where the robots start
+    spread about it (``trainer.x0_spread``)."""
     from .class_optimum import Population
 
     c = Population(cfg, len(policies), x0).costs(torch.stack(policies))
-    return {"policy_cost": [float(v) if math.isfinite(v) else None for v in c.tolist()]}
+    return {key: [float(v) if math.isfinite(v) else None for v in c.tolist()]}

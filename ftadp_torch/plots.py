@@ -144,15 +144,24 @@ def comparison_figure(curves: dict, rows):
 
 
 def policy_panel(
-    ax, cost: list, move: list, optimum: float | None, noise: list | None = None
+    ax,
+    cost: list,
+    move: list,
+    optimum: float | None,
+    noise: list | None = None,
+    cost_x0: list | None = None,
 ) -> None:
     """Policy iteration's curves on ``ax``: ``cost[k]`` (``policy_cost``, ``None`` for a
-    diverged policy: left out) against the policy's index, ``J*`` as a line where given,
+    diverged policy: left out) against the policy's index, where given ``cost_x0[k]``
+    (``policy_cost_x0``, from ``trainer.x0`` itself), ``J*`` as a line where given,
     and on a twin log axis ``move[k - 1]`` (``policy_move``), the move that made policy
     ``k``, and where given its greedy step's standard error ``noise[k - 1]``
     (``policy_move_noise``)."""
     k = [i for i, v in enumerate(cost) if v is not None]
     ax.plot(k, [cost[i] for i in k], "o-", color="C0", ms=4, label="policy_cost")
+    k0 = [i for i, v in enumerate(cost_x0 or []) if v is not None]
+    if k0:
+        ax.plot(k0, [cost_x0[i] for i in k0], "d-", color="C1", ms=4, label="policy_cost_x0")
     if optimum is not None:
         ax.axhline(optimum, color="C2", ls="--", lw=1.0, label="J*")
     ax.set_xlabel("policy (improvements)")
@@ -176,7 +185,8 @@ def learning_figure(metrics: dict):
     check's initial states (on the diagonal where the critic knows its policy's value),
     and the realised cost against ``J_class`` and ``J*`` (where computed) with the gaps;
     with policy iteration (``policy_cost``) a third panel: each policy's cost from ``x0``
-    (the run's ``J*`` beside it, the same start) and each improvement's ``policy_move``.
+    (the run's ``J*`` beside it, the same start; ``policy_cost_x0`` from ``trainer.x0``
+    where the robots start spread about it) and each improvement's ``policy_move``.
     None without a value check."""
     vc = metrics.get("value_check")
     if not vc:
@@ -191,6 +201,7 @@ def learning_figure(metrics: dict):
             metrics.get("policy_move") or [],
             metrics.get("optimal_cost"),
             metrics.get("policy_move_noise"),
+            metrics.get("policy_cost_x0"),
         )
     pairs = [(a, b) for a, b in zip(vc["monte_carlo_value"], vc["critic_value"])
              if a is not None and b is not None]  # fmt: skip

@@ -16,7 +16,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from . import metrics as M
-from .build import build
+from .build import base_state, build
 from .checkpoints import CHECKPOINT, check_resumable, restore_checkpoint, save_checkpoint
 from .class_optimum import class_metrics
 from .config import ConfigError, validate
@@ -316,7 +316,11 @@ def _train(cfg: DictConfig) -> dict:
         metrics.update(optimum_metrics(cfg, run, metrics))
         metrics.update(class_metrics(cfg, run.x0[0].tolist(), metrics))
         if policies:
-            metrics.update(policy_costs(cfg, run.x0[0].tolist(), policies))
+            start = run.x0[0].tolist()
+            metrics.update(policy_costs(cfg, start, policies))
+            x0 = base_state(cfg.trainer, len(start)).tolist()
+            if x0 != start:  # robot 0 starts off trainer.x0: each policy from x0 itself too
+                metrics.update(policy_costs(cfg, x0, policies, "policy_cost_x0"))
         metrics["status"] = status = judge(cfg, metrics, rec, status)
     if episodes > 1:  # the learning curve: each episode's mean cost, the last one's too
         metrics["episode_cost"] = episode_cost + [metrics.get("cost")]
@@ -326,9 +330,10 @@ def _train(cfg: DictConfig) -> dict:
             for e, c in enumerate(metrics["episode_cost"]):
                 if c is not None:
                     logger.add_scalar("episode/cost", c, e)
-            for i, c in enumerate(metrics.get("policy_cost", [])):
-                if c is not None:  # (a diverged policy's is None)
-                    logger.add_scalar("policy/cost", c, i)
+            for tag, key in (("policy/cost", "policy_cost"), ("policy/cost_x0", "policy_cost_x0")):
+                for i, c in enumerate(metrics.get(key, [])):
+                    if c is not None:  # (a diverged policy's is None)
+                        logger.add_scalar(tag, c, i)
             for i, v in enumerate(metrics.get("policy_move", [])):
                 if v is not None:
                     logger.add_scalar("policy/move", v, i + 1)

@@ -145,8 +145,9 @@ def test_value_error_is_small_where_the_value_is_known(tmp_path):
 def test_the_learning_figure_draws_policy_iterations_curves():
     """With ``policy_cost`` the learning figure has a third panel: the policies' costs
     (a diverged one left out), ``J*`` as a line, and the moves on a twin log axis at the
-    index of the policy each made, with their standard errors where given; without it,
-    the two panels as before."""
+    index of the policy each made, with their standard errors where given, and the
+    policies' costs from ``trainer.x0`` where given; without it, the two panels as
+    before."""
     from ftadp_torch.plots import learning_figure
 
     m = {"value_check": {"monte_carlo_value": [1.0, 2.0], "critic_value": [1.1, 1.9]},
@@ -165,6 +166,10 @@ def test_the_learning_figure_draws_policy_iterations_curves():
     m["policy_move_noise"] = [0.03, None, 0.01]
     move, noise = learning_figure(m).axes[3].get_lines()
     assert list(noise.get_xdata()) == [1, 3] and list(noise.get_ydata()) == [0.03, 0.01]
+    # each policy's cost from trainer.x0 itself where the run has it (policy_cost_x0)
+    m["policy_cost_x0"] = [5.0, None, 4.0, 3.5]
+    cost, at_x0, star = learning_figure(m).axes[2].get_lines()
+    assert list(at_x0.get_xdata()) == [0, 2, 3] and list(at_x0.get_ydata()) == [5.0, 4.0, 3.5]
 
 
 @pytest.mark.parametrize("robots", [3, 20])
@@ -494,6 +499,42 @@ def test_the_loop_runs_the_improved_policy(tmp_path, backend):
     assert len(own) == len(alone) == 3
     np.testing.assert_allclose(own, alone, rtol=1e-9)
     assert abs(alone[1] - alone[0]) > 1e-3 * alone[0] and abs(alone[2] - alone[1]) > 0
+
+
+def test_policy_cost_x0_is_each_policy_run_alone_from_x0(tmp_path):
+    """``policy_cost_x0``: where robot 0 starts off ``trainer.x0`` (``x0_spread``), each
+    policy's cost from ``trainer.x0`` itself.  On lqr_check's plant (``b = 1``: no
+    chattering band, so two correct loops agree to rounding) each entry equals the cost
+    of a run of that policy alone from x0 with learning off, to rounding (``rtol``
+    1e-9, the loops' batch sizes differ), while ``policy_cost`` (robot 0's start) does
+    not; the initial policy's entry is the LQR of 10 Q1's Lyapunov value ``x0' P0 x0``
+    to the left rule's ``dt r(0)`` (as in the Riccati policy iteration's test).  Without
+    the spread the key is absent (``policy_cost`` is from x0 then)."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    args = ("trainer.backend=fused", "controller.learn_actor=false",
+            "controller.replay.size=0", "controller.probing.amplitude=0",
+            "trainer.t_final=10", "trainer.x0=[1.0,0.0]")  # fmt: skip
+    m = _lqr_run(tmp_path, "pi", *args, "trainer.x0_spread=0.3", "trainer.episodes=3",
+                 "trainer.improve_every=1")  # fmt: skip
+    plain = _lqr_run(tmp_path, "plain", *args, "trainer.episodes=2", "trainer.improve_every=1")
+    assert "policy_cost_x0" not in plain and len(plain["policy_cost"]) == 2
+    at_x0, own = m["policy_cost_x0"], m["policy_cost"]
+    policies = np.load(tmp_path / "pi" / "policies.npz")["actor"]
+    assert len(at_x0) == len(own) == len(policies) == 3
+    for k, w in enumerate(policies):
+        init = "[" + ",".join(repr(float(v)) for v in w) + "]"
+        alone = _lqr_run(tmp_path, f"alone{k}", *args, "learning=false",
+                         f"controller.actor_init.init={init}")  # fmt: skip
+        np.testing.assert_allclose(at_x0[k], alone["cost"], rtol=1e-9)
+        assert abs(own[k] - at_x0[k]) > 1e-3 * at_x0[k]  # robot 0 started elsewhere
+    assert abs(at_x0[1] - at_x0[0]) > 1e-3 * at_x0[0]  # the policies differ
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    K0 = B.T @ solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    P0 = solve_continuous_lyapunov((A - B @ K0).T, -(np.eye(2) + K0.T @ K0))
+    r0 = 1.0 + float(K0[0, 0]) ** 2  # z'Q z + u'R u at t = 0 from x0 = [1, 0]
+    dt = 0.01  # s, the experiment's step
+    assert abs(at_x0[0] - P0[0, 0]) < dt * r0, (at_x0, P0)
 
 
 @pytest.mark.slow
