@@ -97,3 +97,30 @@ def test_the_benchmark_reads_its_settings_from_the_configs():
 
     y = _load(CONF / "controller" / "ftadp.yaml")
     assert all(CFG[k] == y[k] for k in CFG if k != "dt")
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (CONF / "experiment").glob("*.yaml")))
+def test_every_experiment_composes_validates_and_builds(name):
+    """Each ``experiment=NAME`` composes onto the defaults, passes the config's checks and
+    builds its plant and controller (a bad value in an experiment file would otherwise
+    show only when it is run, for the long ones after minutes).  With nuisance
+    regressors (``critic_basis.nuisance``) the critic's mask is the monomials of degrees
+    ``min_degree..degree`` of the six Gamma inputs other than ``z`` (the robot, ``n =
+    2``): ``sum_d C(6 + d - 1, d)`` of them."""
+    from math import comb
+
+    from hydra import compose, initialize_config_dir
+
+    from ftadp_torch.build import build
+    from ftadp_torch.config import validate
+
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = validate(compose("config", [f"experiment={name}"]))
+    run = build(cfg)
+    assert run.x0.shape == (cfg.trainer.batch_size, run.plant.state_dim)
+    critic = getattr(run.controller, "critic", None)
+    mask = getattr(critic, "nuisance_mask", None)
+    assert (mask is not None) == bool(cfg.critic_basis.get("nuisance", False))
+    if mask is not None:
+        lo, hi = cfg.critic_basis.min_degree, cfg.critic_basis.degree
+        assert int(mask.sum()) == sum(comb(6 + d - 1, d) for d in range(lo, hi + 1))
