@@ -105,8 +105,9 @@ def test_every_experiment_composes_validates_and_builds(name):
     builds its plant and controller (a bad value in an experiment file would otherwise
     show only when it is run, for the long ones after minutes).  With nuisance
     regressors (``critic_basis.nuisance``) the critic's mask is the monomials of degrees
-    ``min_degree..degree`` of the six Gamma inputs other than ``z`` (the robot, ``n =
-    2``): ``sum_d C(6 + d - 1, d)`` of them."""
+    ``min_degree..degree`` of the ``k`` basis inputs other than ``z`` (``n`` per Gamma
+    block read besides ``z``: six for the paper's Gamma on the robot):
+    ``sum_d C(k + d - 1, d)`` of them."""
     from math import comb
 
     from hydra import compose, initialize_config_dir
@@ -123,4 +124,5 @@ def test_every_experiment_composes_validates_and_builds(name):
     assert (mask is not None) == bool(cfg.critic_basis.get("nuisance", False))
     if mask is not None:
         lo, hi = cfg.critic_basis.min_degree, cfg.critic_basis.degree
-        assert int(mask.sum()) == sum(comb(6 + d - 1, d) for d in range(lo, hi + 1))
+        k = run.plant.state_dim * (len(cfg.critic_basis.inputs) - 1)
+        assert int(mask.sum()) == sum(comb(k + d - 1, d) for d in range(lo, hi + 1))
