@@ -381,6 +381,21 @@ def _linear_family(seed: int = 0):
     return out
 
 
+def _initial_policys_cost_bound() -> tuple[float, float]:
+    """lqr_check's initial policy (the LQR of 10 Q1 on its plant) from x0 = [1, 0]:
+    ``(x0' P0 x0, dt r(0))``, its Lyapunov value and the bound on the cost's quadrature
+    error: the left rule with the input held over each step is high by about
+    ``dt r(0) / 2``, the bound twice that (``dt`` = 0.01 s; ``r(0) = z'Qz + u'Ru`` =
+    6.37, the bound 3 % of the value)."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
+    K0 = B.T @ solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
+    P0 = solve_continuous_lyapunov((A - B @ K0).T, -(np.eye(2) + K0.T @ K0))
+    r0 = 1.0 + float(K0[0, 0]) ** 2
+    return float(P0[0, 0]), 0.01 * r0
+
+
 def _lqr_run(tmp_path, name, *overrides):
     from hydra import compose, initialize_config_dir
     from test_train import CONF
@@ -430,8 +445,6 @@ def test_policy_iteration_reaches_the_riccati_value(tmp_path):
     policy run alone from x0 = [1, 0] (not [1, -1], at which every policy of this
     sequence has the value 1), falls with Kleinman's ``x0' P_k x0``: 1.960, 1.490,
     1.416, 1.414."""
-    from scipy.linalg import solve_continuous_lyapunov
-
     args = ("controller.learn_actor=false", "controller.replay.size=0",
             "trainer.t_final=40", "trainer.x0=[1.0,0.0]")  # fmt: skip
     pi = _lqr_run(tmp_path, "pi", *args, "trainer.episodes=4", "trainer.improve_every=1")
@@ -444,14 +457,10 @@ def test_policy_iteration_reaches_the_riccati_value(tmp_path):
     w10 = [P10[0, 0], 2 * P10[0, 1], P10[1, 1]]  # the initial weights (x'Px in the basis)
     assert np.allclose(fixed["actor_weights"][0], w10, rtol=1e-9)
     assert "policy_cost" not in fixed
-    # the initial policy's value from x0 = [1, 0] (Lyapunov), to the cost's quadrature:
-    # the left rule with the input held over each step is high by about dt r(0) / 2: the
-    # bound is twice that (dt = 0.01 s; r(0) = 6.37, the bound 3 % of the value)
-    K0 = B.T @ P10
-    P0 = solve_continuous_lyapunov((A - B @ K0).T, -(np.eye(2) + K0.T @ K0))
-    r0 = 1.0 + float(K0[0, 0]) ** 2  # z'Q z + u'R u at t = 0
-    cost, dt = pi["policy_cost"], 0.01
-    assert len(cost) == 4 and abs(cost[0] - P0[0, 0]) < dt * r0, (cost, P0)
+    # the initial policy's value from x0 = [1, 0] (Lyapunov), to the cost's quadrature
+    value0, bound = _initial_policys_cost_bound()
+    cost = pi["policy_cost"]
+    assert len(cost) == 4 and abs(cost[0] - value0) < bound, (cost, value0)
     assert all(b < a for a, b in zip(cost, cost[1:])), cost
     # the last policy, greedy for a critic within 2 % of CARE: its cost is off the optimum
     # by the square of that and the quadrature's dt r*(0) / 2 = 0.4 %
@@ -510,8 +519,6 @@ def test_policy_cost_x0_is_each_policy_run_alone_from_x0(tmp_path):
     not; the initial policy's entry is the LQR of 10 Q1's Lyapunov value ``x0' P0 x0``
     to the left rule's ``dt r(0)`` (as in the Riccati policy iteration's test).  Without
     the spread the key is absent (``policy_cost`` is from x0 then)."""
-    from scipy.linalg import solve_continuous_lyapunov
-
     args = ("trainer.backend=fused", "controller.learn_actor=false",
             "controller.replay.size=0", "controller.probing.amplitude=0",
             "trainer.t_final=10", "trainer.x0=[1.0,0.0]")  # fmt: skip
@@ -529,12 +536,8 @@ def test_policy_cost_x0_is_each_policy_run_alone_from_x0(tmp_path):
         np.testing.assert_allclose(at_x0[k], alone["cost"], rtol=1e-9)
         assert abs(own[k] - at_x0[k]) > 1e-3 * at_x0[k]  # robot 0 started elsewhere
     assert abs(at_x0[1] - at_x0[0]) > 1e-3 * at_x0[0]  # the policies differ
-    A, B = np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]])
-    K0 = B.T @ solve_continuous_are(A, B, 10 * np.eye(2), np.eye(1))
-    P0 = solve_continuous_lyapunov((A - B @ K0).T, -(np.eye(2) + K0.T @ K0))
-    r0 = 1.0 + float(K0[0, 0]) ** 2  # z'Q z + u'R u at t = 0 from x0 = [1, 0]
-    dt = 0.01  # s, the experiment's step
-    assert abs(at_x0[0] - P0[0, 0]) < dt * r0, (at_x0, P0)
+    value0, bound = _initial_policys_cost_bound()
+    assert abs(at_x0[0] - value0) < bound, (at_x0, value0)
 
 
 @pytest.mark.slow
