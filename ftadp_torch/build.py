@@ -259,6 +259,8 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
 #: the controller's constructor parameters whose config key is not their name
 CONTROLLER_KEYS = {f"replay_{k}": f"replay.{k}" for k in ("size", "every", "keep", "solver",
                                                           "gain", "rcond")}  # fmt: skip
+_EXTRAPOLATION = ("points", "spread", "gain", "rcond", "times", "horizon")
+CONTROLLER_KEYS.update({f"extrapolation_{k}": f"extrapolation.{k}" for k in _EXTRAPOLATION})
 
 
 @contextlib.contextmanager
@@ -325,4 +327,11 @@ def _controller(cfg, nominal, reference, critic, actor, probing) -> FTADPControl
         replay_actor_waits=c.replay.actor_waits,
         replay_rcond=c.replay.rcond,
         ft_value=c.ft_value,
+        extrapolation_points=c.extrapolation.points,
+        extrapolation_spread=plain(c.extrapolation.spread),
+        extrapolation_gain=c.extrapolation.gain,
+        extrapolation_rcond=c.extrapolation.rcond,
+        extrapolation_seed=c.extrapolation.seed,
+        extrapolation_times=c.extrapolation.times,
+        extrapolation_horizon=c.extrapolation.horizon,
     )

@@ -70,8 +70,8 @@ class ClassOptimum:
 
 def search_config(cfg: DictConfig, population: int, x0: list | None = None) -> DictConfig:
     """The run's config as the search runs it: ``population`` robots from ``x0`` (default
-    ``trainer.x0``; no spread), learning, probing and replay off, one episode (no
-    exploring starts, no policy iteration)."""
+    ``trainer.x0``; no spread), learning, probing, replay and extrapolation off, one
+    episode (no exploring starts, no policy iteration)."""
     if not is_adp(cfg):
         target = cfg.controller.get("_target_")
         raise ConfigError("controller", target, "the search needs the FT-ADP controller")
@@ -84,6 +84,8 @@ def search_config(cfg: DictConfig, population: int, x0: list | None = None) -> D
     ctl.learn_critic = ctl.learn_actor = False
     ctl.probing.amplitude = 0.0
     ctl.replay.size = 0
+    if "extrapolation" in ctl:
+        ctl.extrapolation.points = 0
     return c
 
 

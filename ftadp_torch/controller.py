@@ -25,6 +25,7 @@ from .controller_args import (
 from .controller_state import BuffersState, Diagnostics
 from .cost import quadratic, resolve_kappa, saturation_cost, window_weights
 from .excitation import ProbingNoise
+from .extrapolation import ExtrapolationMixin
 from .networks import Actor, Critic
 from .optim import (
     ActorLaw,
@@ -38,7 +39,7 @@ from .systems.base import DelaySystem
 from .systems.references import Reference
 
 
-class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
+class FTADPController(ReplayMixin, ExtrapolationMixin, BuffersState, Diagnostics, nn.Module):
     r"""The adaptive finite-time neural optimal tracking controller.
 
     At each grid time ``t_n`` (``__call__(t, y)``, ``y = x [B, n]`` measured):
@@ -82,6 +83,11 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
     6. Experience replay, off-policy (an extension beyond the paper, ``replay_size > 0``):
        a stack of recorded windows re-evaluated for the current actor, whose law (65)
        the critic adds (:class:`~ftadp_torch.replay.ReplayMixin`).
+    7. Bellman-error extrapolation, model-based (an extension beyond the paper,
+       ``extrapolation_points > 0``): the differential Bellman equation of the actor's
+       policy on the nominal model at points about the measured state, whose
+       least-squares solution the critic relaxes to from the first step on, before a
+       window (63) has closed (:class:`~ftadp_torch.extrapolation.ExtrapolationMixin`).
 
     The paper's simulation lists ``lambda = 0.05`` and ``gamma = 0.10`` without defining
     them (SPEC section 8); they are read as the IRL window ``T`` and the discount ``chi``
@@ -108,6 +114,7 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
         "share_basis",
         "G_const",
         "ft_value",
+        "ex_points",
     )
 
     def __init__(
@@ -148,6 +155,13 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
         replay_actor_waits: bool = False,
         replay_rcond: float = 1e-6,
         ft_value: bool = False,
+        extrapolation_points: int = 0,
+        extrapolation_spread: float | Sequence = 0.1,
+        extrapolation_gain: float = 100.0,
+        extrapolation_rcond: float = 1e-6,
+        extrapolation_seed: int = 0,
+        extrapolation_times: int = 1,
+        extrapolation_horizon: float = 0.0,
     ):
         super().__init__()
         n, m = nominal.state_dim, nominal.input_dim
@@ -174,6 +188,16 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
             replay_gain,
             replay_actor_waits,
             replay_rcond,
+            dt,
+        )
+        self._init_extrapolation(
+            extrapolation_points,
+            extrapolation_spread,
+            extrapolation_gain,
+            extrapolation_rcond,
+            extrapolation_seed,
+            extrapolation_times,
+            extrapolation_horizon,
             dt,
         )
         Q1, Q2, R_m = check_weights(Q, Q_delay, R, n, m)
@@ -255,6 +279,7 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
         self.diverged_mask = None
         self.last: dict[str, Tensor] = {}
         self._reset_replay(batch, ring, dtype, device)
+        self._reset_extrapolation(batch, dtype, device)
 
     def _xi(self, G: Tensor) -> Tensor:
         """``Xi = R^-1 G_hat^T / (2 eps kappa)``, ``[B, m, n]`` from ``G_hat [B, n, m]``."""
@@ -321,6 +346,10 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
             self.q_buf.push(torch.bmm(Jz_c, Ge).squeeze(-1))
         mask = self.diverged_mask
         M = self.window_steps
+        extrapolated = None
+        if self.ex_points and self.learn_critic:  # from the first step (7.)
+            self.extrapolate(t, G)
+            extrapolated = self._extrapolation_term
         if (
             self.learn_critic
             and self.count >= M
@@ -352,8 +381,15 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
                     self.rp_ls, self.rp_rank = (A, c), rank
                     self.rp_spans = rank == self.critic.n_features  # [B]
                 replay = self._replay_term
+            if extrapolated is not None:
+                replay = extrapolated if replay is None else _summed(replay, extrapolated)
             self.critic_opt.step(delta_phi=delta_phi, residual=z_B, mask=mask, replay=replay)
             self.last["z_B"] = z_B
+        elif extrapolated is not None:  # no window yet (or none this step): the term alone
+            zero = torch.zeros_like(w_c)
+            self.critic_opt.step(
+                delta_phi=zero, residual=zero[:, 0], mask=mask, replay=extrapolated
+            )
         if self.learn_actor:
             z_u = u_hat - torch.tanh(A_c) * (-self.eps)
             sech2 = 1 - tanh_a * tanh_a
@@ -389,3 +425,8 @@ class FTADPController(ReplayMixin, BuffersState, Diagnostics, nn.Module):
             self.basis_opt.zero_grad()
             loss.backward()
         self.basis_opt.step()
+
+
+def _summed(a, b):
+    """The sum of two replay-term rates (``rate(w, group)``) as one."""
+    return lambda w, group: a(w, group) + b(w, group)

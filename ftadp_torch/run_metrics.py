@@ -170,10 +170,11 @@ def compute_metrics(
         nuisance = getattr(ctrl.critic, "nuisance", None)
         if nuisance is not None:  # critic_basis.nuisance: the solve's weights beside the value
             out["critic_nuisance_weights"] = nuisance.detach().cpu().tolist()
-        rank = ctrl.replay_rank()
-        if rank is not None:
-            out["replay_rank"] = per(rank.cpu())
-            out["n_features"] = ctrl.critic.n_features
+        for kind in ("replay", "extrapolation"):  # the directions each stack excites
+            rank = getattr(ctrl, f"{kind}_rank")()
+            if rank is not None:
+                out[f"{kind}_rank"] = per(rank.cpu())
+                out["n_features"] = ctrl.critic.n_features
         if ctrl.share_basis:  # w_a and w_c weigh the same features
             gap = M.relative_gap(w_a.double(), w_c.double())
             out["actor_critic_gap"] = mean(gap)

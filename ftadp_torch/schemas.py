@@ -66,6 +66,17 @@ class ReplayConfig:
 
 
 @dataclass
+class ExtrapolationConfig:
+    points: int = 0  # points of the model-based Bellman error about the state, 0 = off
+    spread: Any = 0.1  # the points' offsets' scale per state (units of the states)
+    gain: float = 100.0  # 1/s, the critic's rate to the points' least squares (gain * dt < 2)
+    rcond: float = 1e-6  # excited directions: Gram eigenvalues above rcond * the largest
+    seed: int = 0  # the offsets' draw
+    times: int = 1  # the points' times ahead of t, evenly over [0, horizon]
+    horizon: float = 0.0  # s, at most t1hat - dt (the delayed block is known that far ahead)
+
+
+@dataclass
 class InitConfig:
     init: Any = "uniform"  # "uniform" | "zeros" | "lqr" | list of l values
     low: float = 0.0
@@ -100,6 +111,7 @@ class ControllerConfig:
     learn_actor: bool = True
     probing: ProbingConfig = field(default_factory=ProbingConfig)
     replay: ReplayConfig = field(default_factory=lambda: ReplayConfig())
+    extrapolation: ExtrapolationConfig = field(default_factory=ExtrapolationConfig)
     critic_init: InitConfig = field(default_factory=InitConfig)
     actor_init: InitConfig = field(default_factory=InitConfig)
     nominal: dict = field(default_factory=dict)

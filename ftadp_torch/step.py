@@ -61,6 +61,7 @@ OPTIONS: dict[str, Callable] = {
     "share_basis": lambda v: True,
     "G_const": lambda v: True,
     "ft_value": lambda v: True,
+    "ex_points": lambda v: v == 0,  # the extrapolation: the generic step only
 }
 #: the bases whose closed-form products the step takes (exact types: a subclass may
 #: change a formula); a trainable one only without a basis optimizer (then it is fixed)

@@ -30,6 +30,7 @@ HPARAM_KEYS = (
     "controller.delay_estimate",
     "controller.probing.amplitude",
     "controller.replay.size",
+    "controller.extrapolation.points",
     "system._target_",
     "system.delay",
     "system.mass",
@@ -224,10 +225,12 @@ def log_step(logger, cfg: DictConfig, ctrl, sim, k: int, B: int, weights) -> flo
     if "z_u" in ctrl.last:
         tags.append("actor/input_error")
         rows.append(ctrl.last["z_u"].norm(dim=-1))
-    rank = ctrl.replay_rank() if hasattr(ctrl, "replay_rank") else None
-    if rank is not None:
-        tags.append("critic/replay_rank")
-        rows.append(rank)
+    for kind in ("replay", "extrapolation"):  # the directions the critic's stacks excite
+        get = getattr(ctrl, f"{kind}_rank", None)
+        rank = get() if get is not None else None
+        if rank is not None:
+            tags.append(f"critic/{kind}_rank")
+            rows.append(rank)
     for key, v in ctrl.diagnostics().items():
         if v is not None:
             tags.append(f"lyapunov/{key}")

@@ -47,8 +47,8 @@ from .sim import n_steps
 
 def frozen_config(cfg: DictConfig, samples: int, horizon: float, spread: float) -> DictConfig:
     """The run's config with ``samples`` robots about its ``x0`` over ``horizon`` seconds,
-    one episode, learning, probing, replay and policy iteration off (the weights are
-    copied in after building)."""
+    one episode, learning, probing, replay, extrapolation and policy iteration off (the
+    weights are copied in after building)."""
     c = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
     c.trainer.batch_size = int(samples)
     c.trainer.x0_spread = float(spread)
@@ -61,6 +61,8 @@ def frozen_config(cfg: DictConfig, samples: int, horizon: float, spread: float) 
     ctl.probing.amplitude = 0.0
     if "replay" in ctl:
         ctl.replay.size = 0
+    if "extrapolation" in ctl:
+        ctl.extrapolation.points = 0
     return c
 
 

@@ -36,6 +36,14 @@ replay:               # experience replay of the critic (concurrent learning), b
   gain: 10.0          # 1/s, the least-squares form's rate (gain * dt < 2)
   actor_waits: false  # the actor learns only once the stack spans the critic's features
   rcond: 1.0e-6       # excited directions: Gram eigenvalues above rcond * the largest
+extrapolation:        # model-based Bellman-error extrapolation of the critic (Kamalapurkar et al. 2016), beyond the paper
+  points: 0           # points about the measured state, on the nominal model, 0 = off
+  spread: 0.1         # scale of the points' offsets of z per state (units of the states), a scalar or one per state
+  gain: 100.0         # 1/s, the critic's rate to the points' least-squares solution (gain * dt < 2)
+  rcond: 1.0e-6       # excited directions: Gram eigenvalues above rcond * the largest
+  seed: 0             # the offsets' draw
+  times: 1            # the points' times ahead of t, evenly over [0, horizon] (the reference's course ahead)
+  horizon: 0.0        # s, at most t1hat - dt: the delayed block psi(t + s - t1hat) is recorded that far ahead
 critic_init: {init: uniform, low: 0.0, high: 1.0, q_scale: 1.0}  # the paper's rand(1, l); q_scale: init lqr's Q1 factor
 actor_init: {init: uniform, low: 0.0, high: 1.0, q_scale: 1.0}
 nominal: {}           # overrides of the system config for the controller's model G_hat
