@@ -70,6 +70,21 @@ def test_extrapolation_alone_learns_the_riccati_value(tmp_path):
     assert off["optimum"]["critic_rel_error"][0] > 0.02, off["optimum"]
 
 
+def test_extrapolation_and_replay_act_together(tmp_path):
+    """With the replay on as well (the LQR check's stack, the actor not waiting for it),
+    the critic's law takes both terms: its fixed point is a matrix-weighted mean of the
+    two terms' solutions, between the replay's alone (8.4e-4 from kappa * CARE here: its
+    windows' equations hold to O(dt^2)) and the extrapolation's alone (4.6e-11).
+    Measured 8.3e-6: below a tenth of the replay's, and not the extrapolation's alone
+    (1e-9: the replay's term is in the sum)."""
+    from test_learning import _lqr_run
+
+    both = ("controller.probing.amplitude=0", "controller.replay.actor_waits=false", *ALONE[2:])
+    m = _lqr_run(tmp_path, "both", *both, "trainer.t_final=10")
+    assert m["replay_rank"][0] >= 1 and m["extrapolation_rank"][0] == 3, m
+    assert 1e-9 < m["optimum"]["critic_rel_error"][0] < 1e-4, m["optimum"]
+
+
 def test_extrapolation_refuses_bad_values_by_key(tmp_path):
     """A bad value stops the run before it starts with a one-line error naming the key."""
     from test_learning import _lqr_run
