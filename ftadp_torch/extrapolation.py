@@ -49,6 +49,8 @@ greedy policy of such a local evaluation need not be a better policy (README,
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -78,11 +80,15 @@ class ExtrapolationMixin:
                 "extrapolation_points > 0 needs mode='sliding' (the term acts every step), "
                 f"got mode={self.mode!r}"
             )
-        spread_t = torch.as_tensor(spread, dtype=torch.float64).reshape(-1)
-        if spread_t.numel() not in (1, self.n) or not bool((spread_t > 0).all()):
+        try:
+            spread_t = torch.as_tensor(spread, dtype=torch.float64).reshape(-1)
+        except (TypeError, ValueError):
+            spread_t = torch.full((0,), math.nan, dtype=torch.float64)  # refused below
+        ok = bool((spread_t > 0).all()) and bool(torch.isfinite(spread_t).all())
+        if spread_t.numel() not in (1, self.n) or not ok:
             raise ValueError(
-                f"extrapolation_spread must be > 0, a scalar or {self.n} values (units of "
-                f"the states), got {spread}"
+                f"extrapolation_spread must be finite and > 0, a scalar or {self.n} values "
+                f"(units of the states), got {spread}"
             )
         if not 0 < float(gain) * float(dt) < 2:
             raise ValueError(

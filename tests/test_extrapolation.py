@@ -89,8 +89,8 @@ def test_extrapolation_refuses_bad_values_by_key(tmp_path):
     """A bad value stops the run before it starts with a one-line error naming the key."""
     from test_learning import _lqr_run
 
-    bad = (("points", -1), ("gain", 1.0e6), ("spread", 0.0), ("rcond", 2.0), ("times", 0),
-           ("horizon", -0.1))  # fmt: skip
+    bad = (("points", -1), ("gain", 1.0e6), ("spread", 0.0), ("spread", "inf"), ("spread", "abc"),
+           ("rcond", 2.0), ("times", 0), ("horizon", -0.1))  # fmt: skip
     for key, value in bad:
         with pytest.raises(ConfigError) as e:
             _lqr_run(tmp_path, "bad", f"controller.extrapolation.{key}={value}",
