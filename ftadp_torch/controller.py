@@ -291,6 +291,16 @@ class FTADPController(ReplayMixin, ExtrapolationMixin, BuffersState, Diagnostics
         :func:`preactivation`)."""
         return preactivation(Xi, grad_z, ft_term, self.a_max)
 
+    def state_cost(self, z: Tensor, z_del: Tensor) -> Tensor:
+        """The state part of the utility (8), ``z^T Q1 z + z_del^T Q2 z_del`` ``[B]``
+        (``z``, ``z_del`` ``[B, n]``; the Q2 term only where Q2 is not zero), to which
+        :func:`~ftadp_torch.cost.saturation_cost` (9) of the input adds; the eager paths'
+        one form of it (the step, the replay's and the extrapolation's equations)."""
+        q = quadratic(z, self.Q1)
+        if self.has_q2:
+            q = q + quadratic(z_del, self.Q2)
+        return q
+
     def gamma(self, t: float, y: Tensor) -> tuple[Tensor, Tensor]:
         """Push psi(t) and return ``(Gamma [B, 4n], z [B, n])``."""
         xd = self.reference(t)
@@ -330,9 +340,7 @@ class FTADPController(ReplayMixin, ExtrapolationMixin, BuffersState, Diagnostics
         else:
             u = u_hat
         # the utility of the actor's input u_hat, as (64) has it (not of the probed u)
-        q = quadratic(z, self.Q1)
-        if self.has_q2:
-            q = q + quadratic(z_del, self.Q2)
+        q = self.state_cost(z, z_del)
         r = q + saturation_cost(u_hat, self.eps, self.R)
         # the realised cost of (8) is that of the applied input
         self.last["r_applied"] = r if u is u_hat else q + saturation_cost(u, self.eps, self.R)

@@ -55,7 +55,7 @@ import torch
 from torch import Tensor
 
 from .control import sig
-from .cost import quadratic, saturation_cost
+from .cost import saturation_cost
 from .optim import critic_replay_ls_rate, tikhonov
 
 
@@ -148,7 +148,8 @@ class ExtrapolationMixin:
         J, H, dt = self.ex_times, self.ex_horizon, self.dt
         if J == 1:
             return [0.0]
-        return [round(j * H / (J - 1) / dt) * dt for j in range(J)]
+        # floored onto the grid: never past the horizon (the delayed block's record)
+        return [math.floor(j * H / (J - 1) / dt + 1e-9) * dt for j in range(J)]
 
     def rest_at(self, t: float, G: Tensor) -> tuple[Tensor, Tensor]:
         """Gamma's blocks after ``z`` at time ``t`` (up to ``t1hat - dt`` ahead of the
@@ -199,9 +200,7 @@ class ExtrapolationMixin:
         phi, J = self.critic.features_and_jacobian(Gk)
         omega = torch.bmm(J, self.critic.select(G_rate).unsqueeze(-1)).squeeze(-1)
         omega = omega - self.chi * phi
-        r = quadratic(z, self.Q1) + saturation_cost(mu, self.eps, self.R)
-        if self.has_q2:
-            r = r + quadratic(z_del, self.Q2)
+        r = self.state_cost(z, z_del) + saturation_cost(mu, self.eps, self.R)
         target = r * self.kappa
         if self.ft_value:  # the finite-time value's flow: kappa r + dV/dt - chi V + w^T omega
             p = 2 * self.b - 1

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .cost import quadratic, saturation_cost
+from .cost import saturation_cost
 from .optim import critic_replay_ls_rate, critic_replay_rate
 from .sim.history import HistoryBuffer
 
@@ -162,9 +162,7 @@ def point_terms(
     G = G.reshape(K * B, 4 * n)
     mu = ctrl.actor_input(G, w_a.repeat(K, 1))
     z = G[:, :n]
-    r = quadratic(z, ctrl.Q1) + saturation_cost(mu, ctrl.eps, ctrl.R)
-    if ctrl.has_q2:
-        r = r + quadratic(G[:, 2 * n : 3 * n], ctrl.Q2)
+    r = ctrl.state_cost(z, G[:, 2 * n : 3 * n]) + saturation_cost(mu, ctrl.eps, ctrl.R)
     if grad is None or grad is ctrl.critic:
         grad = ctrl.critic
         phi, J = ctrl.critic.features_and_jacobian(G)

@@ -202,3 +202,23 @@ def test_the_regressor_at_the_state_is_the_trajectory_s_rate_to_first_order():
     e1, e2 = _regressor_error(0.01), _regressor_error(0.005)
     assert e2 < 1e-3, (e1, e2)  # measured 1.8e-4 and 8.8e-5
     assert 1.7 < e1 / e2 < 2.3, (e1, e2)
+
+
+def test_the_frozen_policy_checks_run_without_the_extrapolation():
+    """The value check's rollouts and the class search run a frozen policy: their
+    configs turn the extrapolation off with the learning (a term of the critic's law), so
+    that they run on the fused loop, not on the generic step it forces."""
+    from hydra import compose, initialize_config_dir
+    from test_train import CONF
+
+    from ftadp_torch.class_optimum import search_config
+    from ftadp_torch.config import validate
+    from ftadp_torch.value_check import frozen_config
+
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        over = ["logger=none", "controller.extrapolation.points=8"]
+        cfg = validate(compose("config", overrides=over))
+    assert cfg.controller.extrapolation.points == 8
+    for c in (frozen_config(cfg, 4, 1.0, 0.1), search_config(cfg, 4)):
+        assert c.controller.extrapolation.points == 0
+        assert not c.controller.learn_critic and not c.controller.learn_actor
