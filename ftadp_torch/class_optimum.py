@@ -112,7 +112,9 @@ class Population:
     ``trainer.backend`` allows (one compilation for every call of :meth:`costs`).  The
     shared evaluator of :func:`search` and :func:`ftadp_torch.segment.segment`."""
 
-    def __init__(self, cfg: DictConfig, population: int, x0: list | None = None) -> None:
+    def __init__(
+        self, cfg: DictConfig, population: int, x0: list | None = None, record: bool = False
+    ) -> None:
         from .build import build
         from .fused import FusedLoop
         from .toolchain import compiler_missing
@@ -132,6 +134,16 @@ class Population:
         w = self.ctrl.actor.weight
         self.acc = torch.zeros(2, population, dtype=w.dtype, device=device)
         self.max_u = torch.zeros(population, dtype=w.dtype, device=device)
+        self.rec = None
+        self.tail_fraction = float(cfg.trainer.tail_fraction)
+        if record:  # the error norm of every robot at the run's own sampling (its tail RMS)
+            from .samples import Recorder
+
+            every = int(cfg.trainer.record_every)
+            p, c = self.ctrl.n, self.ctrl
+            shape = (sim.x.shape[1], p, c.m, c.critic.weight.shape[1], w.shape[1])
+            self.rec = Recorder(every, self.run.steps // every + 1, population, 1, *shape,
+                                w.dtype, device)  # fmt: skip
 
     @property
     def initial_weights(self) -> torch.Tensor:
@@ -147,9 +159,28 @@ class Population:
             w.copy_(W)
             self.loop.restart(self.run.x0)
             self.acc.zero_()
-            self.loop.advance(self.run.steps, self.acc, self.max_u)
+            rec = self.rec
+            if rec is not None:
+                sim, ctrl = self.run.sim, self.ctrl
+                rec.k = 0
+                rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u,
+                           ctrl.critic.weight, w, ctrl.n)  # fmt: skip
+            self.loop.advance(self.run.steps, self.acc, self.max_u, rec=rec)
             c = self.acc[1].double().cpu()
         return torch.where(torch.isfinite(c), c, torch.full_like(c, math.inf))
+
+    def tails(self) -> torch.Tensor:
+        """The RMS of the tracking error ``|z|`` over the last ``trainer.tail_fraction``
+        of the samples of the last :meth:`costs` call, as a run's ``rms_error_tail`` is
+        taken (the same sampling, ``trainer.record_every``): ``[population]`` float64 on
+        the CPU, a diverged robot's ``inf``.  Needs ``record=True``."""
+        from .metrics import tail_rms
+
+        if self.rec is None:
+            raise RuntimeError("Population(record=True) keeps the samples that tails() reads")
+        err = self.rec.data["err"][: self.rec.k].double().cpu()
+        v = tail_rms(err, self.tail_fraction)
+        return torch.where(torch.isfinite(v), v, torch.full_like(v, math.inf))
 
 
 def search(

@@ -358,8 +358,18 @@ def policy_costs(cfg: DictConfig, x0: list, policies: list, key: str = "policy_c
     policy's ``None``).  The episodes' own costs (``episode_cost``) carry the probing
     noise and the exploring starts; these do not.  ``key``: ``"policy_cost"`` from robot
     0's start, ``"policy_cost_x0"`` from ``trainer.x0`` itself where the robots start
-    spread about it (``trainer.x0_spread``)."""
+    spread about it (``trainer.x0_spread``).  Beside it, ``key`` with ``cost`` read as
+    ``rms_error_tail`` (``"policy_rms_error_tail"``, ``"policy_rms_error_tail_x0"``):
+    each policy's tail RMS of ``|z|`` on the same runs, taken as the run's own
+    ``rms_error_tail`` is (:meth:`~ftadp_torch.class_optimum.Population.tails`), so that
+    a policy's cost and its tracking come from one simulation."""
     from .class_optimum import Population
 
-    c = Population(cfg, len(policies), x0).costs(torch.stack(policies))
-    return {key: [float(v) if math.isfinite(v) else None for v in c.tolist()]}
+    pop = Population(cfg, len(policies), x0, record=True)
+    c = pop.costs(torch.stack(policies))
+    tails = pop.tails()
+
+    def listed(v: torch.Tensor) -> list:
+        return [float(e) if math.isfinite(e) else None for e in v.tolist()]
+
+    return {key: listed(c), key.replace("cost", "rms_error_tail"): listed(tails)}

@@ -150,13 +150,15 @@ def policy_panel(
     optimum: float | None,
     noise: list | None = None,
     cost_x0: list | None = None,
+    tail: float | None = None,
 ) -> None:
     """Policy iteration's curves on ``ax``: ``cost[k]`` (``policy_cost``, ``None`` for a
     diverged policy: left out) against the policy's index, where given ``cost_x0[k]``
     (``policy_cost_x0``, from ``trainer.x0`` itself), ``J*`` as a line where given,
     and on a twin log axis ``move[k - 1]`` (``policy_move``), the move that made policy
     ``k``, and where given its greedy step's standard error ``noise[k - 1]``
-    (``policy_move_noise``)."""
+    (``policy_move_noise``); ``tail``, the last policy's tail RMS of ``|z|``
+    (``policy_rms_error_tail[_x0][-1]``), in the title."""
     k = [i for i, v in enumerate(cost) if v is not None]
     ax.plot(k, [cost[i] for i in k], "o-", color="C0", ms=4, label="policy_cost")
     k0 = [i for i, v in enumerate(cost_x0 or []) if v is not None]
@@ -176,7 +178,17 @@ def policy_panel(
             tx.semilogy(*zip(*errs), "v--", color="C7", ms=3, label="its standard error")
         tx.set_ylabel("policy_move |w_k - w_{k-1}| / |w_{k-1}|", color="C3")
         tx.legend(fontsize=8, loc="upper right")
-    ax.set_title("policy iteration", fontsize=9)
+    title = "policy iteration"
+    if tail is not None:
+        title += f" (last policy's tail RMS of |z|: {tail:.3g})"
+    ax.set_title(title, fontsize=9)
+
+
+def last_tail(metrics: dict) -> float | None:
+    """The last policy's tail RMS of ``|z|`` from ``trainer.x0`` (``_x0`` where the robots
+    start spread about it), ``None`` where not measured or diverged."""
+    tails = metrics.get("policy_rms_error_tail_x0") or metrics.get("policy_rms_error_tail")
+    return tails[-1] if tails else None
 
 
 def learning_figure(metrics: dict):
@@ -202,6 +214,7 @@ def learning_figure(metrics: dict):
             metrics.get("optimal_cost"),
             metrics.get("policy_move_noise"),
             metrics.get("policy_cost_x0"),
+            last_tail(metrics),
         )
     pairs = [(a, b) for a, b in zip(vc["monte_carlo_value"], vc["critic_value"])
              if a is not None and b is not None]  # fmt: skip

@@ -330,7 +330,12 @@ def _train(cfg: DictConfig) -> dict:
             for e, c in enumerate(metrics["episode_cost"]):
                 if c is not None:
                     logger.add_scalar("episode/cost", c, e)
-            for tag, key in (("policy/cost", "policy_cost"), ("policy/cost_x0", "policy_cost_x0")):
+            for tag, key in (
+                ("policy/cost", "policy_cost"),
+                ("policy/cost_x0", "policy_cost_x0"),
+                ("policy/rms_error_tail", "policy_rms_error_tail"),
+                ("policy/rms_error_tail_x0", "policy_rms_error_tail_x0"),
+            ):
                 for i, c in enumerate(metrics.get(key, [])):
                     if c is not None:  # (a diverged policy's is None)
                         logger.add_scalar(tag, c, i)

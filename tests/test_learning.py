@@ -146,8 +146,8 @@ def test_the_learning_figure_draws_policy_iterations_curves():
     """With ``policy_cost`` the learning figure has a third panel: the policies' costs
     (a diverged one left out), ``J*`` as a line, and the moves on a twin log axis at the
     index of the policy each made, with their standard errors where given, and the
-    policies' costs from ``trainer.x0`` where given; without it, the two panels as
-    before."""
+    policies' costs from ``trainer.x0`` where given, the last policy's tail RMS in the
+    panel's title where measured; without it, the two panels as before."""
     from ftadp_torch.plots import learning_figure
 
     m = {"value_check": {"monte_carlo_value": [1.0, 2.0], "critic_value": [1.1, 1.9]},
@@ -170,6 +170,12 @@ def test_the_learning_figure_draws_policy_iterations_curves():
     m["policy_cost_x0"] = [5.0, None, 4.0, 3.5]
     cost, at_x0, star = learning_figure(m).axes[2].get_lines()
     assert list(at_x0.get_xdata()) == [0, 2, 3] and list(at_x0.get_ydata()) == [5.0, 4.0, 3.5]
+    # the last policy's tail RMS in the title: from trainer.x0 where given, else robot 0's
+    assert learning_figure(m).axes[2].get_title() == "policy iteration"
+    m["policy_rms_error_tail"] = [0.1, None, 0.02, 0.003]
+    assert learning_figure(m).axes[2].get_title().endswith("|z|: 0.003)")
+    m["policy_rms_error_tail_x0"] = [0.2, None, 0.04, 0.0011]
+    assert learning_figure(m).axes[2].get_title().endswith("|z|: 0.0011)")
 
 
 @pytest.mark.parametrize("robots", [3, 20])
@@ -518,8 +524,11 @@ def test_policy_cost_x0_is_each_policy_run_alone_from_x0(tmp_path):
     of a run of that policy alone from x0 with learning off, to rounding (``rtol``
     1e-9, the loops' batch sizes differ), while ``policy_cost`` (robot 0's start) does
     not; the initial policy's entry is the LQR of 10 Q1's Lyapunov value ``x0' P0 x0``
-    to the left rule's ``dt r(0)`` (as in the Riccati policy iteration's test).  Without
-    the spread the key is absent (``policy_cost`` is from x0 then)."""
+    to the left rule's ``dt r(0)`` (as in the Riccati policy iteration's test).  Each
+    entry of ``policy_rms_error_tail_x0`` is that run's own ``rms_error_tail`` (the same
+    samples), to the same rounding, and ``policy_rms_error_tail`` differs from it (robot
+    0's start).  Without the spread the ``_x0`` keys are absent (``policy_cost`` and
+    ``policy_rms_error_tail`` are from x0 then)."""
     args = ("trainer.backend=fused", "controller.learn_actor=false",
             "controller.replay.size=0", "controller.probing.amplitude=0",
             "trainer.t_final=10", "trainer.x0=[1.0,0.0]")  # fmt: skip
@@ -527,15 +536,19 @@ def test_policy_cost_x0_is_each_policy_run_alone_from_x0(tmp_path):
                  "trainer.improve_every=1")  # fmt: skip
     plain = _lqr_run(tmp_path, "plain", *args, "trainer.episodes=2", "trainer.improve_every=1")
     assert "policy_cost_x0" not in plain and len(plain["policy_cost"]) == 2
+    assert "policy_rms_error_tail_x0" not in plain and len(plain["policy_rms_error_tail"]) == 2
     at_x0, own = m["policy_cost_x0"], m["policy_cost"]
+    tail_x0, tail_own = m["policy_rms_error_tail_x0"], m["policy_rms_error_tail"]
     policies = np.load(tmp_path / "pi" / "policies.npz")["actor"]
-    assert len(at_x0) == len(own) == len(policies) == 3
+    assert len(at_x0) == len(own) == len(tail_x0) == len(tail_own) == len(policies) == 3
     for k, w in enumerate(policies):
         init = "[" + ",".join(repr(float(v)) for v in w) + "]"
         alone = _lqr_run(tmp_path, f"alone{k}", *args, "learning=false",
                          f"controller.actor_init.init={init}")  # fmt: skip
         np.testing.assert_allclose(at_x0[k], alone["cost"], rtol=1e-9)
+        np.testing.assert_allclose(tail_x0[k], alone["rms_error_tail"], rtol=1e-9)
         assert abs(own[k] - at_x0[k]) > 1e-3 * at_x0[k]  # robot 0 started elsewhere
+        assert abs(tail_own[k] - tail_x0[k]) > 1e-3 * tail_x0[k]
     assert abs(at_x0[1] - at_x0[0]) > 1e-3 * at_x0[0]  # the policies differ
     value0, bound = _initial_policys_cost_bound()
     assert abs(at_x0[0] - value0) < bound, (at_x0, value0)

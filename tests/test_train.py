@@ -984,9 +984,11 @@ def test_episodes_restart_the_run_and_carry_the_weights(tmp_path):
 def test_policy_iterations_curves_are_in_tensorboard(tmp_path):
     """Policy iteration (``experiment=lqr_check``, three episodes of 2 s, two
     improvements, robot 0 starting off x0): each policy's cost (``policy/cost``, steps
-    0-2; from x0 itself ``policy/cost_x0``) and each improvement's move (``policy/move``,
-    steps 1-2) in TensorBoard, as in metrics.json; the moves are not zero (the critic
-    learned between the improvements); each policy's weights in ``policies.npz``."""
+    0-2; from x0 itself ``policy/cost_x0``), each policy's tail RMS of ``|z|`` on the same
+    runs (``policy/rms_error_tail``, ``policy/rms_error_tail_x0``) and each improvement's
+    move (``policy/move``, steps 1-2) in TensorBoard, as in metrics.json; the moves are
+    not zero (the critic learned between the improvements); each policy's weights in
+    ``policies.npz``."""
     train_here(
         tmp_path / "pi", "experiment=lqr_check", "trainer.episodes=3", "trainer.improve_every=1",
         "trainer.t_final=2", "controller.learn_actor=false", "controller.replay.size=0",
@@ -1002,8 +1004,12 @@ def test_policy_iterations_curves_are_in_tensorboard(tmp_path):
     assert list(w[-1]) == m["actor_weights"][0]
     moves = np.linalg.norm(np.diff(w, axis=0), axis=1) / np.linalg.norm(w[:-1], axis=1)
     np.testing.assert_allclose(moves, m["policy_move"], rtol=1e-12)
-    for tag, key, first in (("policy/cost", "policy_cost", 0), ("policy/move", "policy_move", 1),
-                            ("policy/cost_x0", "policy_cost_x0", 0)):  # fmt: skip
+    assert len(m["policy_rms_error_tail"]) == len(m["policy_rms_error_tail_x0"]) == 3
+    tags = [("policy/move", "policy_move", 1)] + [
+        (f"policy/{name}", f"policy_{name}", 0)
+        for name in ("cost", "cost_x0", "rms_error_tail", "rms_error_tail_x0")
+    ]
+    for tag, key, first in tags:
         ev = tb.Scalars(tag)
         assert [e.step for e in ev] == list(range(first, first + len(m[key])))
         for e, v in zip(ev, m[key]):
