@@ -110,7 +110,10 @@ class Population:
     """``population`` robots of the run's config from ``x0`` (:func:`search_config`:
     learning, probing and replay off), on the run's fused loop, compiled where
     ``trainer.backend`` allows (one compilation for every call of :meth:`costs`).  The
-    shared evaluator of :func:`search` and :func:`ftadp_torch.segment.segment`."""
+    shared evaluator of :func:`search`, :func:`ftadp_torch.segment.segment` and the
+    policies' costs of policy iteration (:func:`~ftadp_torch.episodes.policy_costs`);
+    ``record``: keep the error norm of every robot at the run's sampling, for
+    :meth:`tails`."""
 
     def __init__(
         self, cfg: DictConfig, population: int, x0: list | None = None, record: bool = False
@@ -139,11 +142,10 @@ class Population:
         if record:  # the error norm of every robot at the run's own sampling (its tail RMS)
             from .samples import Recorder
 
-            every = int(cfg.trainer.record_every)
-            p, c = self.ctrl.n, self.ctrl
-            shape = (sim.x.shape[1], p, c.m, c.critic.weight.shape[1], w.shape[1])
-            self.rec = Recorder(every, self.run.steps // every + 1, population, 1, *shape,
-                                w.dtype, device)  # fmt: skip
+            every, ctrl = int(cfg.trainer.record_every), self.ctrl
+            sizes = (sim.x.shape[1], ctrl.n, ctrl.m, ctrl.critic.weight.shape[1], w.shape[1])
+            slots = self.run.steps // every + 1
+            self.rec = Recorder(every, slots, population, 1, *sizes, w.dtype, device)
 
     @property
     def initial_weights(self) -> torch.Tensor:
