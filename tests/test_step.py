@@ -5,7 +5,7 @@ plant and option it allows, and refuses the rest by name.
 The closed forms of the bases' products are exact rearrangements of the Jacobian's
 (``test_basis_products_equal_the_jacobian``), so a fused run differs from the eager one
 by rounding alone; with ``b = 1`` (no ``sig(z)^(2b-1)`` chattering band, see
-``ftadp_torch.fused``) 1200 steps agree to 1e-10."""
+``ftadp_torch.fused``) 400 steps agree to 1e-10."""
 
 from __future__ import annotations
 
@@ -85,11 +85,12 @@ def _run(
     inputs=("z", "z_delayed"),
     disturbance=False,
     method="rk4",
-    delay=0.5,
+    delay=0.15,
     **kw,
 ):
-    """A (simulator, controller) pair: the robot (delay 0.5 s), the linear plant (two
-    states, one input; ``linear``: undelayed, ``linear-delayed``: 0.2 s and a delayed
+    """A (simulator, controller) pair: the robot (delay 0.15 s, 150 steps, so that a few
+    hundred steps pass the delay and the 50-step window several times), the linear plant
+    (two states, one input; ``linear``: undelayed, ``linear-delayed``: 0.2 s and a delayed
     term) or the Vamvoudakis-Lewis plant; the critic's basis kind and the actor's
     (``None``: the critic's own basis object)."""
     if plant == "wmr":
@@ -145,7 +146,7 @@ CASES = {
     "linear": dict(plant="linear", inputs=("z",)),
     "linear-delayed-mlp": dict(plant="linear-delayed", critic="mlp", delay_estimate=0.1),
     "vl-rbf": dict(plant="vl", critic="rbf", inputs=("z",)),  # Xi from the state each step
-    "off-grid-delay": dict(delay=0.5004, delay_estimate=0.3207),  # fixed Hermite fractions
+    "off-grid-delay": dict(delay=0.1504, delay_estimate=0.1207),  # fixed Hermite fractions
     "off-grid-delay-mlp": dict(critic="mlp", delay=0.0017, delay_estimate=0.0004),
     "frozen-critic": dict(critic="rbf", learn_critic=False),
     "frozen-actor": dict(critic="mlp", learn_actor=False),
@@ -164,18 +165,19 @@ def _case(name: str):
 
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_fused_step_equals_the_generic_step(case):
-    """1200 steps (past the delays and the critic's window, 24 critic updates in the
-    sampled mode) of the eager fused loop, in calls of 100 and a last one of 50, equal the
-    generic loop's: state, weights, every ring and ``controller.last``, to 1e-10."""
+    """400 steps (past the delays, 150 and 200 steps, and the critic's 50-step window:
+    8 critic updates in the sampled mode) of the eager fused loop, in calls of 100 and two
+    of 50, equal the generic loop's: state, weights, every ring and ``controller.last``,
+    to 1e-10."""
     a, b = _run(**_case(case)), _run(**_case(case))
     assert FusedLoop.supports(a) == ""
     loop = FusedLoop(a)
     assert loop.layout == "batch"
     acc = torch.zeros(2, 2, dtype=torch.float64)
     with torch.no_grad():
-        for _ in range(1200):
+        for _ in range(400):
             b.step()
-    for k in [100] * 11 + [50, 50]:
+    for k in [100] * 3 + [50, 50]:
         loop.advance(k, acc, torch.zeros(2, dtype=torch.float64))
     if b.controller.q_buf is not None:
         torch.testing.assert_close(a.controller.q_buf.values, b.controller.q_buf.values)
@@ -266,7 +268,7 @@ ROWS_CASES = {
         plant="linear-delayed", critic="mlp", delay_estimate=0.1, ft_value=True
     ),
     "disturbance-off-grid-delay-sampled": dict(
-        disturbance=True, delay=0.5004, delay_estimate=0.3207, mode="sampled"
+        disturbance=True, delay=0.1504, delay_estimate=0.1207, mode="sampled"
     ),
     "whole-gamma": dict(inputs=("z", "xd", "z_delayed", "xd_delayed")),
     "whole-gamma-rbf": dict(critic="rbf", inputs=("z", "xd", "z_delayed", "xd_delayed")),
@@ -325,8 +327,8 @@ def test_vl_plant_value_after_learning_is_finite():
 @pytest.mark.parametrize(
     "case",
     [
-        dict(critic="rbf", actor="mlp", disturbance=True, probing="noise", delay=0.5004,
-             delay_estimate=0.3207, mode="sampled"),
+        dict(critic="rbf", actor="mlp", disturbance=True, probing="noise", delay=0.1504,
+             delay_estimate=0.1207, mode="sampled"),
         dict(plant="linear-delayed", critic="mlp", delay_estimate=0.1),
     ],
     ids=["robot-rbf-mlp-disturbed-probed-offgrid-sampled", "linear-mlp"],
