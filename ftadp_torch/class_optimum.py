@@ -108,19 +108,32 @@ def acting_features(ctrl, samples: int = 64) -> torch.Tensor:
 
 class Population:
     """``population`` robots of the run's config from ``x0`` (:func:`search_config`:
-    learning, probing and replay off), on the run's fused loop, compiled where
-    ``trainer.backend`` allows (one compilation for every call of :meth:`costs`).  The
-    shared evaluator of :func:`search`, :func:`ftadp_torch.segment.segment` and the
-    policies' costs of policy iteration (:func:`~ftadp_torch.episodes.policy_costs`);
-    ``record``: keep the error norm of every robot at the run's sampling, for
-    :meth:`tails`."""
+    learning, probing and replay off), on the run's fused loop (one loop, and where it
+    compiles one compilation, for every call of :meth:`costs`).  The shared evaluator of
+    :func:`search`, :func:`ftadp_torch.segment.segment` and the policies' costs of policy
+    iteration (:func:`~ftadp_torch.episodes.policy_costs`, the line search); ``record``:
+    keep the error norm of every robot at the run's sampling, for :meth:`tails`.
+
+    ``compile``: whether the loop compiles, as the caller decided (the trainer passes its
+    run's verdict, so that a run and its evaluations step alike); ``None``: with
+    ``trainer.backend=compiled``, and with ``auto`` where the trainer's rule says it pays
+    (:func:`~ftadp_torch.toolchain.compile_pays`) for the ``calls`` calls of
+    :meth:`costs` the caller expects, ``calls`` times the run's steps (a search of 15
+    generations on the default run compiles; one evaluation of a short run steps
+    eagerly)."""
 
     def __init__(
-        self, cfg: DictConfig, population: int, x0: list | None = None, record: bool = False
+        self,
+        cfg: DictConfig,
+        population: int,
+        x0: list | None = None,
+        record: bool = False,
+        calls: int = 1,
+        compile: bool | None = None,
     ) -> None:
         from .build import build
         from .fused import FusedLoop
-        from .toolchain import compiler_missing
+        from .toolchain import compile_pays, compiler_missing
 
         self.run = build(search_config(cfg, population, x0))
         sim, self.ctrl = self.run.sim, self.run.controller
@@ -128,10 +141,17 @@ class Population:
         if why:
             raise ConfigError("controller", None, f"the search runs on the fused loop: {why}")
         device = sim.x.device
-        want = cfg.trainer.backend
-        compiled = want in ("auto", "compiled") and compiler_missing(device.type) is None
-        if want == "compiled" and not compiled:
+        want, t = cfg.trainer.backend, cfg.trainer
+        if want == "compiled" and compiler_missing(device.type) is not None:
             raise ConfigError("trainer.backend", want, compiler_missing(device.type))
+        steps = max(int(calls), 1) * self.run.steps
+        compiled = want == "compiled" or (
+            want == "auto" and compile_pays(int(t.compile_min_steps), device.type, steps)
+        )
+        if compile is not None:
+            if compile and compiler_missing(device.type) is not None:
+                raise ConfigError("trainer.backend", want, compiler_missing(device.type))
+            compiled = bool(compile)
         self.loop = FusedLoop(sim, compile=compiled, call_steps=self.run.steps)
         self.population = int(population)
         w = self.ctrl.actor.weight
@@ -199,7 +219,7 @@ def search(
     ``cfg``.  ``scale``: the first generation's spread of each searched weight, relative
     to ``max(|w|, 1)`` of its initial value; then the elite's own spread."""
     check_class_optimum(population, elite, generations, scale)
-    pop = Population(cfg, population, x0)
+    pop = Population(cfg, population, x0, calls=generations)
     ctrl, costs = pop.ctrl, pop.costs
     w0 = pop.initial_weights
     device = w0.device

@@ -55,8 +55,8 @@ class LineSearch:
     ``len(fractions) + 1`` robots per improvement; ``steps`` lists each one's accepted
     fraction (``metrics.json`` ``policy_step``)."""
 
-    def __init__(self, cfg: DictConfig, x0: list, fractions) -> None:
-        self.cfg, self.x0 = cfg, x0
+    def __init__(self, cfg: DictConfig, x0: list, fractions, compile: bool | None = None) -> None:
+        self.cfg, self.x0, self.compile = cfg, x0, compile
         self.fractions = [float(s) for s in fractions]
         self.steps: list[float] = []
         self._pop = None
@@ -66,9 +66,10 @@ class LineSearch:
         ``[l]`` (a non-finite ``target``: every candidate costs ``inf``, ``w`` stays)."""
         from .class_optimum import Population
 
-        if self._pop is None:  # built once (one compilation), the run's RNG untouched
+        if self._pop is None:  # built once (one loop for every improvement), the RNG untouched
             with torch.random.fork_rng(devices=[]):
-                self._pop = Population(self.cfg, len(self.fractions) + 1, self.x0)
+                n = len(self.fractions) + 1
+                self._pop = Population(self.cfg, n, self.x0, compile=self.compile)
         with torch.no_grad():
             cand = torch.stack([w] + [torch.lerp(w, target, s) for s in self.fractions])
         cost = self._pop.costs(cand)
@@ -349,7 +350,13 @@ def policy_moves(policies: list) -> dict:
     return {"policy_move": out}
 
 
-def policy_costs(cfg: DictConfig, x0: list, policies: list, key: str = "policy_cost") -> dict:
+def policy_costs(
+    cfg: DictConfig,
+    x0: list,
+    policies: list,
+    key: str = "policy_cost",
+    compile: bool | None = None,
+) -> dict:
     """Policy iteration's learning curve (``trainer.improve_every``): the realised cost
     (8)-(9) from ``x0`` ``[n]`` of the initial policy and of each improved one (robot 0's
     actor weights ``[l]`` as they were set), each held constant with learning, probing
@@ -362,10 +369,12 @@ def policy_costs(cfg: DictConfig, x0: list, policies: list, key: str = "policy_c
     ``rms_error_tail`` (``"policy_rms_error_tail"``, ``"policy_rms_error_tail_x0"``):
     each policy's tail RMS of ``|z|`` on the same runs, taken as the run's own
     ``rms_error_tail`` is (:meth:`~ftadp_torch.class_optimum.Population.tails`), so that
-    a policy's cost and its tracking come from one simulation."""
+    a policy's cost and its tracking come from one simulation.  ``compile``: as for
+    :class:`~ftadp_torch.class_optimum.Population` (the trainer passes its run's
+    verdict)."""
     from .class_optimum import Population
 
-    pop = Population(cfg, len(policies), x0, record=True)
+    pop = Population(cfg, len(policies), x0, record=True, compile=compile)
     c = pop.costs(torch.stack(policies))
     tails = pop.tails()
 

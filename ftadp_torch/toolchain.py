@@ -1,6 +1,7 @@
 """Whether this machine can run ``torch.compile``'s code: on a CPU inductor builds C++
 against Python's headers (a C++ compiler and ``Python.h``), on a GPU it generates Triton
 kernels.  :func:`compiler_missing` says what is missing (``None`` when nothing is);
+:func:`compile_pays` is ``trainer.backend=auto``'s rule of when compiling pays;
 :func:`warn_once` tells the user once per process that the compiled backend runs its
 eager step instead."""
 
@@ -31,6 +32,19 @@ def compiler_missing(device_type: str = "cpu") -> str | None:
     if not os.path.exists(os.path.join(include, "Python.h")):
         return f"Python's headers are missing (no Python.h in {include or 'an include folder'})"
     return None
+
+
+def compile_pays(min_steps: int, device_type: str, steps: int) -> bool:
+    """Whether ``trainer.backend=auto`` compiles a loop that would otherwise run ``steps``
+    steps of the eager fused step: on a CPU with a C++ compiler, where they reach
+    ``min_steps`` (``trainer.compile_min_steps``, 30000 by default: about 25 s of the
+    eager fused step on a 2-core CPU, as long as a compilation on a cold cache there).
+    On a GPU ``auto`` keeps the eager fused step.  The one rule of the trainer's run
+    (its steps and its value check's) and of the policy evaluator
+    (:class:`~ftadp_torch.class_optimum.Population`: its calls times its steps)."""
+    if device_type != "cpu" or compiler_missing("cpu") is not None:
+        return False
+    return int(steps) >= int(min_steps)
 
 
 _warned: set[str] = set()

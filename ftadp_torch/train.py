@@ -142,7 +142,9 @@ def _train(cfg: DictConfig) -> dict:
     else:
         rec.record(sim.t, sim.x, ctrl.reference(sim.t), sim.u, *weights_of(ctrl, sim.x), n)
     # (a config error here: before the run starts)
-    fused, backend = _backend(cfg, sim, (run.steps - start) * int(t_cfg.episodes), spec)
+    steps = (run.steps - start) * int(t_cfg.episodes)
+    fused, backend = _backend(cfg, sim, steps, spec)
+    compiles = _compiles(cfg, sim, steps)  # the evaluators' too: they step as the run would
     episodes = int(t_cfg.episodes)
     episode_cost: list[float] = []  # the mean cost (8) of each episode before the last
     # policy iteration (trainer.improve_every): the policies, robot 0's actor weights
@@ -152,7 +154,9 @@ def _train(cfg: DictConfig) -> dict:
     data: list | None = [] if t_cfg.get("improve_by", "critic") == "off_policy" else None
     left_out: list[int] = []  # per episode: the robots left out of the improvement
     fractions = t_cfg.get("improve_search")
-    search = LineSearch(cfg, run.x0[0].tolist(), fractions) if fractions is not None else None
+    search = None
+    if fractions is not None:
+        search = LineSearch(cfg, run.x0[0].tolist(), fractions, compile=compiles)
     shrunk = [] if t_cfg.get("improve_shrink", False) else None  # each step's fraction taken
     # each shared one-step improvement's greedy step: its standard error by split halves
     one_step = search is None and int(t_cfg.get("improve_iterations", 1)) == 1
@@ -317,10 +321,10 @@ def _train(cfg: DictConfig) -> dict:
         metrics.update(class_metrics(cfg, run.x0[0].tolist(), metrics))
         if policies:
             start = run.x0[0].tolist()
-            metrics.update(policy_costs(cfg, start, policies))
+            metrics.update(policy_costs(cfg, start, policies, compile=compiles))
             x0 = base_state(cfg.trainer, len(start)).tolist()
             if x0 != start:  # robot 0 starts off trainer.x0: each policy from x0 itself too
-                metrics.update(policy_costs(cfg, x0, policies, "policy_cost_x0"))
+                metrics.update(policy_costs(cfg, x0, policies, "policy_cost_x0", compiles))
         metrics["status"] = status = judge(cfg, metrics, rec, status)
     if episodes > 1:  # the learning curve: each episode's mean cost, the last one's too
         metrics["episode_cost"] = episode_cost + [metrics.get("cost")]
@@ -390,7 +394,7 @@ def _backend(cfg: DictConfig, sim: Simulator, steps: int, spec=None):
     want = cfg.trainer.backend
     if want == "eager":
         return None, "eager"
-    compiled = want == "compiled" or (want == "auto" and _compile_pays(cfg, sim, steps))
+    compiled = _compiles(cfg, sim, steps)
     if BaselineLoop.supports(sim) == "":  # a baseline: its own fused loop
         if want == "auto" and not compiled:  # (eagerly the generic step is the faster)
             return None, "eager"
@@ -420,24 +424,29 @@ def _backend(cfg: DictConfig, sim: Simulator, steps: int, spec=None):
     return fused, "compiled" if fused.compile else "fused"  # (no compiler here: fused)
 
 
+def _compiles(cfg: DictConfig, sim: Simulator, steps: int) -> bool:
+    """The run's verdict: ``trainer.backend=compiled``, or ``auto`` where compiling pays
+    (:func:`_compile_pays`).  :func:`_backend` compiles the run's loop by it where the
+    fused loop takes the run, and the policy evaluators (``policy_cost``, the line
+    search) compile theirs by it, so that they step as the run would."""
+    want = cfg.trainer.backend
+    return want == "compiled" or (want == "auto" and _compile_pays(cfg, sim, steps))
+
+
 def _compile_pays(cfg: DictConfig, sim: Simulator, steps: int) -> bool:
-    """Whether ``backend=auto`` compiles: on a CPU with a C++ compiler, where the steps
-    that would run eagerly (the run's ``steps`` and, where it runs, the value check's
-    horizon, which then runs on the run's compiled graph) reach
-    ``trainer.compile_min_steps``.  The default, 30000 steps (about 25 s of the eager
-    fused step of one robot on a 2-core CPU, as long as a compilation on a cold cache
-    there), compiles the default run (15000 + 30000), whose first run on a cold cache
+    """Whether ``backend=auto`` compiles (:func:`~ftadp_torch.toolchain.compile_pays`)
+    the steps that would run eagerly: the run's ``steps`` and, where it runs, the value
+    check's horizon, which then runs on the run's compiled graph.  The default, 30000
+    steps, compiles the default run (15000 + 30000), whose first run on a cold cache
     then costs what the eager one does and later runs a fraction of it."""
-    from .toolchain import compiler_missing
+    from .toolchain import compile_pays
 
     t = cfg.trainer
-    if sim.x.device.type != "cpu" or compiler_missing("cpu") is not None:
-        return False
     vc = t.value_check
     check = 0
     if int(vc.samples) > 0 and getattr(sim.controller, "critic", None) is not None:
         check = n_steps(float(vc.horizon), float(t.dt))
-    return steps + check >= int(t.compile_min_steps)
+    return compile_pays(int(t.compile_min_steps), sim.x.device.type, steps + check)
 
 
 def _elapsed(t0: float | None) -> float:

@@ -107,6 +107,25 @@ def test_the_search_names_a_bad_setting():
 
 
 @pytest.mark.compiler
+def test_the_evaluator_compiles_where_the_trainers_rule_says_it_pays():
+    """``trainer.backend=auto``: the evaluator compiles its loop where the steps it
+    expects to run, its ``calls`` times the run's 1000 (10 s at 10 ms), reach
+    ``trainer.compile_min_steps``, as the trainer compiles a run; else it steps eagerly.
+    ``fused`` never compiles and ``compiled`` always does; a caller's verdict
+    (``compile``, the trainer's for its run) overrides the rule."""
+    from ftadp_torch.class_optimum import Population
+
+    auto = _cfg("trainer.backend=auto", "trainer.compile_min_steps=3000")
+    assert [Population(auto, 2, calls=k).loop.compile for k in (1, 2, 3, 4)] == [
+        False, False, True, True
+    ]  # fmt: skip
+    assert not Population(_cfg("trainer.compile_min_steps=0"), 2).loop.compile  # fused
+    assert Population(_cfg("trainer.backend=compiled"), 2).loop.compile
+    assert not Population(auto, 2, calls=4, compile=False).loop.compile
+    assert Population(auto, 2, compile=True).loop.compile
+
+
+@pytest.mark.compiler
 def test_the_compiled_search_equals_the_fused_one():
     """The same search on the compiled robots-innermost loop (``trainer.backend=auto``, the
     default on a CPU) and on the eager fused loop: the same candidates (one seed), costs

@@ -554,6 +554,29 @@ def test_policy_cost_x0_is_each_policy_run_alone_from_x0(tmp_path):
     assert abs(at_x0[0] - value0) < bound, (at_x0, value0)
 
 
+def test_the_policy_evaluators_step_as_their_run_does(tmp_path, monkeypatch):
+    """``trainer.backend=auto`` on a run too short to compile (three episodes of 100
+    steps, far below ``trainer.compile_min_steps``): the run steps its fused loop
+    eagerly, and so do its evaluators, each policy's cost from robot 0's start and from
+    ``x0`` and the line search, which the trainer builds with its run's verdict (before,
+    ``auto`` compiled every evaluator, a compilation for a few hundred steps)."""
+    from ftadp_torch.class_optimum import Population
+
+    made, init = [], Population.__init__
+
+    def spy(self, *a, **kw):
+        init(self, *a, **kw)
+        made.append((kw.get("compile"), self.loop.compile))
+
+    monkeypatch.setattr(Population, "__init__", spy)
+    m = _lqr_run(tmp_path, "auto", "trainer.backend=auto", "controller.learn_actor=false",
+                 "controller.replay.size=0", "trainer.t_final=1", "trainer.x0_spread=0.3",
+                 "trainer.episodes=3", "trainer.improve_every=1",
+                 "trainer.improve_search=[1.0,0.5]")  # fmt: skip
+    assert m["backend"] == "fused" and len(m["policy_cost_x0"]) == len(m["policy_cost"]) == 3
+    assert made == [(False, False)] * 3  # the line search's, then the two policy_costs
+
+
 @pytest.mark.slow
 def test_replay_learns_the_lqr_check_without_probing(tmp_path):
     """No probing noise: the replayed windows of the transient alone identify the value
