@@ -115,7 +115,10 @@ class Population:
     keep the error norm of every robot at the run's sampling, for :meth:`tails`.
 
     ``compile``: whether the loop compiles, as the caller decided (the trainer passes its
-    run's verdict, so that a run and its evaluations step alike); ``None``: with
+    run's verdict, so that a run and its evaluations step alike; where nothing compiles
+    here, the eager step with :class:`~ftadp_torch.fused.FusedLoop`'s one warning, as
+    the run itself falls back); ``None``: a config error for ``compiled`` where nothing
+    compiles here, and otherwise compiled with
     ``trainer.backend=compiled``, and with ``auto`` where the trainer's rule says it pays
     (:func:`~ftadp_torch.toolchain.compile_pays`) for the ``calls`` calls of
     :meth:`costs` the caller expects, ``calls`` times the run's steps (a search of 15
@@ -142,17 +145,16 @@ class Population:
             raise ConfigError("controller", None, f"the search runs on the fused loop: {why}")
         device = sim.x.device
         want, t = cfg.trainer.backend, cfg.trainer
-        if want == "compiled" and compiler_missing(device.type) is not None:
-            raise ConfigError("trainer.backend", want, compiler_missing(device.type))
-        steps = max(int(calls), 1) * self.run.steps
-        compiled = want == "compiled" or (
-            want == "auto" and compile_pays(int(t.compile_min_steps), device.type, steps)
-        )
-        if compile is not None:
-            if compile and compiler_missing(device.type) is not None:
+        if compile is None:  # alone: the config decides
+            if want == "compiled" and compiler_missing(device.type) is not None:
                 raise ConfigError("trainer.backend", want, compiler_missing(device.type))
-            compiled = bool(compile)
-        self.loop = FusedLoop(sim, compile=compiled, call_steps=self.run.steps)
+            steps = max(int(calls), 1) * self.run.steps
+            compile = want == "compiled" or (
+                want == "auto" and compile_pays(int(t.compile_min_steps), device.type, steps)
+            )
+        # (a caller's verdict where nothing compiles here: the eager step, warned once, as
+        # the caller's own run fell back)
+        self.loop = FusedLoop(sim, compile=bool(compile), call_steps=self.run.steps)
         self.population = int(population)
         w = self.ctrl.actor.weight
         self.acc = torch.zeros(2, population, dtype=w.dtype, device=device)

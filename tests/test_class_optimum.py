@@ -125,6 +125,27 @@ def test_the_evaluator_compiles_where_the_trainers_rule_says_it_pays():
     assert Population(auto, 2, compile=True).loop.compile
 
 
+def test_the_evaluator_without_a_compiler_refuses_alone_and_falls_back_in_a_run(monkeypatch):
+    """Where nothing compiles: ``trainer.backend=compiled`` alone (the class search,
+    ``ftadp-segment``) is a config error naming the key and the reason; a run's verdict
+    (``compile=True``, the run itself fell back to the eager step) steps eagerly with
+    the fused loop's one warning, so a run does not end in an error after its steps."""
+    from ftadp_torch import fused, toolchain
+    from ftadp_torch.class_optimum import Population
+
+    why = "no C++ compiler for torch.compile (this test's stand-in)"
+    monkeypatch.setattr(toolchain, "compiler_missing", lambda device_type="cpu": why)
+    monkeypatch.setattr(fused, "compiler_missing", lambda device_type="cpu": why)
+    compiled = _cfg("trainer.backend=compiled")
+    with pytest.raises(ConfigError, match="trainer.backend.*stand-in"):
+        Population(compiled, 2)
+    with pytest.warns(RuntimeWarning, match="stand-in"):
+        pop = Population(compiled, 2, compile=True)
+    assert not pop.loop.compile
+    auto = _cfg("trainer.backend=auto", "trainer.compile_min_steps=0")
+    assert not Population(auto, 2).loop.compile  # auto: nothing to compile with
+
+
 @pytest.mark.compiler
 def test_the_compiled_search_equals_the_fused_one():
     """The same search on the compiled robots-innermost loop (``trainer.backend=auto``, the
