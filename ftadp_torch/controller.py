@@ -27,12 +27,7 @@ from .cost import quadratic, resolve_kappa, saturation_cost, window_weights
 from .excitation import ProbingNoise
 from .extrapolation import ExtrapolationMixin
 from .networks import Actor, Critic
-from .optim import (
-    ActorLaw,
-    CriticIRL,
-    actor_gradient,
-    replay_least_squares,
-)
+from .optim import ActorLaw, CriticIRL, actor_gradient
 from .replay import ReplayMixin
 from .sim.history import HistoryBuffer
 from .systems.base import DelaySystem
@@ -380,14 +375,8 @@ class FTADPController(ReplayMixin, ExtrapolationMixin, BuffersState, Diagnostics
                 self._train_basis(G, self.gamma_buf.lag(M), integral, dV_ft)
             replay = None
             if self.replay_size:
-                if (self.count - M) % self.replay_every == 0:
-                    self._record(delta_phi, mask)
-                    self.rp_phi, self.rp_target = self.replay_equations()
-                    A, c, rank = replay_least_squares(
-                        self.rp_phi, self.rp_target, self.replay_rcond
-                    )
-                    self.rp_ls, self.rp_rank = (A, c), rank
-                    self.rp_spans = rank == self.critic.n_features  # [B]
+                if self.replay_records(self.count):
+                    self.replay_update(delta_phi, mask, self.gamma_buf.count, self.psi_buf.t_newest)
                 replay = self._replay_term
             if extrapolated is not None:
                 replay = extrapolated if replay is None else _summed(replay, extrapolated)

@@ -70,15 +70,17 @@ class Diagnostics:
         pts = [self.psi_buf(t - k * step) for k in range(self.n_lkf + 1)]
         return sum(((pts[k] - pts[k + 1]) ** 2).sum(-1) for k in range(self.n_lkf)) * self.Q3
 
-    def actor_input(self, G: Tensor, w_a: Tensor) -> Tensor:
+    def actor_input(self, G: Tensor, w_a: Tensor, t: float | None = None) -> Tensor:
         """The actor's input (62) ``mu = -eps tanh(A(w_a))`` at Gamma points ``G [K, 4n]``
         with one weight row per point ``w_a [K, l]``; ``[K, m]``.  The same
-        :meth:`preactivation` as the step; the input matrix at the points' states."""
+        :meth:`preactivation` as the step; the input matrix at the points' states and
+        the time ``t`` (s; default the newest recorded)."""
         n = self.n
         z = G[:, :n]
         Xi = self.Xi_const
         if Xi is None:
-            Xi = self._xi(self.nominal.input_matrix(self.psi_buf.t_newest, z + G[:, n : 2 * n]))
+            t = self.psi_buf.t_newest if t is None else t
+            Xi = self._xi(self.nominal.input_matrix(t, z + G[:, n : 2 * n]))
         Jz = self.actor.z_jacobian(self.actor.features_and_jacobian(G)[1])
         grad = torch.bmm(w_a.unsqueeze(1), Jz).squeeze(1)
         A = self.preactivation(Xi, grad, sig(z, 2 * self.b - 1) * self.l1)

@@ -147,6 +147,12 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         self.hyper = torch.zeros(len(HYPER), dtype=dtype, device=device)
         self._hyper_host: tuple[float, ...] | None = None
         self.compile = bool(compile)
+        why = self.compile_refusal(sim) if self.compile else ""
+        if why:
+            raise ValueError(f"the compiled fused loop does not support this run: {why}")
+        #: the next step's grid index on the host, for the replay stack's schedule (its
+        #: recordings, :meth:`~ftadp_torch.replay.ReplayMixin.replay_records`)
+        self._n_next = 0
         self.compile_missing = compiler_missing(device.type) if self.compile else None
         if self.compile_missing is not None:  # no compiler here: the eager fused step
             warn_once(self.compile_missing)
@@ -226,6 +232,16 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         :func:`ftadp_torch.step.refusal`), else the reason it cannot."""
         return refusal(sim)
 
+    @staticmethod
+    def compile_refusal(sim: Simulator) -> str:
+        """``""`` if the compiled loop can also run this simulator (where :meth:`supports`
+        does), else the reason: the replay stack's recordings are a host-side schedule of
+        a few steps (:meth:`~ftadp_torch.replay.ReplayMixin.replay_records`), with an
+        eigendecomposition each, which the eager batch step runs between its steps."""
+        if getattr(sim.controller, "u_buf", None) is not None:
+            return "the replay stack (controller.replay.size > 0) runs on the eager fused step"
+        return ""
+
     def _step(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u):
         """One step of the batch layout: :class:`~ftadp_torch.step.Step` with the laws'
         rates from :attr:`hyper`."""
@@ -248,6 +264,9 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
 
     # ------------------------------------------------------ robots innermost
     def _chunk(self, k: int) -> Callable:
+        if self.step.replay_learns:  # (eager only: compile_refusal)
+            return self._replay_chunk(k)
+
         def run(n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u):
             out = None
             for i in range(k):
@@ -255,6 +274,27 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
                     n + i, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u
                 )
                 x = out[0]
+            return out
+
+        return run
+
+    def _replay_chunk(self, k: int) -> Callable:
+        """``k`` eager steps with the replay stack's recordings where its schedule puts
+        them (the host's grid index :attr:`_n_next`: ``record = (pushed, t)`` of
+        :class:`~ftadp_torch.step.Step`)."""
+        ctrl, dt, t0 = self.ctrl, self.dt, self.t_start
+
+        def run(n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u):
+            out = None
+            for i in range(k):
+                j = self._n_next + i
+                rec = (j + 1, t0 + j * dt) if ctrl.replay_records(j) else None
+                out = self.step(
+                    n + i, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy,
+                    max_u, self.hyper, record=rec,
+                )  # fmt: skip
+                x = out[0]
+            self._n_next += k
             return out
 
         return run
@@ -305,6 +345,7 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         mask = self.mask_ones if ctrl.diverged_mask is None else ctrl.diverged_mask
         if self._n_host != sim.n:  # the step counter lives on the device (no copy per chunk)
             self._n_dev = torch.tensor(sim.n, device=sim.x.device)
+        self._n_next = sim.n
         res = None
         if self.layout == "rows":
             res = self._advance_rows(k, mask, energy, max_u, rec)
@@ -317,7 +358,7 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         sim.x, sim.u = x, u
         sim.n += k
         sim.buffer.count += k
-        for buf in (ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf, ctrl.q_buf):
+        for buf in (ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf, ctrl.q_buf, ctrl.u_buf):
             if buf is not None:
                 buf.count += k
         ctrl.count += k
@@ -351,7 +392,7 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         aux = sim.system.initial_aux(x.shape[0], x.dtype, x.device)
         sim.x = torch.cat((x0, aux), dim=-1)
         sim.u = sim.system.zero_input(x.shape[0], x.dtype, x.device)
-        for buf in (sim.buffer, ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf, ctrl.q_buf):
+        for buf in (sim.buffer, ctrl.psi_buf, ctrl.gamma_buf, ctrl.r_buf, ctrl.q_buf, ctrl.u_buf):
             if buf is None:
                 continue
             buf.count = 0

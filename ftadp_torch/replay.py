@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from .cost import saturation_cost
-from .optim import critic_replay_ls_rate, critic_replay_rate
+from .optim import critic_replay_ls_rate, critic_replay_rate, replay_least_squares
 from .sim.history import HistoryBuffer
 
 
@@ -86,11 +86,44 @@ class ReplayMixin:
             return critic_replay_ls_rate(*self.rp_ls, w, self.replay_gain)
         return critic_replay_rate(self.rp_phi, self.rp_target, w, group["lr"])
 
-    def _window(self, buf: HistoryBuffer) -> Tensor:
-        """The ring ``buf`` of ``M + 1`` points, oldest first, ``[M + 1, B, dim]``."""
-        return torch.roll(buf.values, shifts=-(buf.count % buf.capacity), dims=0)
+    def _window(self, buf: HistoryBuffer, pushed: int | None = None) -> Tensor:
+        """The ring ``buf`` of ``M + 1`` points, oldest first, ``[M + 1, B, dim]``, after
+        ``pushed`` points (default its own count; the fused loop gives its step's, as its
+        rings' counts are set after a call)."""
+        pushed = buf.count if pushed is None else pushed
+        return torch.roll(buf.values, shifts=-(pushed % buf.capacity), dims=0)
 
-    def _record(self, delta_phi: Tensor, mask: Tensor | None) -> None:
+    def replay_records(self, count: int) -> bool:
+        """Whether the controller's step ``count`` (its calls before it; the grid index
+        of a run from ``t_start``) records into the stack: a critic update (a window
+        closed, every step in the sliding mode, every ``M``-th in the sampled one)
+        ``count - M`` a multiple of ``replay_every``.  The schedule is the step count's
+        alone, so the fused loop knows it on the host."""
+        M = self.window_steps
+        if not (self.replay_size and self.learn_critic and count >= M):
+            return False
+        if self.mode != "sliding" and (count - M) % M:
+            return False
+        return (count - M) % self.replay_every == 0
+
+    def replay_update(self, delta_phi: Tensor, mask: Tensor | None, pushed: int, t: float) -> None:
+        """A recording of the stack (every ``replay_every`` critic steps, at the step that
+        closes a window, before its critic update): the window just closed into the stack
+        (:meth:`_record`), the stack's IRL equations for the current actor
+        (:meth:`replay_equations`) and their least-squares form, rank and spanning flags
+        (:func:`~ftadp_torch.optim.replay_least_squares`), which every critic update up
+        to the next recording reads (:meth:`_replay_term`).  ``delta_phi [B, l]`` the
+        closed window's regressor, ``mask [B]`` (or None) the robots that learn,
+        ``pushed`` the points the rings hold so far (this step's included), ``t`` (s) the
+        step's time.  The one form of the generic step and the fused one
+        (:mod:`ftadp_torch.step`)."""
+        self._record(delta_phi, mask, pushed)
+        self.rp_phi, self.rp_target = self.replay_equations(t)
+        A, c, rank = replay_least_squares(self.rp_phi, self.rp_target, self.replay_rcond)
+        self.rp_ls, self.rp_rank = (A, c), rank
+        self.rp_spans = rank == self.critic.n_features  # [B]
+
+    def _record(self, delta_phi: Tensor, mask: Tensor | None, pushed: int | None = None) -> None:
         """Put the window just closed (Gamma and the applied inputs) into the stack: into
         the oldest slot (``replay_keep="recent"``), or, once the stack is full, into the
         slot whose window had the smallest ``|Delta_phi|`` where this one's is larger
@@ -107,23 +140,24 @@ class ReplayMixin:
         if mask is not None:
             pick = pick & mask
         self.rp_count += 1
-        g, u = self._window(self.gamma_buf), self._window(self.u_buf)
+        g, u = self._window(self.gamma_buf, pushed), self._window(self.u_buf, pushed)
         self.rp_gamma = torch.where(pick[:, None, :, None], g[None], self.rp_gamma)
         self.rp_u = torch.where(pick[:, None, :, None], u[None], self.rp_u)
         self.rp_norm = torch.where(pick, norm, self.rp_norm)
 
-    def replay_equations(self) -> tuple[Tensor, Tensor]:
+    def replay_equations(self, t: float | None = None) -> tuple[Tensor, Tensor]:
         r"""The IRL equations (63) of the recorded windows for the current actor ``mu``
         (:func:`point_terms` and :func:`window_sums` of the stack's windows, the actor's
         weights):
         ``kappa I_j + w^T Delta_phi_j = 0`` for the weights ``w`` of ``mu``'s value,
         ``Delta_phi_j = e^{-chi T} phi_c(Gamma_{j,M}) - phi_c(Gamma_{j,0}) - Q_j`` (the
         probing correction's input term folded in).  ``([P, B, l], [P, B])``, zeros for
-        empty slots."""
+        empty slots.  ``t`` (s): the time at which a state-dependent input matrix is
+        taken (default the newest recorded, :func:`point_terms`)."""
         P, M1, B, d = self.rp_gamma.shape
         terms = point_terms(
             self, self.rp_gamma.reshape(P * M1, B, d), self.rp_u.reshape(P * M1, B, -1),
-            self.actor.weight,
+            self.actor.weight, t=t,
         )  # fmt: skip
         dphi, q, target = window_sums(self, *(v.reshape(P, M1, *v.shape[1:]) for v in terms))
         dphi = dphi - q
@@ -141,7 +175,7 @@ class ReplayMixin:
 
 
 def point_terms(
-    ctrl, G: Tensor, u: Tensor, w_a: Tensor, extra=None, grad=None
+    ctrl, G: Tensor, u: Tensor, w_a: Tensor, extra=None, grad=None, t: float | None = None
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     r"""The pointwise terms of the IRL equations (63) along a series of Gamma ``G [K, B,
     4n]`` with the inputs ``u [K, B, m]`` held over each step (``u_k`` over ``[t_k,
@@ -155,12 +189,13 @@ def point_terms(
     in the actor's basis), then ``a`` and ``e`` are ``[K, B, l_grad]``.  ``extra(G,
     z)`` (optional, ``[KB, n]``): one more gradient ``dL/dz`` whose input term is
     appended as the last column of ``a`` and ``e``.  A non-constant ``G_hat`` is taken
-    at the points' states and the newest time (no shipped plant's input matrix depends
-    on ``t``)."""
+    at the points' states and the time ``t`` (s; default the controller's newest
+    recorded; no shipped plant's input matrix depends on ``t``)."""
     K, B, _ = G.shape
     n = ctrl.n
+    t = ctrl.psi_buf.t_newest if t is None else t
     G = G.reshape(K * B, 4 * n)
-    mu = ctrl.actor_input(G, w_a.repeat(K, 1))
+    mu = ctrl.actor_input(G, w_a.repeat(K, 1), t)
     z = G[:, :n]
     r = ctrl.state_cost(z, G[:, 2 * n : 3 * n]) + saturation_cost(mu, ctrl.eps, ctrl.R)
     if grad is None or grad is ctrl.critic:
@@ -174,7 +209,7 @@ def point_terms(
     if ctrl.G_const is not None:
         JG = torch.matmul(Jz, ctrl.G_const)  # [KB, l_grad, m]
     else:
-        Gh = ctrl.nominal.input_matrix(ctrl.psi_buf.t_newest, z + G[:, n : 2 * n])
+        Gh = ctrl.nominal.input_matrix(t, z + G[:, n : 2 * n])
         JG = torch.bmm(Jz, Gh)
     uf = u.reshape(K * B, -1)
     prev = torch.cat((u[:1], u[:-1])).reshape(K * B, -1)

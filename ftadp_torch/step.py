@@ -53,7 +53,7 @@ OPTIONS: dict[str, Callable] = {
     "probing": lambda v: v is None or type(v) is ProbingNoise,
     "probing_correction": lambda v: True,
     "basis_opt": lambda v: v is None,
-    "replay_size": lambda v: v == 0,
+    "replay_size": lambda v: True,  # the batch layout, eagerly (FusedLoop.compile_refusal)
     "learn_critic": lambda v: True,
     "learn_actor": lambda v: True,
     "leak_to_critic": lambda v: True,
@@ -150,6 +150,11 @@ class Step(PlantStep):
         probing = ctrl.probing
         self.probing = probing if probing is not None and probing.amplitude > 0 else None
         self.correct = ctrl.q_buf is not None  # the probing correction of the regressor
+        #: the replay stack: the applied inputs' ring (``u_buf``) written at every step, and
+        #: where the critic learns its term in each critic update and its recordings at
+        #: the steps the host's schedule gives (``record``; the eager batch layout only)
+        self.replay = ctrl.u_buf is not None
+        self.replay_learns = self.replay and ctrl.learn_critic
         self.Xi = ctrl.Xi_const  # [1, m, n], or None: from the nominal model at each step
         self.G_hat = ctrl.G_const
         self.zero = torch.zeros((), dtype=dtype, device=device)
@@ -219,6 +224,7 @@ class Step(PlantStep):
         hyper,
         hist: Tensor | None = None,
         phases: Tensor | None = None,
+        record: tuple[int, float] | None = None,
     ) -> tuple:
         """The step at grid index ``n``: ``x [B, N]`` the state, ``hx``/``hf [cap, B,
         n]`` the plant's history rings, ``psi_b``, ``gam_b``, ``r_b [M + 1, B]`` and
@@ -239,7 +245,16 @@ class Step(PlantStep):
         :attr:`rows_c`, the probing noise of the robots whose ``phases [B, m, K]`` are
         given (a shard's); the sums over the features and states are sums of rows
         (:func:`~ftadp_torch.systems.base.rowsum`), so the step compiles to a few loops
-        over the robots with the robots in the vector lanes."""
+        over the robots with the robots in the vector lanes.
+
+        With a replay stack (``controller.replay_size > 0``; the batch layout, run
+        eagerly): the applied input into the controller's ``u_buf`` ring, the replay
+        term (:meth:`~ftadp_torch.replay.ReplayMixin._replay_term`) in the critic's law,
+        the actor waiting for a spanning stack where asked; ``record = (pushed, t)``
+        at the steps that record (:meth:`~ftadp_torch.replay.ReplayMixin.
+        replay_records`, which the loop reads on the host): the stack's recording
+        (:meth:`~ftadp_torch.replay.ReplayMixin.replay_update`) before this step's critic
+        update, as the generic step records."""
         ctrl, dt, nz = self.ctrl, self.dt, self.n
         M, rows = self.M, hist is not None
         Mp, ax = M + 1, -1 if rows else 0  # the robots' axis of the laws
@@ -309,6 +324,8 @@ class Step(PlantStep):
         slot = (n % Mp).reshape(1)
         gam_b.index_copy_(0, slot, G.unsqueeze(0))
         r_b.index_copy_(0, slot, r.unsqueeze(0))
+        if self.replay:  # the applied input, for the stack's windows
+            ctrl.u_buf.values.index_copy_(0, slot, u.unsqueeze(0))
         if self.correct:  # dphi/dz G_hat (u - u_hat), [B, l] ([l, B])
             if rows:
                 Ge = small_matmul(u - u_hat, c["GhT"], 0)  # [n, B]
@@ -345,6 +362,10 @@ class Step(PlantStep):
                 z_B = z_B + v_ft * disc - finite_time_value(z_old, ft_old, p, robots=ax)
             sq = _dot(dphi, dphi, rows) if rows else None  # (rows: summed row by row)
             rate = critic_irl_rate(dphi, z_B, alpha_c, robots=ax, sq=sq)
+            if self.replay_learns:  # the stack: recorded here, its term in every update
+                if record is not None:
+                    ctrl.replay_update(dphi, mask, *record)
+                rate = rate + ctrl._replay_term(w_c, {"lr": alpha_c})
             apply_rate(w_c, rate, active, self.dt_c, ax)
             if rows:  # w_c^T phi with the updated weights from the old ones (no re-read)
                 value = value + torch.where(active, _dot(rate, phi, True) * self.dt_c, 0.0)
@@ -359,6 +380,8 @@ class Step(PlantStep):
             R = c["Rm"] if rows else ctrl.R
             g_w = actor_gradient(jvp_a, Xi, sech2, R, z_u, eps, robots=ax)  # (67)
             target = w_c if ctrl.leak_to_critic else None
+            if self.replay_learns and ctrl.replay_actor_waits:  # policy evaluation first
+                learns = learns & ctrl.rp_spans
             apply_rate(w_a, actor_rate(g_w, w_a, alpha_a, eta, target), learns, dt, ax)
         if not rows:
             value = (w_c * phi).sum(-1)  # with the updated weights

@@ -102,3 +102,19 @@ def assert_same_run(a, b, tol: float) -> None:
     assert set(ca.last) == set(cb.last)
     for key in ca.last:
         torch.testing.assert_close(ca.last[key].cpu(), cb.last[key].cpu(), rtol=tol, atol=tol)
+    if getattr(ca, "u_buf", None) is not None:
+        # the replay stack, its inputs' ring and its equations (their least-squares form
+        # is one function of these, whose inverse amplifies rounding by up to 1/rcond:
+        # its effect is in the weights above)
+        assert (ca.u_buf.count, ca.rp_count) == (cb.u_buf.count, cb.rp_count)
+        for x, y in (
+            (ca.u_buf.values, cb.u_buf.values),
+            (ca.rp_gamma, cb.rp_gamma),
+            (ca.rp_u, cb.rp_u),
+            (ca.rp_norm, cb.rp_norm),
+            (ca.rp_phi, cb.rp_phi),
+            (ca.rp_target, cb.rp_target),
+        ):
+            torch.testing.assert_close(x.cpu(), y.cpu(), rtol=tol, atol=tol)
+        assert torch.equal(ca.rp_rank.cpu(), cb.rp_rank.cpu())
+        assert torch.equal(ca.rp_spans.cpu(), cb.rp_spans.cpu())

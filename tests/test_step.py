@@ -153,6 +153,26 @@ CASES = {
     "ft-value": dict(ft_value=True, b=0.75),
     "ft-value-linear-b1": dict(plant="linear", inputs=("z",), ft_value=True),
     "ft-value-rbf-sampled": dict(critic="rbf", ft_value=True, b=0.8, mode="sampled"),
+    # the replay stack (eagerly): 50 recordings into 6 slots, the largest kept, solved by
+    # least squares, the actor waiting for the stack to span the critic's features
+    "replay-least-squares-largest": dict(
+        plant="linear",
+        inputs=("z",),
+        probing="noise",
+        replay_size=6,
+        replay_every=7,
+        replay_keep="largest",
+        replay_solver="least_squares",
+        replay_actor_waits=True,
+        replay_rcond=1e-8,
+    ),  # fmt: skip
+    # the gradient form on a state-dependent input matrix (its equations' inputs from Xi
+    # at the points), the recent ring wrapping
+    "replay-gradient-vl": dict(
+        plant="vl", critic="rbf", inputs=("z",), probing="noise", replay_size=4, replay_every=9
+    ),
+    # the sampled mode: a recording at each of the 8 updates into 3 slots, on the robot
+    "replay-sampled": dict(mode="sampled", probing="noise", replay_size=3, replay_every=1),
 }
 
 
@@ -182,6 +202,9 @@ def test_fused_step_equals_the_generic_step(case):
     if b.controller.q_buf is not None:
         torch.testing.assert_close(a.controller.q_buf.values, b.controller.q_buf.values)
     assert_same_run(a, b, TOL)
+    ctrl = b.controller
+    if ctrl.replay_size:  # the stack was filled past its slots, and excites some directions
+        assert ctrl.rp_count > ctrl.replay_size and bool((ctrl.rp_rank > 0).all())
     assert bool(torch.isfinite(acc).all()) and bool((acc[1] > 0).all())
 
 
@@ -205,7 +228,7 @@ def test_the_fused_cost_is_the_applied_inputs():
 
 
 def test_what_the_step_refuses_it_names():
-    """A delay shorter than a step, a host-side reference, a replay stack, a subclass:
+    """A delay shorter than a step, a host-side reference, the extrapolation, a subclass:
     each refused with its reason, and ``FusedLoop`` raises it."""
     from ftadp_torch.systems import FunctionReference
 
@@ -216,7 +239,7 @@ def test_what_the_step_refuses_it_names():
             lambda s: setattr(s.controller, "reference", FunctionReference(lambda t: [0] * 2, 2)),
             "reference",
         ),  # fmt: skip
-        (_run(replay_size=5), None, "replay_size=5"),
+        (_run(extrapolation_points=4), None, "ex_points=4"),
     ]
     for sim, change, reason in cases:
         if change is not None:
