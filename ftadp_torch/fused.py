@@ -383,7 +383,9 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         weights and the learning mask as they are: the simulator and controller are then
         what a new run of the same configuration would be, in the same tensors, so the
         compiled graphs go on without a recompilation.  The rings are zeroed in place, as
-        a new run's are."""
+        a new run's are (a replay stack's inputs' ring too; the stack itself is kept, as
+        the weights are: its windows' equations hold on any trajectory and each recording
+        re-evaluates them for the actor of the time)."""
         sim, ctrl = self.sim, self.ctrl
         x, n = sim.x, ctrl.n
         if tuple(x0.shape) != (x.shape[0], n):

@@ -208,6 +208,25 @@ def test_fused_step_equals_the_generic_step(case):
     assert bool(torch.isfinite(acc).all()) and bool((acc[1] > 0).all())
 
 
+def test_a_restart_keeps_the_replay_stack_and_starts_its_ring_again():
+    """An episode's restart (:meth:`FusedLoop.restart`) zeroes the replay stack's inputs'
+    ring with the others and keeps the stack, as the weights are kept; the next episode
+    records from its first window on, as a new run's stack records."""
+    sim = _run(**_case("replay-sampled"))
+    loop, ctrl = FusedLoop(sim), sim.controller
+    loop.advance(200)
+    stack = [t.clone() for t in (ctrl.rp_gamma, ctrl.rp_phi, ctrl.rp_target)]
+    count = ctrl.rp_count
+    assert count == 3 and float(ctrl.u_buf.values.abs().sum()) > 0
+    loop.restart(sim.buffer.history.clone())
+    assert ctrl.u_buf.count == 0 and float(ctrl.u_buf.values.abs().sum()) == 0
+    assert ctrl.rp_count == count
+    for a, b in zip(stack, (ctrl.rp_gamma, ctrl.rp_phi, ctrl.rp_target)):
+        assert torch.equal(a, b)
+    loop.advance(51)  # step 50 (the 51st) closes the first window: a recording
+    assert ctrl.rp_count == count + 1
+
+
 def test_the_fused_cost_is_the_applied_inputs():
     """With probing the realised cost (8) accumulates the utility of the applied (probed)
     input, as the trainer's eager loop does (``r_applied``), not of ``u_hat``."""
