@@ -2,7 +2,8 @@
 
 Workload: the WMR plant (delay 0.5 s), the FT-ADP controller with a quadratic basis on the
 whole Gamma (36 features), RK4, dt = 1e-3, both laws at every step (``--workloads``: also
-the same with an RBF or MLP basis, or a linear plant, :data:`WORKLOADS`).  Reported: steps/s
+the same with an RBF or MLP basis, a linear plant, or that plant with the critic's replay
+stack, :data:`WORKLOADS`).  Reported: steps/s
 for one robot, robot-steps/s for batches, the memory the run's tensors hold, and the same
 workload as a plain NumPy per-step loop (written below) measured in the same run.
 """
@@ -31,8 +32,10 @@ from .systems import ConstantReference, LinearSystem, SinusoidReference, Wheeled
 #: the case the robots-innermost loop takes) and the others the fused step takes, each a
 #: change of one part of it: the basis (RBF on a grid of 2^8 centres, an MLP of 64 and 36
 #: tanh units) or the plant (a lightly damped linear plant, two states, one input, the
-#: same delay, regulated to zero)
-WORKLOADS = ("wmr", "rbf", "mlp", "linear")
+#: same delay, regulated to zero); and an option, the critic's replay stack on the linear
+#: plant (``experiment=lqr_check``'s: 50 windows, a recording every 10 critic steps, the
+#: largest kept, the least-squares form, the actor waiting for a spanning stack)
+WORKLOADS = ("wmr", "rbf", "mlp", "linear", "replay")
 
 
 def torch_loop(batch: int, device: str, dtype: torch.dtype, workload: str = "wmr"):
@@ -44,10 +47,13 @@ def torch_loop(batch: int, device: str, dtype: torch.dtype, workload: str = "wmr
         "mlp": lambda: MLPBasis(8, hidden=(64, 36)),
     }.get(workload, lambda: PolynomialBasis(8, 2))()
     args = dict(CFG)
-    if workload == "linear":
+    if workload in ("linear", "replay"):
         mats = dict(A=[[0.0, 1.0], [-1.0, -0.2]], B=[[0.0], [1.0]], delay=0.5)
         plant, nominal, ref = LinearSystem(**mats), LinearSystem(**mats), ConstantReference()
         args["l1"] = 1.0
+    if workload == "replay":
+        args.update(replay_size=50, replay_every=10, replay_keep="largest")
+        args.update(replay_solver="least_squares", replay_actor_waits=True, replay_rcond=1e-10)
     else:
         plant, nominal, ref = WheeledMobileRobot(), WheeledMobileRobot(), SinusoidReference()
     critic = Critic(basis, 2, batch_size=batch, seed=0)

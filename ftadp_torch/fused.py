@@ -147,12 +147,6 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         self.hyper = torch.zeros(len(HYPER), dtype=dtype, device=device)
         self._hyper_host: tuple[float, ...] | None = None
         self.compile = bool(compile)
-        why = self.compile_refusal(sim) if self.compile else ""
-        if why:
-            raise ValueError(f"the compiled fused loop does not support this run: {why}")
-        #: the next step's grid index on the host, for the replay stack's schedule (its
-        #: recordings, :meth:`~ftadp_torch.replay.ReplayMixin.replay_records`)
-        self._n_next = 0
         self.compile_missing = compiler_missing(device.type) if self.compile else None
         if self.compile_missing is not None:  # no compiler here: the eager fused step
             warn_once(self.compile_missing)
@@ -232,22 +226,16 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         :func:`ftadp_torch.step.refusal`), else the reason it cannot."""
         return refusal(sim)
 
-    @staticmethod
-    def compile_refusal(sim: Simulator) -> str:
-        """``""`` if the compiled loop can also run this simulator (where :meth:`supports`
-        does), else the reason: the replay stack's recordings are a host-side schedule of
-        a few steps (:meth:`~ftadp_torch.replay.ReplayMixin.replay_records`), with an
-        eigendecomposition each, which the eager batch step runs between its steps."""
-        if getattr(sim.controller, "u_buf", None) is not None:
-            return "the replay stack (controller.replay.size > 0) runs on the eager fused step"
-        return ""
-
-    def _step(self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u):
+    def _step(
+        self, n: Tensor, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u,
+        rp=None, record=None,
+    ):  # fmt: skip
         """One step of the batch layout: :class:`~ftadp_torch.step.Step` with the laws'
-        rates from :attr:`hyper`."""
+        rates from :attr:`hyper` (``rp``, ``record``: a replay stack's, see there)."""
         return self.step(
-            n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u, self.hyper
-        )
+            n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u, self.hyper,
+            rp=rp, record=record,
+        )  # fmt: skip
 
     def _signature(self, kind: str) -> tuple:
         """The key of a compiled graph's shared code object (:func:`~ftadp_torch.graphs.
@@ -264,8 +252,19 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
 
     # ------------------------------------------------------ robots innermost
     def _chunk(self, k: int) -> Callable:
-        if self.step.replay_learns:  # (eager only: compile_refusal)
-            return self._replay_chunk(k)
+        if self.step.replay:  # the stack's tensors one more input (no recording inside)
+
+            def run_rp(n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u, rp):
+                out = None
+                for i in range(k):
+                    out = self._step(
+                        n + i, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy,
+                        max_u, rp,
+                    )  # fmt: skip
+                    x = out[0]
+                return out
+
+            return run_rp
 
         def run(n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u):
             out = None
@@ -274,27 +273,6 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
                     n + i, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u
                 )
                 x = out[0]
-            return out
-
-        return run
-
-    def _replay_chunk(self, k: int) -> Callable:
-        """``k`` eager steps with the replay stack's recordings where its schedule puts
-        them (the host's grid index :attr:`_n_next`: ``record = (pushed, t)`` of
-        :class:`~ftadp_torch.step.Step`)."""
-        ctrl, dt, t0 = self.ctrl, self.dt, self.t_start
-
-        def run(n, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy, max_u):
-            out = None
-            for i in range(k):
-                j = self._n_next + i
-                rec = (j + 1, t0 + j * dt) if ctrl.replay_records(j) else None
-                out = self.step(
-                    n + i, x, hx, hf, psi_b, gam_b, r_b, q_b, w_c, w_a, mask, energy,
-                    max_u, self.hyper, record=rec,
-                )  # fmt: skip
-                x = out[0]
-            self._n_next += k
             return out
 
         return run
@@ -345,7 +323,6 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         mask = self.mask_ones if ctrl.diverged_mask is None else ctrl.diverged_mask
         if self._n_host != sim.n:  # the step counter lives on the device (no copy per chunk)
             self._n_dev = torch.tensor(sim.n, device=sim.x.device)
-        self._n_next = sim.n
         res = None
         if self.layout == "rows":
             res = self._advance_rows(k, mask, energy, max_u, rec)
@@ -429,5 +406,25 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
             ctrl.critic.weight,
             ctrl.actor.weight,
         )
-        out, self._n_dev = self._batch.run(k, self._n_dev, sim.x, *bufs, mask, energy, max_u)
+        if not self.step.replay:
+            out, self._n_dev = self._batch.run(k, self._n_dev, sim.x, *bufs, mask, energy, max_u)
+            return out
+        # a replay stack: the steps between its recordings with its tensors as inputs
+        # (whole chunks compiled, the rest eagerly), each recording step eagerly, as the
+        # host's schedule gives them (ReplayMixin.replay_records)
+        j, end, x, out = sim.n, sim.n + k, sim.x, None
+        while j < end:
+            r = j
+            while r < end and not (self.step.replay_learns and ctrl.replay_records(r)):
+                r += 1
+            if r > j:
+                args = (*bufs, mask, energy, max_u, ctrl.replay_tensors())
+                out, self._n_dev = self._batch.run(r - j, self._n_dev, x, *args)
+                x, j = out[0], r
+            if j < end:  # step j records
+                out = self._step(
+                    self._n_dev, x, *bufs, mask, energy, max_u, ctrl.replay_tensors(),
+                    (j + 1, self.t_start + j * self.dt),
+                )  # fmt: skip
+                x, j, self._n_dev = out[0], j + 1, self._n_dev + 1
         return out

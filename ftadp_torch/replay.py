@@ -80,11 +80,29 @@ class ReplayMixin:
 
     def _replay_term(self, w: Tensor, group: dict) -> Tensor:
         """The replay term's rate at the critic's weights ``w [B, l]`` (for
-        :meth:`CriticIRL.step`): the gradient form with the law's ``alpha_c``, or the
-        least-squares form with ``replay_gain``."""
+        :meth:`CriticIRL.step`): :meth:`replay_rate` with the law's ``alpha_c`` and the
+        stack's tensors."""
+        return self.replay_rate(w, group["lr"], self.replay_tensors())
+
+    def replay_tensors(self) -> tuple[Tensor, ...]:
+        """The run's replay tensors a step reads, in the order of :meth:`replay_rate`'s
+        ``rp``: the applied inputs' ring ``[M + 1, B, m]``, the stack's equations
+        ``Delta_phi [P, B, l]`` and ``kappa I [P, B]``, their least-squares form ``A [B,
+        l, l]``, ``c [B, l]``, and whether each robot's stack spans the features ``[B]``
+        (the fused step takes them as inputs: a recording replaces them)."""
+        return (self.u_buf.values, self.rp_phi, self.rp_target, *self.rp_ls, self.rp_spans)
+
+    def replay_rate(self, w: Tensor, alpha_c, rp: tuple[Tensor, ...]) -> Tensor:
+        """The replay term's rate at the critic's weights ``w [B, l]`` from the tensors
+        ``rp`` of :meth:`replay_tensors`: the gradient form
+        (:func:`~ftadp_torch.optim.critic_replay_rate`) with the law's rate ``alpha_c``
+        (a float, or a compiled step's 0-d tensor), or the least-squares form
+        (:func:`~ftadp_torch.optim.critic_replay_ls_rate`) with ``replay_gain``; the one
+        form of the generic step and the fused one."""
+        _, phi, target, A, c, _ = rp
         if self.replay_solver == "least_squares":
-            return critic_replay_ls_rate(*self.rp_ls, w, self.replay_gain)
-        return critic_replay_rate(self.rp_phi, self.rp_target, w, group["lr"])
+            return critic_replay_ls_rate(A, c, w, self.replay_gain)
+        return critic_replay_rate(phi, target, w, alpha_c)
 
     def _window(self, buf: HistoryBuffer, pushed: int | None = None) -> Tensor:
         """The ring ``buf`` of ``M + 1`` points, oldest first, ``[M + 1, B, dim]``, after

@@ -73,7 +73,7 @@ class RowsLayout:
     ROWS_OPTIONS: dict[str, Callable] = {
         "mode": lambda v: v in ("sliding", "sampled"),
         "G_const": lambda v: v is not None,
-        "replay_size": lambda v: v == 0,  # (the batch layout's, eagerly: compile_refusal)
+        "replay_size": lambda v: v == 0,  # the batch layout's (its recordings between calls)
     }
 
     @staticmethod

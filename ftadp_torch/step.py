@@ -53,7 +53,7 @@ OPTIONS: dict[str, Callable] = {
     "probing": lambda v: v is None or type(v) is ProbingNoise,
     "probing_correction": lambda v: True,
     "basis_opt": lambda v: v is None,
-    "replay_size": lambda v: True,  # the batch layout, eagerly (FusedLoop.compile_refusal)
+    "replay_size": lambda v: True,  # the batch layout (RowsLayout.ROWS_OPTIONS)
     "learn_critic": lambda v: True,
     "learn_actor": lambda v: True,
     "leak_to_critic": lambda v: True,
@@ -150,9 +150,10 @@ class Step(PlantStep):
         probing = ctrl.probing
         self.probing = probing if probing is not None and probing.amplitude > 0 else None
         self.correct = ctrl.q_buf is not None  # the probing correction of the regressor
-        #: the replay stack: the applied inputs' ring (``u_buf``) written at every step, and
-        #: where the critic learns its term in each critic update and its recordings at
-        #: the steps the host's schedule gives (``record``; the eager batch layout only)
+        #: the replay stack (``rp``, :meth:`~ftadp_torch.replay.ReplayMixin.replay_tensors`):
+        #: the applied inputs' ring written at every step, and where the critic learns
+        #: its term in each critic update and its recordings at the steps the host's
+        #: schedule gives (``record``, eagerly)
         self.replay = ctrl.u_buf is not None
         self.replay_learns = self.replay and ctrl.learn_critic
         self.Xi = ctrl.Xi_const  # [1, m, n], or None: from the nominal model at each step
@@ -224,6 +225,7 @@ class Step(PlantStep):
         hyper,
         hist: Tensor | None = None,
         phases: Tensor | None = None,
+        rp: tuple[Tensor, ...] | None = None,
         record: tuple[int, float] | None = None,
     ) -> tuple:
         """The step at grid index ``n``: ``x [B, N]`` the state, ``hx``/``hf [cap, B,
@@ -247,14 +249,15 @@ class Step(PlantStep):
         (:func:`~ftadp_torch.systems.base.rowsum`), so the step compiles to a few loops
         over the robots with the robots in the vector lanes.
 
-        With a replay stack (``controller.replay_size > 0``; the batch layout, run
-        eagerly): the applied input into the controller's ``u_buf`` ring, the replay
-        term (:meth:`~ftadp_torch.replay.ReplayMixin._replay_term`) in the critic's law,
-        the actor waiting for a spanning stack where asked; ``record = (pushed, t)``
-        at the steps that record (:meth:`~ftadp_torch.replay.ReplayMixin.
+        With a replay stack (``controller.replay_size > 0``; the batch layout): ``rp``
+        its tensors (:meth:`~ftadp_torch.replay.ReplayMixin.replay_tensors`), the
+        applied input into its inputs' ring, the replay term
+        (:meth:`~ftadp_torch.replay.ReplayMixin.replay_rate`) in the critic's law, the
+        actor waiting for a spanning stack where asked; ``record = (pushed, t)`` (eager
+        only) at the steps that record (:meth:`~ftadp_torch.replay.ReplayMixin.
         replay_records`, which the loop reads on the host): the stack's recording
         (:meth:`~ftadp_torch.replay.ReplayMixin.replay_update`) before this step's critic
-        update, as the generic step records."""
+        update, as the generic step records, and the new stack's term."""
         ctrl, dt, nz = self.ctrl, self.dt, self.n
         M, rows = self.M, hist is not None
         Mp, ax = M + 1, -1 if rows else 0  # the robots' axis of the laws
@@ -325,7 +328,7 @@ class Step(PlantStep):
         gam_b.index_copy_(0, slot, G.unsqueeze(0))
         r_b.index_copy_(0, slot, r.unsqueeze(0))
         if self.replay:  # the applied input, for the stack's windows
-            ctrl.u_buf.values.index_copy_(0, slot, u.unsqueeze(0))
+            rp[0].index_copy_(0, slot, u.unsqueeze(0))
         if self.correct:  # dphi/dz G_hat (u - u_hat), [B, l] ([l, B])
             if rows:
                 Ge = small_matmul(u - u_hat, c["GhT"], 0)  # [n, B]
@@ -365,7 +368,8 @@ class Step(PlantStep):
             if self.replay_learns:  # the stack: recorded here, its term in every update
                 if record is not None:
                     ctrl.replay_update(dphi, mask, *record)
-                rate = rate + ctrl._replay_term(w_c, {"lr": alpha_c})
+                    rp = ctrl.replay_tensors()
+                rate = rate + ctrl.replay_rate(w_c, alpha_c, rp)
             apply_rate(w_c, rate, active, self.dt_c, ax)
             if rows:  # w_c^T phi with the updated weights from the old ones (no re-read)
                 value = value + torch.where(active, _dot(rate, phi, True) * self.dt_c, 0.0)
@@ -381,7 +385,7 @@ class Step(PlantStep):
             g_w = actor_gradient(jvp_a, Xi, sech2, R, z_u, eps, robots=ax)  # (67)
             target = w_c if ctrl.leak_to_critic else None
             if self.replay_learns and ctrl.replay_actor_waits:  # policy evaluation first
-                learns = learns & ctrl.rp_spans
+                learns = learns & rp[-1]
             apply_rate(w_a, actor_rate(g_w, w_a, alpha_a, eta, target), learns, dt, ax)
         if not rows:
             value = (w_c * phi).sum(-1)  # with the updated weights

@@ -406,11 +406,6 @@ def _backend(cfg: DictConfig, sim: Simulator, steps: int, spec=None):
         if want == "auto":
             return None, "eager"
         raise ConfigError("trainer.backend", want, f"not for this run: {why}; use eager or auto")
-    if compiled and FusedLoop.compile_refusal(sim):
-        if want == "compiled":
-            why = FusedLoop.compile_refusal(sim)
-            raise ConfigError("trainer.backend", want, f"not for this run: {why}; use fused")
-        compiled = False  # auto: the eager fused step
     shards = cfg.trainer.get("shards")
     t = cfg.trainer
     try:

@@ -42,18 +42,20 @@ def test_bench_writes_its_table(tmp_path, capsys):
 
 
 def test_bench_times_the_other_workloads(tmp_path, capsys):
-    """``--workloads``: the RBF and MLP bases and the linear plant, each on the eager and
-    the fused loop (the fused step takes all three, eagerly in the batch layout)."""
+    """``--workloads``: the RBF and MLP bases, the linear plant and that plant with a replay
+    stack, each on the eager and the fused loop (the fused step takes all four, eagerly
+    in the batch layout)."""
     out = tmp_path / "w.json"
     main(
         ["--sizes", "3", "--steps", "20", "--batch-steps", "10", "--json", str(out)]
-        + ["--backends", "eager", "fused", "--repeats", "1", "--workloads", "rbf", "mlp", "linear"]
+        + ["--backends", "eager", "fused", "--repeats", "1", "--workloads", "rbf", "mlp"]
+        + ["linear", "replay"]
     )
     res = json.loads(out.read_text())
     rows = [(r["workload"], r["backend"], r["batch"], r["layout"]) for r in res["torch"]]
     assert rows == [
         (w, b, n, "batch")
-        for w in ("rbf", "mlp", "linear")
+        for w in ("rbf", "mlp", "linear", "replay")
         for b in ("eager", "fused")
         for n in (1, 3)
     ]

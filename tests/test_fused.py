@@ -504,19 +504,17 @@ def test_layout_choice_and_errors(monkeypatch):
 def test_supports_names_what_it_cannot_run():
     """Both layouts take probing noise, an off-grid delay and the sampled mode (what the
     batch step takes and the robots-innermost one does not is named by ``rows_supports``:
-    ``tests/test_step.py``); a replay stack runs on the eager batch step alone (its
-    recordings a host-side schedule): the robots-innermost step and the compiled loop
-    name it, and the extrapolation is refused by both layouts."""
+    ``tests/test_step.py``); a replay stack runs on the batch step alone (its recordings
+    between the loop's calls): the robots-innermost step names it, and compiled the
+    loop takes the batch layout; the extrapolation is refused by both layouts."""
     for kw in (dict(probing=noise()), dict(delay=0.3305), dict(mode="sampled")):
         (sim, _) = _pair(batch=1, **kw)
         assert FusedLoop.supports(sim) == "" and FusedLoop.rows_supports(sim) == ""
-        assert FusedLoop.compile_refusal(sim) == ""
     (sim, _) = _pair(batch=1, replay_size=3)
     assert FusedLoop.supports(sim) == ""
     assert "replay_size=3" in FusedLoop.rows_supports(sim)
-    assert "replay stack" in FusedLoop.compile_refusal(sim)
-    with pytest.raises(ValueError, match="replay stack"):
-        FusedLoop(sim, compile=True)
+    with pytest.raises(ValueError, match="replay_size=3"):
+        FusedLoop(sim, compile=True, layout="rows")
     assert FusedLoop(sim).layout == "batch"
     (sim, _) = _pair(batch=1, extrapolation_points=3)
     assert "ex_points=3" in FusedLoop.supports(sim)
@@ -544,7 +542,7 @@ def test_trainer_backends_agree_and_report(tmp_path):
         rtol=1e-12,
         atol=1e-12,
     )
-    # a run the fused loop cannot take: auto falls back; a replay stack: the eager fused step
+    # a run the fused loop cannot take: auto falls back; a replay stack: the fused loop
     probe = train_here(tmp_path / "probe", "controller.extrapolation.points=4", *common)
     assert probe["backend"] == "eager"
     replay = train_here(tmp_path / "replay", "controller.replay.size=5", *common)

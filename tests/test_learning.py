@@ -272,8 +272,8 @@ def test_the_fused_loop_refuses_what_it_does_not_implement():
                          controller=ctrl)  # fmt: skip
 
     assert FusedLoop.supports(sim_of()) == ""
-    assert FusedLoop.supports(sim_of(replay_size=5)) == ""  # the eager batch step's
-    assert "replay stack" in FusedLoop.compile_refusal(sim_of(replay_size=5))
+    assert FusedLoop.supports(sim_of(replay_size=5)) == ""  # the batch step's
+    assert "replay_size=5" in FusedLoop.rows_supports(sim_of(replay_size=5))
     assert "ex_points=4" in FusedLoop.supports(sim_of(extrapolation_points=4))
     # an option the fast step has not been shown to run is refused by its name
     old = FTADPController.OPTIONS

@@ -372,15 +372,24 @@ def test_vl_plant_value_after_learning_is_finite():
         dict(critic="rbf", actor="mlp", disturbance=True, probing="noise", delay=0.1504,
              delay_estimate=0.1207, mode="sampled"),
         dict(plant="linear-delayed", critic="mlp", delay_estimate=0.1),
+        dict(plant="linear", inputs=("z",), probing="noise", replay_size=6, replay_every=7,
+             replay_keep="largest", replay_actor_waits=True, replay_rcond=1e-8),
     ],
-    ids=["robot-rbf-mlp-disturbed-probed-offgrid-sampled", "linear-mlp"],
+    ids=["robot-rbf-mlp-disturbed-probed-offgrid-sampled", "linear-mlp", "linear-replay"],
 )  # fmt: skip
 def test_compiled_batch_layout_equals_the_generic_step(case):
     """The same step compiled in the batch layout (graphs of 3 steps, so each call of 100
-    ends with one step run eagerly; the GPU's form) on two runs: a critic and an actor on
-    two bases, a disturbance, probing noise, delays off the grid and the sampled mode on
-    the robot; the delayed linear plant with an MLP basis.  600 steps equal the generic
-    loop's to 1e-10."""
+    ends with one step run eagerly; the GPU's form) on three runs: a critic and an actor
+    on two bases, a disturbance, probing noise, delays off the grid and the sampled mode
+    on the robot; the delayed linear plant with an MLP basis; a replay stack (its
+    tensors the graphs' inputs, its 79 recordings eager steps between them, 7 steps
+    apart: two graphs of 3 steps between two; the largest windows kept, the actor
+    waiting for the stack to span: one robot's from step 85, the other's all along).
+    600 steps equal the generic loop's to 1e-10.  (The replay's gradient form: its
+    least-squares form, eagerly in
+    ``test_fused_step_equals_the_generic_step``, inverts a Gram matrix whose smallest
+    eigenvalue is 4e-8 of its largest in these short windows, which would carry the
+    graphs' other rounding into the weights amplified up to 1/rcond = 1e8.)"""
     kw = dict(case)
     if kw.get("probing") == "noise":
         kw["probing"] = _probing()

@@ -318,7 +318,6 @@ def test_slurm_launcher_config_composes():
         ("trainer.class_optimum.generations=2.5", "trainer.class_optimum.generations"),
         # the loops (on two robots, as trainer.shards needs)
         ("trainer.backend=fused controller.extrapolation.points=4", "trainer.backend"),
-        ("trainer.backend=compiled controller.replay.size=5", "trainer.backend"),
         ("trainer.backend=compiled trainer.compile_chunk=3", "trainer.compile_chunk"),
         ("trainer.backend=jit", "trainer.backend"),
         ("trainer.shards=0 trainer.batch_size=2", "trainer.shards"),
@@ -904,10 +903,10 @@ def test_auto_compiles_where_the_steps_pay_for_it():
     cfg.trainer.compile_min_steps = 15000
     assert _compile_pays(cfg, run.sim, run.steps) is have
     assert _compile_pays(cfg, run.sim, run.steps - 1) is False
-    cfg.controller.replay.size = 5  # not for the compiled loop: the eager fused step
+    cfg.controller.replay.size = 5  # the batch layout's compiled chunks
     replay = build(validate(cfg))
     loop, backend = _backend(cfg, replay.sim, replay.steps)
-    assert backend == "fused" and not loop.compile
+    assert backend == ("compiled" if have else "fused") and loop.layout == "batch"
     cfg.controller.replay.size = 0
     cfg.controller.extrapolation.points = 4  # not for the fused loop: eager, whatever the steps
     ex = build(validate(cfg))
