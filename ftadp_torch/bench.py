@@ -159,6 +159,7 @@ def time_torch(
         "shards": 1 if loop is None else loop.shards,
         "workers": 1 if loop is None else loop.workers,
         "steps_per_call": unit,
+        "chunk": None if loop is None else loop.chunk,  # the loop's (a replay stack's tiles)
         "record_every": 0 if loop is None else record_every,
         "batch": batch,
         "steps": steps,
@@ -356,7 +357,7 @@ def _row_line(name: str, r: dict, base: float, compile_chunk: int) -> str:
                 name += f", {r['shards']} shards on {r['workers']}"
             name += ")"
         else:
-            name += f" (chunk {compile_chunk if r['batch'] == 1 else 1})"
+            name += f" (chunk {r.get('chunk') or (compile_chunk if r['batch'] == 1 else 1)})"
     return (
         f"{name:<48}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
         f"{rs / base:>9.2f}{1e6 / rs:>15.2f}{r.get('state_MiB', float('nan')):>8.1f}"

@@ -70,18 +70,22 @@ class Diagnostics:
         pts = [self.psi_buf(t - k * step) for k in range(self.n_lkf + 1)]
         return sum(((pts[k] - pts[k + 1]) ** 2).sum(-1) for k in range(self.n_lkf)) * self.Q3
 
-    def actor_input(self, G: Tensor, w_a: Tensor, t: float | None = None) -> Tensor:
+    def actor_input(
+        self, G: Tensor, w_a: Tensor, t: float | None = None, Jz: Tensor | None = None
+    ) -> Tensor:
         """The actor's input (62) ``mu = -eps tanh(A(w_a))`` at Gamma points ``G [K, 4n]``
         with one weight row per point ``w_a [K, l]``; ``[K, m]``.  The same
         :meth:`preactivation` as the step; the input matrix at the points' states and
-        the time ``t`` (s; default the newest recorded)."""
+        the time ``t`` (s; default the newest recorded).  ``Jz``: the actor's ``d phi /
+        d z`` ``[K, l, n]`` at ``G`` where the caller has it (else formed here)."""
         n = self.n
         z = G[:, :n]
         Xi = self.Xi_const
         if Xi is None:
             t = self.psi_buf.t_newest if t is None else t
             Xi = self._xi(self.nominal.input_matrix(t, z + G[:, n : 2 * n]))
-        Jz = self.actor.z_jacobian(self.actor.features_and_jacobian(G)[1])
+        if Jz is None:
+            Jz = self.actor.z_jacobian(self.actor.features_and_jacobian(G)[1])
         grad = torch.bmm(w_a.unsqueeze(1), Jz).squeeze(1)
         A = self.preactivation(Xi, grad, sig(z, 2 * self.b - 1) * self.l1)
         return torch.tanh(A) * (-self.eps)

@@ -38,6 +38,7 @@ to 4e-7 relative).
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -155,6 +156,9 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         if int(chunk) < 1:
             raise ValueError(f"chunk must be >= 1 steps, got {chunk}")
         self.chunk = int(chunk)
+        if self.step.replay_learns and self.compile:  # graphs that tile the steps between
+            # two recordings (each recording step runs eagerly), not leaving eager steps
+            self.chunk = math.gcd(self.chunk, ctrl.replay_interval() - 1)
         if layout not in ("auto", "batch", "rows"):
             raise ValueError(f"layout must be auto, batch or rows, got {layout!r}")
         if layout == "rows" and not self.compile:

@@ -6,6 +6,8 @@ critic's law (the gradient form or the least-squares form of :mod:`ftadp_torch.o
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -124,6 +126,14 @@ class ReplayMixin:
             return False
         return (count - M) % self.replay_every == 0
 
+    def replay_interval(self) -> int:
+        """The steps from one recording to the next (:meth:`replay_records`): every
+        ``replay_every`` steps in the sliding mode, ``lcm(M, replay_every)`` in the
+        sampled one."""
+        if self.mode == "sliding":
+            return self.replay_every
+        return math.lcm(self.window_steps, self.replay_every)
+
     def replay_update(self, delta_phi: Tensor, mask: Tensor | None, pushed: int, t: float) -> None:
         """A recording of the stack (every ``replay_every`` critic steps, at the step that
         closes a window, before its critic update): the window just closed into the stack
@@ -213,15 +223,17 @@ def point_terms(
     n = ctrl.n
     t = ctrl.psi_buf.t_newest if t is None else t
     G = G.reshape(K * B, 4 * n)
-    mu = ctrl.actor_input(G, w_a.repeat(K, 1), t)
-    z = G[:, :n]
-    r = ctrl.state_cost(z, G[:, 2 * n : 3 * n]) + saturation_cost(mu, ctrl.eps, ctrl.R)
     if grad is None or grad is ctrl.critic:
         grad = ctrl.critic
         phi, J = ctrl.critic.features_and_jacobian(G)
     else:  # the critic's features, the Jacobian of the other network's
         phi, J = ctrl.critic.features(G), grad.features_and_jacobian(G)[1]
     Jz = grad.z_jacobian(J)  # [KB, l_grad, n]
+    # the actor on the critic's basis: its Jacobian is the one just formed
+    shared = ctrl.share_basis and grad is ctrl.critic
+    mu = ctrl.actor_input(G, w_a.repeat(K, 1), t, Jz if shared else None)
+    z = G[:, :n]
+    r = ctrl.state_cost(z, G[:, 2 * n : 3 * n]) + saturation_cost(mu, ctrl.eps, ctrl.R)
     if extra is not None:
         Jz = torch.cat((Jz, extra(G, z).unsqueeze(1)), 1)  # [KB, l_grad + 1, n]
     if ctrl.G_const is not None:
