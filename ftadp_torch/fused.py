@@ -13,7 +13,10 @@ the first call pays the compilation, which ``ftadp-bench`` and ``metrics.json`` 
 apart), in one of two layouts:
 
 * ``layout="batch"``: the tensors as the simulator holds them, ``[B, ...]``; a chunk of
-  ``chunk`` steps is one graph, the rest of a call runs eagerly;
+  ``chunk`` steps is one graph, the rest of a call runs eagerly (with a replay stack the
+  steps between two of its recordings so, each recording step eagerly: its
+  eigendecomposition and its new tensors, :meth:`~ftadp_torch.replay.ReplayMixin.
+  replay_update`, between two graphs);
 * ``layout="rows"`` (the default on a CPU, from one robot, and from
   :attr:`FusedLoop.ROWS_MIN_BATCH` robots on a GPU, where the run is one the
   robots-innermost step takes, :meth:`~ftadp_torch.rows.RowsLayout.rows_supports`):
