@@ -51,11 +51,11 @@ def torch_loop(batch: int, device: str, dtype: torch.dtype, workload: str = "wmr
         mats = dict(A=[[0.0, 1.0], [-1.0, -0.2]], B=[[0.0], [1.0]], delay=0.5)
         plant, nominal, ref = LinearSystem(**mats), LinearSystem(**mats), ConstantReference()
         args["l1"] = 1.0
+    else:
+        plant, nominal, ref = WheeledMobileRobot(), WheeledMobileRobot(), SinusoidReference()
     if workload == "replay":
         args.update(replay_size=50, replay_every=10, replay_keep="largest")
         args.update(replay_solver="least_squares", replay_actor_waits=True, replay_rcond=1e-10)
-    else:
-        plant, nominal, ref = WheeledMobileRobot(), WheeledMobileRobot(), SinusoidReference()
     critic = Critic(basis, 2, batch_size=batch, seed=0)
     actor = Actor(basis, 2, batch_size=batch, seed=10_000)
     ctrl = FTADPController(nominal, ref, critic, actor, **args)

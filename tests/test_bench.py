@@ -66,6 +66,34 @@ def test_bench_times_the_other_workloads(tmp_path, capsys):
         torch_loop(1, "cpu", torch.float64, "quadratic")
 
 
+def test_each_workload_is_the_run_it_names():
+    """Each workload changes one part of the default and keeps the rest: the basis (RBF,
+    MLP: the robot), the plant (linear: no replay stack), the replay stack (on the linear
+    plant, ``experiment=lqr_check``'s settings)."""
+    from ftadp_torch.bases import MLPBasis, PolynomialBasis, RBFBasis
+    from ftadp_torch.systems import LinearSystem, WheeledMobileRobot
+
+    want = {
+        "wmr": (WheeledMobileRobot, PolynomialBasis, 0),
+        "rbf": (WheeledMobileRobot, RBFBasis, 0),
+        "mlp": (WheeledMobileRobot, MLPBasis, 0),
+        "linear": (LinearSystem, PolynomialBasis, 0),
+        "replay": (LinearSystem, PolynomialBasis, 50),
+    }
+    for workload, (plant, basis, slots) in want.items():
+        sim = torch_loop(1, "cpu", torch.float64, workload)
+        ctrl = sim.controller
+        assert type(sim.system) is plant and type(ctrl.nominal) is plant, workload
+        assert type(ctrl.critic.basis) is basis and ctrl.replay_size == slots, workload
+    ctrl = torch_loop(1, "cpu", torch.float64, "replay").controller
+    assert (ctrl.replay_every, ctrl.replay_keep, ctrl.replay_solver) == (
+        10,
+        "largest",
+        "least_squares",
+    )
+    assert ctrl.replay_actor_waits
+
+
 @pytest.mark.compiler
 def test_compiled_call_floor_is_a_positive_time():
     from ftadp_torch.bench import compiled_call_floor
