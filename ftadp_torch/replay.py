@@ -95,8 +95,9 @@ class ReplayMixin:
         return (self.u_buf.values, self.rp_phi, self.rp_target, *self.rp_ls, self.rp_spans)
 
     def replay_rate(self, w: Tensor, alpha_c, rp: tuple[Tensor, ...]) -> Tensor:
-        """The replay term's rate at the critic's weights ``w [B, l]`` from the tensors
-        ``rp`` of :meth:`replay_tensors`: the gradient form
+        """The replay term's rate (the law (65) over the stack, beyond the paper) at the
+        critic's weights ``w [B, l]``, ``[B, l]`` (1/s times the weights' units), from the
+        tensors ``rp`` of :meth:`replay_tensors`: the gradient form
         (:func:`~ftadp_torch.optim.critic_replay_rate`) with the law's rate ``alpha_c``
         (a float, or a compiled step's 0-d tensor), or the least-squares form
         (:func:`~ftadp_torch.optim.critic_replay_ls_rate`) with ``replay_gain``; the one
