@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from .baselines import LQRController, PIController
-from .graphs import Chunks, signature
+from .graphs import Chunks, loop_mode, signature
 from .metrics import add_step_cost, add_step_energy
 from .plant_step import PlantStep, plant_refusal
 from .run_metrics import CostSpec, utility_of, weights_of
@@ -98,7 +98,6 @@ class BaselineLoop:
 
         return run
 
-    @torch.no_grad()
     def advance(
         self,
         k: int,
@@ -107,7 +106,12 @@ class BaselineLoop:
         rec: Recorder | None = None,
     ) -> Tensor:
         """Run ``k >= 1`` steps (``energy [2, B]``: the energy and the realised cost;
-        ``rec``: the run's recorder, written at its samples); returns the last input."""
+        ``rec``: the run's recorder, written at its samples); returns the last input.  In
+        the mode of :func:`~ftadp_torch.graphs.loop_mode`."""
+        with loop_mode(self.compile):
+            return self._advance(k, rec, energy, max_u)
+
+    def _advance(self, k, rec, energy, max_u) -> Tensor:
         sim = self.sim
         k = int(k)
         if k < 1:

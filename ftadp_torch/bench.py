@@ -23,6 +23,7 @@ from .bases import MLPBasis, PolynomialBasis, RBFBasis
 from .bench_numpy import CFG, time_numpy
 from .config import ConfigError, check_device, int_at_least
 from .controller import FTADPController
+from .graphs import loop_mode
 from .io import save_json
 from .networks import Actor, Critic
 from .sim import Simulator
@@ -146,7 +147,7 @@ def time_torch(
     for _ in range(max(1, repeats)):  # the best of the repeats: the least disturbed
         sync()
         t0 = time.perf_counter()
-        with torch.no_grad():
+        with loop_mode(backend == "compiled"):  # the trainer's mode for the eager step
             for _ in range(steps // unit):
                 advance(unit)
         sync()

@@ -297,7 +297,6 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         self.compile, self.layout, self._pending = False, "batch", None
         self._batch.compile = False
 
-    @torch.no_grad()
     def advance(
         self,
         k: int,
@@ -308,7 +307,8 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         """Run ``k >= 1`` steps; returns the input of the last one ``[B, m]``.  With
         ``compile=True`` the robots-innermost layout runs the ``k`` steps in one compiled
         call (any ``k``, one graph); the batch layout runs the whole chunks of ``chunk``
-        steps compiled and the rest eagerly.
+        steps compiled and the rest eagerly; in the mode of
+        :func:`~ftadp_torch.graphs.loop_mode` (inference mode where no graph runs).
 
         ``rec``: a :class:`~ftadp_torch.samples.Recorder` of this run whose slots up to
         the current step are written (``rec.k == n // rec.every + 1`` after ``n`` steps);
@@ -317,6 +317,15 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         in one call.  The CPU loop of the rows layout writes the samples inside its
         compiled loop (if ``rec.R`` robots fit in one shard); elsewhere the steps run
         in pieces that end on the samples."""
+        with self.mode():
+            return self._advance(k, energy, max_u, rec)
+
+    def mode(self):
+        """The autograd mode of this loop's calls (:func:`~ftadp_torch.graphs.loop_mode`;
+        eager after a compiler error)."""
+        return graphs.loop_mode(self.compile)
+
+    def _advance(self, k: int, energy, max_u, rec) -> Tensor:
         sim, ctrl = self.sim, self.ctrl
         k = int(k)
         if k < 1:
@@ -360,7 +369,6 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
             rec.k = sim.n // rec.every + 1
         return u
 
-    @torch.no_grad()
     def restart(self, x0: Tensor) -> None:
         """Start the run again at ``t_start`` from the constant history ``x0 [B, n]`` (the
         controlled states; the plant's initial auxiliary states and a zero input), the
@@ -370,6 +378,10 @@ class FusedLoop(RowsLayout, RowsLoop, Shards, LoopSamples):
         a new run's are (a replay stack's inputs' ring too; the stack itself is kept, as
         the weights are: its windows' equations hold on any trajectory and each recording
         re-evaluates them for the actor of the time)."""
+        with self.mode():
+            self._restart(x0)
+
+    def _restart(self, x0: Tensor) -> None:
         sim, ctrl = self.sim, self.ctrl
         x, n = sim.x, ctrl.n
         if tuple(x0.shape) != (x.shape[0], n):

@@ -103,6 +103,20 @@ def shared_code(fn: Callable, key: tuple) -> Callable:
     return types.MethodType(g, fn.__self__) if hasattr(fn, "__func__") else g
 
 
+def loop_mode(compiled: bool, grads_inside: bool = False):
+    """The autograd mode a loop's calls run in (a context manager): inference mode for
+    eager steps (no autograd bookkeeping on their small tensors), ``no_grad`` where whole
+    chunks run compiled (a graph is guarded on its inputs' dispatch keys, and the state
+    an inference-mode step makes, inference tensors, would make it compile a second
+    time) or where the step forms a gradient of its own inside (``grads_inside``: a
+    trained basis's optimizer, under its own ``enable_grad``, which inference mode would
+    not give).  The loop's state is changed in place only in the mode that made it (the
+    loops' ``restart``)."""
+    import torch
+
+    return torch.no_grad() if compiled or grads_inside else torch.inference_mode()
+
+
 def signature(*items) -> tuple:
     """A key for :func:`shared_code`: each tensor of ``items`` as its shape, dtype, device
     and strides (``None`` kept), anything else as itself (hashable)."""

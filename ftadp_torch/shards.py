@@ -23,10 +23,11 @@ def _own_copy(cols: Tensor, own: list[tuple[Tensor, Tensor]]) -> Tensor:
     return own[-1][0]
 
 
-def _no_grad_call(fn: Callable, *args):
-    """``fn(*args)`` with autograd off (grad mode is per thread: a pool's thread starts
-    with it on, and the compiled graph is guarded on it)."""
-    with torch.no_grad():
+def _call_in_mode(mode: Callable, fn: Callable, *args):
+    """``fn(*args)`` in the autograd mode ``mode()`` of the loop's own thread
+    (:meth:`~ftadp_torch.fused.FusedLoop.mode`: the mode is per thread, a pool's thread
+    starts with autograd on, and the compiled graph is guarded on it)."""
+    with mode():
         return fn(*args)
 
 
@@ -129,7 +130,7 @@ class Shards:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(W - 1, thread_name_prefix="ftadp-shard")
                 weakref.finalize(self, self._pool.shutdown, wait=False)
-            futures = [self._pool.submit(_no_grad_call, calls, j) for j in range(1, W)]
+            futures = [self._pool.submit(_call_in_mode, self.mode, calls, j) for j in range(1, W)]
             try:
                 stops = calls(0)
             finally:  # never return while a shard still runs on the run's tensors

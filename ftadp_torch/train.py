@@ -31,6 +31,7 @@ from .episodes import (
     policy_moves,
     record_episode,
 )
+from .graphs import loop_mode
 from .io import save_json, save_npz
 from .run_metrics import (
     compute_metrics,
@@ -172,6 +173,8 @@ def _train(cfg: DictConfig) -> dict:
         write_hparams_start(logger, cfg)
         logger.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg) + "```", 0)
 
+    # the generic step's autograd mode (a trained basis's optimizer forms its gradient)
+    trains_basis = getattr(ctrl, "basis_opt", None) is not None
     stop = _Stop()
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     status = "ok"
@@ -227,7 +230,8 @@ def _train(cfg: DictConfig) -> dict:
             while step < run.steps:
                 if fused is None:
                     t_n = sim.t
-                    u = sim.step()
+                    with loop_mode(False, trains_basis):
+                        u = sim.step()
                     M.add_step_energy(energy, u, dt)
                     if spec is not None:
                         M.add_step_cost(acc[1], utility_of(ctrl, spec), t_n, spec.chi, dt)

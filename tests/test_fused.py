@@ -857,6 +857,25 @@ def test_restart_is_a_new_run():
         fa.restart(torch.zeros(3, 2))
 
 
+def test_the_eager_loop_runs_in_inference_mode_and_restarts_there():
+    """The eager fused loop steps in inference mode (:func:`~ftadp_torch.graphs.
+    loop_mode`): the state it makes is made of inference tensors, a restart changes it
+    in place in that mode, and the loop steps on from there; a compiled loop's mode is
+    ``no_grad`` (its graphs' guards would see inference tensors as new inputs), and so is
+    a step's that forms a gradient inside (a trained basis)."""
+    a, _ = _pair(batch=2)
+    fa = FusedLoop(a)
+    fa.advance(60)
+    assert torch.is_inference(a.x) and not torch.is_inference(a.controller.critic.weight)
+    fa.restart(torch.full((2, 2), 0.1, dtype=torch.float64))
+    fa.advance(60)
+    assert torch.is_inference(a.x) and bool(torch.isfinite(a.x).all())
+    modes = ((False, False, True), (True, False, False), (False, True, False))
+    for compiled, inside, infer in modes:
+        with graphs_mod.loop_mode(compiled, inside):
+            assert torch.is_inference_mode_enabled() is infer and not torch.is_grad_enabled()
+
+
 def _trainer_run(overrides: list[str]):
     """A run built as ``ftadp-train`` builds it, its recorder and accumulators."""
     from hydra import compose, initialize_config_module

@@ -1084,3 +1084,17 @@ def test_the_z_factor_basis_keeps_the_default_runs_control():
         for _ in range(300):
             u_full, u_zf = runs[0].sim.step(), runs[1].sim.step()
             torch.testing.assert_close(u_zf, u_full, rtol=1e-12, atol=1e-12)
+
+
+def test_a_trained_basis_trains_through_the_trainer(tmp_path):
+    """The trainer runs the generic step in inference mode except where a basis is trained
+    (its optimizer needs autograd, :meth:`FTADPController.set_basis_optimizer`): a short
+    run with a trainable MLP critic basis ends with the basis moved and Adam's state
+    stepped, a step for each of the critic's updates after the first window."""
+    run = tmp_path / "mlp"
+    basis = ("basis@critic_basis=mlp", "critic_basis.trainable=true")
+    m = train_here(run, *basis, "trainer.t_final=0.2", "logger=none", "trainer.figures=false")
+    assert m["status"] == "ok" and m["backend"] == "eager", m
+    ckpt = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)
+    steps = [float(s["step"]) for s in ckpt["basis_opt"]["state"].values()]
+    assert steps and all(s >= 1 for s in steps), steps
