@@ -98,29 +98,54 @@ class PlantStep:
         #: per stage offset ``c`` (0, 1/2, 1 steps): the look-up's point ``k - n`` and
         #: fraction ``theta`` for the delayed state at ``t_n + c dt - delay``
         self.lags = {c: lag_of(c - sim.delay / sim.dt) for c in (0.0, 0.5, 1.0)}
+        #: the ring points the stages read, ``k - n`` (one gather of them all), and per
+        #: stage its Hermite terms ``(point, ring, weight)`` (ring 0 the values, 1 the rates)
+        stages = (0.0, 0.5, 1.0) if type(sim.integrator) is RK4 else (0.0,)
+        self.points = sorted(
+            {b + j for b, th in map(self.lags.get, stages) for j in ((0, 1) if th else (0,))}
+        )
+        self.terms = {c: self._terms(*self.lags[c]) for c in stages}
+        #: whether every point lies before ``n`` (a delay of two steps or more): then all
+        #: the stages' look-ups are read at once, before the step's own point is pushed
+        self.early = max(self.points) < 0
+        dev = sim.x.device
+        self._offsets = torch.tensor(self.points, dtype=torch.long, device=dev)
         self.n = sim.system.state_dim
         self.rk4 = type(sim.integrator) is RK4
         self.hist0 = sim.buffer.history  # the constant history [B, n]
 
-    def _delayed(self, n: Tensor, c: float, hx: Tensor, hf: Tensor, hist: Tensor) -> Tensor:
-        """The controlled states at the stage time ``t_n + c dt - delay`` ``[B, n]`` (the
-        rings' layout: ``[n, B]`` for the rows step's, with ``hist`` the same), as the
-        simulator's :class:`~ftadp_torch.sim.history.HistoryBuffer` gives them: before
-        ``t_start`` the history; else the cubic Hermite interpolant between the stored
-        points ``k`` and ``k + 1`` (values and rates) at the fraction ``theta``, a stored
-        point where ``theta = 0``.  A constant delay fixes ``k - n`` and ``theta`` per
-        stage (:attr:`lags`), so the look-up is a few ring reads."""
-        base, theta = self.lags[c]
-        k = n + base
-        cap = hx.shape[0]
-        i0 = torch.clamp(k, min=0) % cap
-        x0 = _row(hx, i0)
+    def _terms(self, base: int, theta: float) -> list[tuple[int, int, float]]:
+        """A stage's look-up as ``(index into points, ring, weight)`` terms: the stored
+        point ``base`` where ``theta = 0``, else the cubic Hermite interpolant
+        (:func:`~ftadp_torch.sim.history.hermite_weights`) between ``base`` and
+        ``base + 1``, values (ring 0) and rates (ring 1)."""
+        i = self.points.index(base)
         if theta == 0.0:
-            return torch.where(k < 0, hist, x0)
-        i1 = torch.clamp(k + 1, min=0) % cap
-        h00, h10, h01, h11 = hermite_weights(theta, self.dt)  # (constants of the graph)
-        out = x0 * h00 + _row(hf, i0) * h10 + _row(hx, i1) * h01 + _row(hf, i1) * h11
-        return torch.where(k < 0, hist, out)
+            return [(i, 0, 1.0)]
+        h00, h10, h01, h11 = hermite_weights(theta, self.dt)
+        return [(i, 0, h00), (i, 1, h10), (i + 1, 0, h01), (i + 1, 1, h11)]
+
+    def _delayed(self, n: Tensor, cs: tuple, hx: Tensor, hf: Tensor, hist: Tensor) -> list:
+        """The controlled states at the stage times ``t_n + c dt - delay``, ``c`` in
+        ``cs``, each ``[B, n]`` (the rings' layout: ``[n, B]`` for the rows step's, with
+        ``hist`` the same), as the simulator's
+        :class:`~ftadp_torch.sim.history.HistoryBuffer` gives them: before ``t_start`` the
+        history; else the cubic Hermite interpolant between the stored points ``k`` and
+        ``k + 1`` (values and rates) at the fraction ``theta``, a stored point where
+        ``theta = 0``.  A constant delay fixes ``k - n`` and ``theta`` per stage
+        (:attr:`lags`), so the look-ups are one gather of the points they read from each
+        ring and a few products (:attr:`terms`)."""
+        cap = hx.shape[0]
+        idx = torch.clamp(n + self._offsets, min=0) % cap
+        rings = (hx.index_select(0, idx).unbind(0), hf.index_select(0, idx).unbind(0))
+        out = []
+        for c in cs:
+            (i, r, w), *rest = self.terms[c]
+            val = rings[r][i] if w == 1.0 else rings[r][i] * w
+            for i, r, w in rest:
+                val = val + rings[r][i] * w
+            out.append(torch.where(n < -self.lags[c][0], hist, val))
+        return out
 
     def integrate(self, n: Tensor, t: Tensor, x, u, hx, hf, hist=None, dim: int = -1) -> Tensor:
         """RK4 (or Euler) over ``f``, the stages at their own times, the delayed state of
@@ -141,7 +166,11 @@ class PlantStep:
             x = x.unbind(0)
         else:
             f, ctl = self.plant.f, lambda v: v[:, :nz]
-        k1 = f(t, x, self._delayed(n, 0.0, hx, hf, hist) if lag else ctl(x), u)
+        later = (0.5, 1.0) if self.rk4 else ()
+        if lag:  # every stage's look-up at once where they all precede the push
+            first = (0.0, *later) if self.early else (0.0,)
+            d = self._delayed(n, first, hx, hf, hist)
+        k1 = f(t, x, d[0] if lag else ctl(x), u)
         idx = (n % hx.shape[0]).reshape(1)
         hx.index_copy_(0, idx, ctl(x).unsqueeze(0))
         hf.index_copy_(0, idx, ctl(k1).unsqueeze(0))
@@ -149,13 +178,14 @@ class PlantStep:
             out = _axpy(x, dt, k1)
         else:
             h = 0.5 * dt
-            dm = self._delayed(n, 0.5, hx, hf, hist) if lag else None
+            if lag and not self.early:
+                d = d + self._delayed(n, later, hx, hf, hist)
             x2 = _axpy(x, h, k1)
-            k2 = f(t + h, x2, dm if lag else ctl(x2), u)
+            k2 = f(t + h, x2, d[1] if lag else ctl(x2), u)
             x3 = _axpy(x, h, k2)
-            k3 = f(t + h, x3, dm if lag else ctl(x3), u)
+            k3 = f(t + h, x3, d[1] if lag else ctl(x3), u)
             x4 = _axpy(x, dt, k3)
-            k4 = f(t + dt, x4, self._delayed(n, 1.0, hx, hf, hist) if lag else ctl(x4), u)
+            k4 = f(t + dt, x4, d[2] if lag else ctl(x4), u)
             if rows:
                 acc = [(a + b) * 2.0 + c + d for a, b, c, d in zip(k2, k3, k1, k4)]
             else:

@@ -247,3 +247,63 @@ def test_the_robot_constants_do_not_depend_on_the_default_dtype():
     assert a.keys() == b.keys()
     for key in a:
         assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("delayed", [False, True])
+def test_linear_f_is_its_equation_in_both_forms_and_follows_its_matrices(monkeypatch, delayed):
+    """``A x + A_d x_del + B u`` written here row by row, against the plant's eager matrix
+    form and its per-row form under :func:`torch.compile` (faked by ``is_compiling``); the
+    same sums of three to five terms of size ~3 in another order: to 1e-14.  The eager
+    form's transposed matrices follow a move to float32 (to float32's rounding of the
+    same sums, 1e-5 here) and a loaded state (new matrices in place)."""
+    gen = torch.Generator().manual_seed(5)
+    A, B = [[0.0, 1.0], [-2.0, -0.3]], [[0.5, 0.0], [1.0, -1.0]]
+    Ad = [[0.2, 0.0], [0.4, -0.1]] if delayed else None
+    plant = LinearSystem(A, B, delay=0.1 if delayed else 0.0, A_delay=Ad)
+    x, xd, u = (torch.randn(6, 2, generator=gen, dtype=torch.float64) for _ in range(3))
+
+    def by_hand(A, B, Ad):
+        rows = []
+        for i in range(2):
+            acc = sum(A[i][j] * x[:, j] + B[i][j] * u[:, j] for j in range(2))
+            if Ad is not None:
+                acc = acc + sum(Ad[i][j] * xd[:, j] for j in range(2))
+            rows.append(acc)
+        return torch.stack(rows, -1)
+
+    want = by_hand(A, B, Ad)
+    torch.testing.assert_close(plant.f(0.0, x, xd, u), want, rtol=0, atol=1e-14)
+    with monkeypatch.context() as m:
+        m.setattr(torch.compiler, "is_compiling", lambda: True)
+        torch.testing.assert_close(plant.f(0.0, x, xd, u), want, rtol=0, atol=1e-14)
+    plant32 = LinearSystem(A, B, delay=plant.delay, A_delay=Ad)
+    plant32.f(0.0, x, xd, u)  # its transposes made in float64, then moved
+    got32 = plant32.to(torch.float32).f(0.0, x.float(), xd.float(), u.float())
+    assert got32.dtype == torch.float32
+    torch.testing.assert_close(got32.double(), want, rtol=0, atol=1e-5)
+    A2 = [[1.0, 0.0], [0.5, 2.0]]
+    state = plant.state_dict()
+    state["A"] = torch.tensor(A2, dtype=torch.float64)
+    plant.load_state_dict(state)
+    torch.testing.assert_close(plant.f(0.0, x, xd, u), by_hand(A2, B, Ad), rtol=0, atol=1e-14)
+
+
+def test_a_loaded_robot_state_folds_its_constants_again():
+    """The robot's ``f`` reads constants folded from its buffers: a state loaded from
+    another robot (another delayed coupling ``D``, ripple phases and rolling resistance,
+    all buffers) gives that robot's ``f`` exactly (the same folded sums)."""
+    gen = torch.Generator().manual_seed(6)
+    a = WheeledMobileRobot()
+    b = WheeledMobileRobot(
+        D=[[-0.5, 0.2], [0.1, -0.4]], ripple_phase=(0.3, -0.7), rolling_coeff=(0.01, 0.02)
+    )
+    x = torch.randn(4, 7, generator=gen, dtype=torch.float64)
+    xd = torch.randn(4, 2, generator=gen, dtype=torch.float64)
+    u = torch.randn(4, 2, generator=gen, dtype=torch.float64)
+    assert not torch.equal(a.f(0.0, x, xd, u), b.f(0.0, x, xd, u))
+    a.load_state_dict(b.state_dict())
+    assert torch.equal(a.f(0.0, x, xd, u), b.f(0.0, x, xd, u))
+    rows = a.f_rows(0.0, x.unbind(1), xd.unbind(1), u.unbind(1))
+    assert torch.equal(
+        torch.stack(rows, 1), torch.stack(b.f_rows(0.0, x.unbind(1), xd.unbind(1), u.unbind(1)), 1)
+    )

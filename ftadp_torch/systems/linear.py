@@ -50,8 +50,24 @@ class LinearSystem(DelaySystem):
         self._terms = [A_t.tolist(), B_t.tolist()] + ([Ad.tolist()] if A_delay is not None else [])
 
     def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
-        """``A x + A_d x_delayed + B u``, ``[B, n]`` (:meth:`f_rows` stacked)."""
-        return torch.stack(self.f_rows(t, x.unbind(-1), x_delayed.unbind(-1), u.unbind(-1)), -1)
+        """``A x + A_d x_delayed + B u``, ``[B, n]``: two or three matrix products eagerly;
+        :meth:`f_rows` stacked under :func:`torch.compile` (where the rows fuse into one
+        pointwise loop and a tiny matmul would be an external kernel of its own)."""
+        if torch.compiler.is_compiling():
+            return torch.stack(self.f_rows(t, x.unbind(-1), x_delayed.unbind(-1), u.unbind(-1)), -1)
+        A_T, B_T, Ad_T = self._T
+        out = torch.mm(x, A_T).addmm_(u, B_T)
+        return out.addmm_(x_delayed, Ad_T) if self.has_delayed_term else out
+
+    @property
+    def _T(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``A^T, B^T, A_d^T``, contiguous (made again after a move to another dtype or
+        device or an in-place change of a matrix, a loaded state)."""
+        key = tuple((m.data_ptr(), m._version) for m in (self.A, self.B, self.A_delay))
+        if getattr(self, "_T_key", None) != key:
+            self._T_cache = tuple(m.mT.contiguous() for m in (self.A, self.B, self.A_delay))
+            self._T_key = key
+        return self._T_cache
 
     def f_rows(self, t, x, x_delayed, u) -> list:
         """:meth:`f` on rows (see :meth:`DelaySystem.f_rows`); zero coefficients dropped."""

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .base import DelaySystem, as_matrix, math_of, small_matmul
+from .base import DelaySystem, as_matrix, math_of
 
 
 class WheeledMobileRobot(DelaySystem):
@@ -178,6 +178,7 @@ class WheeledMobileRobot(DelaySystem):
         )  # [v, omega] @ wheel_rate = [vartheta1', vartheta2'] (rad/s)
         self.disturbance = disturbance
         self._fold_constants()
+        self.register_load_state_dict_post_hook(_refold)  # a loaded state: folded again
 
     def _apply(self, fn, recurse=True):
         out = super()._apply(fn, recurse)
@@ -192,6 +193,21 @@ class WheeledMobileRobot(DelaySystem):
         self._ripple_T = (-(self.Minv_B * self.T_ripple)).T.contiguous()
         self._D_T = self.D.T.contiguous()
         self._minv0 = float(self.Minv[0, 0])
+        # the whole of f that is linear in feats = [u, ripple, tanh(v_del), omega^2, x]
+        # [B, 14]: one matrix K [14, 7] and an offset c7 [7], f = c7 + feats K plus
+        # v (cos phi, sin phi) in the X', Y' columns (the rows of x carry the drag's v term,
+        # phi' = omega and the wheel rates)
+        dt, dev = self._g_T.dtype, self._g_T.device
+        K = torch.zeros(14, 7, dtype=dt, device=dev)
+        K[0:2, 0:2], K[2:4, 0:2], K[4:6, 0:2] = self._g_T, self._ripple_T, self._D_T
+        K[6, 0] = -self.omega2_coeff * self._minv0
+        K[7, 0] = -self.v_coeff * self._minv0
+        K[8, 4] = 1.0
+        K[7:9, 5:7] = self.wheel_rate
+        self._lin = K
+        self._lin_T = K.T.contiguous()
+        self._neg_xi = -self.ripple_phase
+        self._lin_c = torch.cat((self._acc_const, torch.zeros(5, dtype=dt, device=dev)))
         # the same constants as Python numbers, for the per-row form of f
         self._k = {
             "c": self._acc_const.tolist(),
@@ -221,7 +237,10 @@ class WheeledMobileRobot(DelaySystem):
         """(104) for ``v = x[:, :2]`` plus the kinematics; ``[B, 7]``.
 
         Evaluated in the folded form of :meth:`_fold_constants` (M is diagonal, so the
-        ``V v`` term acts on the speed row only); :meth:`resistance` is the term-by-term
+        ``V v`` term acts on the speed row only): one product of the terms linear in
+        ``[u, ripple, tanh(v_del), omega^2, x]`` with a constant ``[14, 7]`` matrix, then
+        the kinematics' ``v cos(phi), v sin(phi)`` (15 tensor operations a call eagerly,
+        36 with a product and a sum per term); :meth:`resistance` is the term-by-term
         form of the same drift.  ``dim=0`` evaluates the same expression on
         robots-innermost tensors (``x [7, B]``, ``x_delayed [2, B]``, ``u [2, B]`` ->
         ``[7, B]``), the layout of :class:`~ftadp_torch.fused.FusedLoop`'s compiled step."""
@@ -233,30 +252,25 @@ class WheeledMobileRobot(DelaySystem):
         def col(a: Tensor, i: int, k: int = 1) -> Tensor:
             return a.narrow(dim, i, k)
 
-        def const(c: Tensor) -> Tensor:  # a per-state constant [k] along the state axis
-            return c if dim == -1 else c.unsqueeze(-1)
-
-        v, omega, phi = col(x, 0), col(x, 1), col(x, 4)
-        ripple = torch.cos(col(x, 5, 2) * self.ripple_lugs - const(self.ripple_phase))
-        mm = small_matmul
-        acc = mm(u, self._g_T, dim) + const(self._acc_const)
-        acc += mm(ripple, self._ripple_T, dim)
-        acc += mm(torch.tanh(x_delayed), self._D_T, dim)
-        drag = v * self.v_coeff + omega * omega * self.omega2_coeff
-        col(acc, 0).sub_(drag, alpha=self._minv0)
+        ripple = torch.cos(
+            torch.add(
+                self._neg_xi if dim == -1 else self._neg_xi.unsqueeze(-1),
+                col(x, 5, 2),
+                alpha=self.ripple_lugs,
+            )
+        )
+        omega = col(x, 1)
+        feats = torch.cat((u, ripple, torch.tanh(x_delayed), omega * omega, x), dim=dim)
+        if dim == -1:
+            out = torch.addmm(self._lin_c, feats, self._lin)
+        else:
+            out = torch.addmm(self._lin_c.unsqueeze(-1), self._lin_T, feats)
+        phi = col(x, 4)
+        col(out, 2, 2).addcmul_(col(x, 0), torch.cat((torch.cos(phi), torch.sin(phi)), dim=dim))
         if self.disturbance is not None:
             w = self.disturbance(t)  # [B, 2] or [2]
-            acc = acc + (w if dim == -1 else (w.T if w.ndim == 2 else w.unsqueeze(-1)))
-        return torch.cat(
-            (
-                acc,
-                v * torch.cos(phi),
-                v * torch.sin(phi),
-                omega,
-                mm(col(x, 0, 2), self.wheel_rate, dim),
-            ),
-            dim=dim,
-        )
+            col(out, 0, 2).add_(w if dim == -1 else (w.T if w.ndim == 2 else w.unsqueeze(-1)))
+        return out
 
     def _f_rows(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor, dim: int) -> Tensor:
         """:meth:`f` state by state, the constants as numbers: what ``f`` evaluates under
@@ -307,3 +321,8 @@ class WheeledMobileRobot(DelaySystem):
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         """``g = M^-1 B`` of (104), ``[B, 2, 2]`` (1/(kg m) and 1/(kg m^2) blocks)."""
         return self.Minv_B.expand(x.shape[0], 2, 2)
+
+
+def _refold(plant: WheeledMobileRobot, incompatible_keys) -> None:
+    """After ``load_state_dict``: the folded constants of the loaded buffers."""
+    plant._fold_constants()
