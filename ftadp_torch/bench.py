@@ -4,7 +4,8 @@ Workload: the WMR plant (delay 0.5 s), the FT-ADP controller with a quadratic ba
 whole Gamma (36 features), RK4, dt = 1e-3, both laws at every step (``--workloads``: also
 the same with an RBF or MLP basis, a linear plant, or that plant with the critic's replay
 stack, :data:`WORKLOADS`).  Reported: steps/s
-for one robot, robot-steps/s for batches, the memory the run's tensors hold, and the same
+for one robot, robot-steps/s for batches, the memory the run's tensors hold, the ATen
+operations a step of the eager loops dispatches (:func:`count_ops`), and the same
 workload as a plain NumPy per-step loop (written below) measured in the same run.
 """
 
@@ -18,6 +19,7 @@ import time
 from pathlib import Path
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from .bases import MLPBasis, PolynomialBasis, RBFBasis
 from .bench_numpy import CFG, time_numpy
@@ -64,6 +66,28 @@ def torch_loop(batch: int, device: str, dtype: torch.dtype, workload: str = "wmr
     ctrl.to(device=device, dtype=dtype)
     x0 = torch.zeros(batch, 2, dtype=dtype, device=device)
     return Simulator(plant, CFG["dt"], history=x0, controller=ctrl)
+
+
+class _OpCounter(TorchDispatchMode):
+    """Counts the ATen operations dispatched while it is active (after autograd and the
+    composite operations' decompositions: what the kernels' dispatcher runs)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.count += 1
+        return func(*args, **(kwargs or {}))
+
+
+def count_ops(fn, *args) -> int:
+    """The ATen operations ``fn(*args)`` dispatches: the per-call cost of an eager loop
+    that a timing on a busy machine does not show (each costs some microseconds on a
+    CPU whatever its size; ``ftadp-bench``'s ``ops/step`` column)."""
+    with _OpCounter() as counter:
+        fn(*args)
+    return counter.count
 
 
 def state_bytes(sim: Simulator) -> int:
@@ -153,6 +177,11 @@ def time_torch(
         sync()
         walls.append(time.perf_counter() - t0)
     wall = min(walls)
+    ops = None  # the ATen operations a step of the eager loops dispatches (10 steps or more)
+    if backend == "eager" or (backend == "fused" and not record_every):
+        calls = max(1, 10 // unit)
+        with loop_mode(False):
+            ops = count_ops(lambda: [advance(unit) for _ in range(calls)]) / (calls * unit)
     out = {
         "workload": workload,
         "backend": backend,
@@ -164,6 +193,7 @@ def time_torch(
         "record_every": 0 if loop is None else record_every,
         "batch": batch,
         "steps": steps,
+        "ops_per_step": ops,
         "wall_s": wall,
         "walls_s": walls,
         "warmup_s": warm,
@@ -302,7 +332,7 @@ def main(argv=None) -> None:
         f"{a.device}, {a.dtype}" + (f" ({results['gpu']})" if "gpu" in results else "")
     )
     head = f"{'loop':<48}{'B':>6}{'steps/s':>11}{'robot-steps/s':>15}{'x NumPy':>9}"
-    print(head + f"{'us/robot-step':>15}{'MiB':>8}{'warm-up s':>11}", flush=True)
+    print(head + f"{'us/robot-step':>15}{'MiB':>8}{'warm-up s':>11}{'ops/step':>10}", flush=True)
     results["numpy_B1"] = time_numpy(a.steps, a.repeats)
     base = results["numpy_B1"]["steps_per_s"]
     print(_row_line("numpy per-step", results["numpy_B1"], base, a.compile_chunk), flush=True)
@@ -363,6 +393,7 @@ def _row_line(name: str, r: dict, base: float, compile_chunk: int) -> str:
         f"{name:<48}{r['batch']:>6}{r['steps_per_s']:>11.0f}{rs:>15.3g}"
         f"{rs / base:>9.2f}{1e6 / rs:>15.2f}{r.get('state_MiB', float('nan')):>8.1f}"
         f"{r.get('warmup_s', float('nan')):>11.2f}"
+        + (f"{r['ops_per_step']:>10.1f}" if r.get("ops_per_step") is not None else f"{'-':>10}")
     )
 
 

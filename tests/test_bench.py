@@ -38,7 +38,30 @@ def test_bench_writes_its_table(tmp_path, capsys):
     calls = [(r["shards"], r["steps_per_call"], r["record_every"]) for r in res["torch"]]
     assert calls == [(1, 1, 0)] * 2 + [(1, 100, 5)] * 2  # the fused loops record
     assert res["numpy_B1"]["steps_per_s"] > 0 and all(r["finite"] for r in res["torch"])
+    # the generic step's operations: counted, the same for one robot and four (no
+    # operation per robot); the recording fused rows are not counted
+    ops = [r["ops_per_step"] for r in res["torch"]]
+    assert ops[0] > 50 and ops[1] == ops[0] and ops[2:] == [None, None]
     assert "robot-steps/s" in capsys.readouterr().out
+
+
+def test_count_ops_counts_the_dispatched_operations():
+    """An addition, ``F.linear`` (a composite: it dispatches a transpose and an
+    ``addmm``) and a ``cat``: exactly 4 (a count of the Python calls would say 3), then
+    4 again for a second call (nothing carried over); nothing for a function without
+    tensor work; and operations after it run as before."""
+    from ftadp_torch.bench import count_ops
+
+    x, m, b = torch.ones(3), torch.ones(2, 2), torch.ones(2)
+
+    def four():
+        y = x + 1.0
+        torch.nn.functional.linear(m, m, b)
+        return torch.cat((y, y))
+
+    assert count_ops(four) == 4 and count_ops(four) == 4
+    assert count_ops(lambda: None) == 0
+    assert torch.equal(x + 1.0, torch.full((3,), 2.0))  # after it, ops run as before
 
 
 def test_bench_times_the_other_workloads(tmp_path, capsys):
