@@ -253,9 +253,10 @@ def test_the_robot_constants_do_not_depend_on_the_default_dtype():
 def test_linear_f_is_its_equation_in_both_forms_and_follows_its_matrices(monkeypatch, delayed):
     """``A x + A_d x_del + B u`` written here row by row, against the plant's eager matrix
     form and its per-row form under :func:`torch.compile` (faked by ``is_compiling``); the
-    same sums of three to five terms of size ~3 in another order: to 1e-14.  The eager
-    form's transposed matrices follow a move to float32 (to float32's rounding of the
-    same sums, 1e-5 here) and a loaded state (new matrices in place)."""
+    same sums of three to five terms of size ~3 in another order: to 1e-14.  The forms
+    of the matrices that ``f`` reads follow a move to float32 (to float32's rounding of
+    the same sums, 1e-5 here) and a loaded state (new matrices in place), in both forms;
+    and a plant made in inference mode (its buffers inference tensors) evaluates too."""
     gen = torch.Generator().manual_seed(5)
     A, B = [[0.0, 1.0], [-2.0, -0.3]], [[0.5, 0.0], [1.0, -1.0]]
     Ad = [[0.2, 0.0], [0.4, -0.1]] if delayed else None
@@ -277,7 +278,7 @@ def test_linear_f_is_its_equation_in_both_forms_and_follows_its_matrices(monkeyp
         m.setattr(torch.compiler, "is_compiling", lambda: True)
         torch.testing.assert_close(plant.f(0.0, x, xd, u), want, rtol=0, atol=1e-14)
     plant32 = LinearSystem(A, B, delay=plant.delay, A_delay=Ad)
-    plant32.f(0.0, x, xd, u)  # its transposes made in float64, then moved
+    plant32.f(0.0, x, xd, u)  # evaluated in float64 first, then moved
     got32 = plant32.to(torch.float32).f(0.0, x.float(), xd.float(), u.float())
     assert got32.dtype == torch.float32
     torch.testing.assert_close(got32.double(), want, rtol=0, atol=1e-5)
@@ -285,7 +286,14 @@ def test_linear_f_is_its_equation_in_both_forms_and_follows_its_matrices(monkeyp
     state = plant.state_dict()
     state["A"] = torch.tensor(A2, dtype=torch.float64)
     plant.load_state_dict(state)
-    torch.testing.assert_close(plant.f(0.0, x, xd, u), by_hand(A2, B, Ad), rtol=0, atol=1e-14)
+    want2 = by_hand(A2, B, Ad)
+    torch.testing.assert_close(plant.f(0.0, x, xd, u), want2, rtol=0, atol=1e-14)
+    with monkeypatch.context() as m:
+        m.setattr(torch.compiler, "is_compiling", lambda: True)
+        torch.testing.assert_close(plant.f(0.0, x, xd, u), want2, rtol=0, atol=1e-14)
+    with torch.inference_mode():
+        made = LinearSystem(A, B, delay=plant.delay, A_delay=Ad)
+        torch.testing.assert_close(made.f(0.0, x, xd, u), want, rtol=0, atol=1e-14)
 
 
 def test_a_loaded_robot_state_folds_its_constants_again():

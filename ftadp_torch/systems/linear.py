@@ -45,9 +45,22 @@ class LinearSystem(DelaySystem):
         )
         self.register_buffer("A_delay", Ad)
         self.has_delayed_term = A_delay is not None
-        # the coefficients as numbers, read by f_rows (a compiled step traces no
-        # tensor-to-list); A, B and A_delay are fixed after construction
-        self._terms = [A_t.tolist(), B_t.tolist()] + ([Ad.tolist()] if A_delay is not None else [])
+        self._fold()
+        self.register_load_state_dict_post_hook(_refold)  # a loaded state: folded again
+
+    def _fold(self) -> None:
+        """The matrices' forms that ``f`` reads, made from the buffers at construction,
+        after a move (:meth:`_apply`) and after a loaded state: the coefficients as
+        numbers for :meth:`f_rows` (a compiled step traces no tensor-to-list) and the
+        contiguous transposes ``A^T, B^T, A_d^T`` for the eager products."""
+        mats = (self.A, self.B) + ((self.A_delay,) if self.has_delayed_term else ())
+        self._terms = [m.tolist() for m in mats]
+        self._T = tuple(m.mT.contiguous() for m in (self.A, self.B, self.A_delay))
+
+    def _apply(self, fn, recurse=True):
+        out = super()._apply(fn, recurse)
+        self._fold()
+        return out
 
     def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
         """``A x + A_d x_delayed + B u``, ``[B, n]``: two or three matrix products eagerly;
@@ -58,16 +71,6 @@ class LinearSystem(DelaySystem):
         A_T, B_T, Ad_T = self._T
         out = torch.mm(x, A_T).addmm_(u, B_T)
         return out.addmm_(x_delayed, Ad_T) if self.has_delayed_term else out
-
-    @property
-    def _T(self) -> tuple[Tensor, Tensor, Tensor]:
-        """``A^T, B^T, A_d^T``, contiguous (made again after a move to another dtype or
-        device or an in-place change of a matrix, a loaded state)."""
-        key = tuple((m.data_ptr(), m._version) for m in (self.A, self.B, self.A_delay))
-        if getattr(self, "_T_key", None) != key:
-            self._T_cache = tuple(m.mT.contiguous() for m in (self.A, self.B, self.A_delay))
-            self._T_key = key
-        return self._T_cache
 
     def f_rows(self, t, x, x_delayed, u) -> list:
         """:meth:`f` on rows (see :meth:`DelaySystem.f_rows`); zero coefficients dropped."""
@@ -84,6 +87,11 @@ class LinearSystem(DelaySystem):
 
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         return self.B.expand(x.shape[0], *self.B.shape)
+
+
+def _refold(plant: LinearSystem, incompatible_keys) -> None:
+    """After ``load_state_dict``: the matrices' forms of the loaded buffers."""
+    plant._fold()
 
 
 class VamvoudakisLewis2010(DelaySystem):
