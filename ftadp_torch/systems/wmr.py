@@ -240,7 +240,7 @@ class WheeledMobileRobot(DelaySystem):
         ``V v`` term acts on the speed row only): one product of the terms linear in
         ``[u, ripple, tanh(v_del), omega^2, x]`` with a constant ``[14, 7]`` matrix, then
         the kinematics' ``v cos(phi), v sin(phi)`` (15 tensor operations a call eagerly,
-        36 with a product and a sum per term); :meth:`resistance` is the term-by-term
+        27 with a product and a sum per term); :meth:`resistance` is the term-by-term
         form of the same drift.  ``dim=0`` evaluates the same expression on
         robots-innermost tensors (``x [7, B]``, ``x_delayed [2, B]``, ``u [2, B]`` ->
         ``[7, B]``), the layout of :class:`~ftadp_torch.fused.FusedLoop`'s compiled step."""
