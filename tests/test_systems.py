@@ -315,3 +315,30 @@ def test_a_loaded_robot_state_folds_its_constants_again():
     assert torch.equal(
         torch.stack(rows, 1), torch.stack(b.f_rows(0.0, x.unbind(1), xd.unbind(1), u.unbind(1)), 1)
     )
+
+
+def test_every_plant_folds_its_derived_forms_after_a_move_and_a_load():
+    """The rule of :class:`DelaySystem`: a plant's ``_fold`` runs again after a cast and
+    after ``load_state_dict``, so a form derived from a buffer (here its numbers as a
+    Python list, what a plant's row form reads) is always the buffer's.  A plant of its
+    own, defining nothing but ``_fold``, gets the rule from the base class."""
+    from ftadp_torch.systems.base import DelaySystem
+
+    class Scaled(DelaySystem):
+        def __init__(self, k):
+            super().__init__(state_dim=1, input_dim=1)
+            self.register_buffer("k", torch.tensor([k], dtype=torch.float64))
+            self._fold()
+
+        def _fold(self):
+            self.k_number = self.k.item()
+            self.k_dtype = self.k.dtype
+
+    a, b = Scaled(2.0), Scaled(-3.5)
+    assert (a.k_number, a.k_dtype) == (2.0, torch.float64)
+    a.load_state_dict(b.state_dict())
+    assert a.k_number == -3.5
+    a.float()
+    assert a.k_dtype == torch.float32 and a.k_number == -3.5
+    a.load_state_dict({"k": torch.tensor([0.25])})
+    assert a.k_number == 0.25

@@ -25,7 +25,11 @@ class DelaySystem(nn.Module):
     A subclass sets ``state_names``/``state_units`` (length ``N``) and implements
     :meth:`f`; plants with an input-affine structure also implement
     :meth:`input_matrix` (``g(t, x)`` of eq. (1), ``[B, n, m]``) so that a controller can
-    use them as its nominal model.
+    use them as its nominal model.  A plant whose :meth:`f` reads forms derived from its
+    buffers (folded matrices, Python numbers for :meth:`f_rows`) makes them in
+    :meth:`_fold`, calls it at the end of its ``__init__``, and the base class calls it
+    again after every move or cast (``to``, ``double``, ...) and every
+    ``load_state_dict``: one rule, so a derived form never outlives its buffers.
 
     Parameters
     ----------
@@ -63,6 +67,16 @@ class DelaySystem(nn.Module):
             self.input_names = tuple(f"u{i + 1}" for i in range(self.input_dim))
         if not self.input_units:
             self.input_units = ("",) * self.input_dim
+        self.register_load_state_dict_post_hook(_fold_after_load)
+
+    def _fold(self) -> None:
+        """Make the forms that :meth:`f` reads from the buffers (none here); see the class
+        docstring for when it runs."""
+
+    def _apply(self, fn, recurse=True):
+        out = super()._apply(fn, recurse)
+        self._fold()  # the derived forms of the moved or cast buffers
+        return out
 
     @property
     def integrated_dim(self) -> int:
@@ -103,6 +117,11 @@ class DelaySystem(nn.Module):
     def extra_repr(self) -> str:
         n, m, N = self.state_dim, self.input_dim, self.integrated_dim
         return f"n={n}, m={m}, N={N}, delay={self.delay}"
+
+
+def _fold_after_load(plant: DelaySystem, incompatible_keys) -> None:
+    """``load_state_dict``'s post-hook: the derived forms of the loaded buffers."""
+    plant._fold()
 
 
 def as_matrix(value: float | Sequence | Tensor, rows: int, cols: int, name: str) -> Tensor:

@@ -46,21 +46,15 @@ class LinearSystem(DelaySystem):
         self.register_buffer("A_delay", Ad)
         self.has_delayed_term = A_delay is not None
         self._fold()
-        self.register_load_state_dict_post_hook(_refold)  # a loaded state: folded again
 
     def _fold(self) -> None:
-        """The matrices' forms that ``f`` reads, made from the buffers at construction,
-        after a move (:meth:`_apply`) and after a loaded state: the coefficients as
+        """The matrices' forms that ``f`` reads, made from the buffers (at construction,
+        after a move and after a loaded state, :class:`DelaySystem`): the coefficients as
         numbers for :meth:`f_rows` (a compiled step traces no tensor-to-list) and the
         contiguous transposes ``A^T, B^T, A_d^T`` for the eager products."""
         mats = (self.A, self.B) + ((self.A_delay,) if self.has_delayed_term else ())
         self._terms = [m.tolist() for m in mats]
         self._T = tuple(m.mT.contiguous() for m in (self.A, self.B, self.A_delay))
-
-    def _apply(self, fn, recurse=True):
-        out = super()._apply(fn, recurse)
-        self._fold()
-        return out
 
     def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor) -> Tensor:
         """``A x + A_d x_delayed + B u``, ``[B, n]``: two or three matrix products eagerly;
@@ -87,11 +81,6 @@ class LinearSystem(DelaySystem):
 
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         return self.B.expand(x.shape[0], *self.B.shape)
-
-
-def _refold(plant: LinearSystem, incompatible_keys) -> None:
-    """After ``load_state_dict``: the matrices' forms of the loaded buffers."""
-    plant._fold()
 
 
 class VamvoudakisLewis2010(DelaySystem):

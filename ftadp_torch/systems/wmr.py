@@ -177,17 +177,12 @@ class WheeledMobileRobot(DelaySystem):
             "wheel_rate", torch.tensor([[1.0, 1.0], [-d1, d2]], dtype=f64) / r
         )  # [v, omega] @ wheel_rate = [vartheta1', vartheta2'] (rad/s)
         self.disturbance = disturbance
-        self._fold_constants()
-        self.register_load_state_dict_post_hook(_refold)  # a loaded state: folded again
+        self._fold()
 
-    def _apply(self, fn, recurse=True):
-        out = super()._apply(fn, recurse)
-        self._fold_constants()
-        return out
-
-    def _fold_constants(self) -> None:
+    def _fold(self) -> None:
         """Fold (104) into ``acc = c + u g^T + cos(n_L theta - xi) P^T + tanh(v_del) D^T``
-        minus the ``V v`` row; a pure re-arrangement, evaluated once."""
+        minus the ``V v`` row; a pure re-arrangement, made from the buffers (at
+        construction, after a move and after a loaded state, :class:`DelaySystem`)."""
         self._acc_const = -(self.G_vec + self.T_const @ self.B_in.T + self.F_R) @ self.Minv.T
         self._g_T = self.Minv_B.T.contiguous()
         self._ripple_T = (-(self.Minv_B * self.T_ripple)).T.contiguous()
@@ -236,7 +231,7 @@ class WheeledMobileRobot(DelaySystem):
     def f(self, t: float, x: Tensor, x_delayed: Tensor, u: Tensor, dim: int = -1) -> Tensor:
         """(104) for ``v = x[:, :2]`` plus the kinematics; ``[B, 7]``.
 
-        Evaluated in the folded form of :meth:`_fold_constants` (M is diagonal, so the
+        Evaluated in the folded form of :meth:`_fold` (M is diagonal, so the
         ``V v`` term acts on the speed row only): one product of the terms linear in
         ``[u, ripple, tanh(v_del), omega^2, x]`` with a constant ``[14, 7]`` matrix, then
         the kinematics' ``v cos(phi), v sin(phi)`` (15 tensor operations a call eagerly,
@@ -321,8 +316,3 @@ class WheeledMobileRobot(DelaySystem):
     def input_matrix(self, t: float, x: Tensor) -> Tensor:
         """``g = M^-1 B`` of (104), ``[B, 2, 2]`` (1/(kg m) and 1/(kg m^2) blocks)."""
         return self.Minv_B.expand(x.shape[0], 2, 2)
-
-
-def _refold(plant: WheeledMobileRobot, incompatible_keys) -> None:
-    """After ``load_state_dict``: the folded constants of the loaded buffers."""
-    plant._fold_constants()
