@@ -43,7 +43,7 @@ the history).  Where the basis is on ``z`` alone (the LQR check) that is every w
 on the robot with the paper's Gamma (36 quadratic features of ``[z, x_d, z_del,
 x_d_del]``) it is 2 to 8 of the 36 (``extrapolation_rank``), badly conditioned, and the
 value of a saturated finite-time policy is far from quadratic over the points: the
-greedy policy of such a local evaluation need not be a better policy (README,
+greedy policy of such a local evaluation need not be a better policy (docs/learning.md,
 "Bellman-error extrapolation", has the figures).
 """
 

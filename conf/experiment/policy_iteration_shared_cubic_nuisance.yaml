@@ -4,7 +4,7 @@
 # have no factor of z as nuisance regressors (critic_basis.nuisance): in the least
 # squares, as on the whole cubic Gamma (the same solve, so the same policies), and not
 # in the value that the critic reports (those monomials move no input, and the solve
-# gives them what the transient's fit leaves over). Five improvements. The README has
+# gives them what the transient's fit leaves over). Five improvements. docs/learning.md (Policy iteration) has
 # its figures (policy_cost, the last policy from x0, value_error, greedy_gap).
 defaults:
   - policy_iteration_shared
