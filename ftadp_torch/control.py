@@ -29,8 +29,8 @@ def sig(z: Tensor, p: float | Tensor) -> Tensor:
         return z
     a = z.abs()
     nz = a > 0
-    safe = torch.where(nz, a, torch.ones_like(a))
-    return torch.where(nz, torch.sign(z) * torch.exp(p * torch.log(safe)), torch.zeros_like(z))
+    safe = torch.where(nz, a, 1.0)
+    return torch.where(nz, torch.sign(z) * torch.exp(p * torch.log(safe)), 0.0)
 
 
 def finite_time_value(z: Tensor, ft: Tensor, p: float | Tensor, robots: int = 0) -> Tensor:

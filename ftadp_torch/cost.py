@@ -43,7 +43,7 @@ def saturation_cost(u: Tensor, eps: float | Tensor, R: Tensor | float = 1.0) -> 
     x = (u / eps).clamp(-1.0, 1.0)
     ax = x.abs()
     big = saturation_terms(x)
-    big = torch.where(ax == 1.0, torch.full_like(x, 2 * math.log(2.0)), big)
+    big = torch.where(ax == 1.0, 2 * math.log(2.0), big)
     x2 = x * x
     small = x2 * (1 + x2 * (1.0 / 6.0 + x2 / 15.0))
     per = torch.where(ax < 1e-3, small, big)

@@ -76,4 +76,4 @@ class ProbingNoise(nn.Module):
         e = self.forward(t, phases)
         if not self.amplitude > 0:
             return torch.zeros_like(e)
-        return torch.where(t < self.t_off, e, torch.zeros_like(e))
+        return torch.where(t < self.t_off, e, 0.0)

@@ -113,7 +113,7 @@ def apply_rate(p: Tensor, rate: Tensor, mask: Tensor | None, dt: float, robots: 
     (:mod:`ftadp_torch.step`, :mod:`ftadp_torch.rows`) all end in it."""
     if mask is not None:
         m = mask.unsqueeze(-1) if robots == 0 else mask
-        rate = torch.where(m, rate, torch.zeros_like(rate))
+        rate = torch.where(m, rate, 0.0)
     p.add_(rate, alpha=dt)
 
 
