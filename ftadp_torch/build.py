@@ -259,7 +259,7 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
 #: the controller's constructor parameters whose config key is not their name
 CONTROLLER_KEYS = {f"replay_{k}": f"replay.{k}" for k in ("size", "every", "keep", "solver",
                                                           "gain", "rcond")}  # fmt: skip
-_EXTRAPOLATION = ("points", "spread", "gain", "rcond", "times", "horizon")
+_EXTRAPOLATION = ("points", "spread", "gain", "rcond", "times", "horizon", "follow", "floor")
 CONTROLLER_KEYS.update({f"extrapolation_{k}": f"extrapolation.{k}" for k in _EXTRAPOLATION})
 
 
@@ -334,4 +334,6 @@ def _controller(cfg, nominal, reference, critic, actor, probing) -> FTADPControl
         extrapolation_seed=c.extrapolation.seed,
         extrapolation_times=c.extrapolation.times,
         extrapolation_horizon=c.extrapolation.horizon,
+        extrapolation_follow=c.extrapolation.follow,
+        extrapolation_floor=c.extrapolation.floor,
     )

@@ -157,6 +157,8 @@ class FTADPController(ReplayMixin, ExtrapolationMixin, BuffersState, Diagnostics
         extrapolation_seed: int = 0,
         extrapolation_times: int = 1,
         extrapolation_horizon: float = 0.0,
+        extrapolation_follow: bool = False,
+        extrapolation_floor: float = 1e-3,
     ):
         super().__init__()
         n, m = nominal.state_dim, nominal.input_dim
@@ -194,6 +196,8 @@ class FTADPController(ReplayMixin, ExtrapolationMixin, BuffersState, Diagnostics
             extrapolation_times,
             extrapolation_horizon,
             dt,
+            extrapolation_follow,
+            extrapolation_floor,
         )
         Q1, Q2, R_m = check_weights(Q, Q_delay, R, n, m)
         self.register_buffer("R", R_m)

@@ -13,8 +13,12 @@ differential form of the IRL equation (63) (its window ``T -> 0``):
 For ``L = w^T phi_c(Gamma)`` this is one linear equation in the weights at each point,
 ``kappa r_k + w^T omega_k = 0`` with ``omega_k = (dphi_c/dGamma) Gamma'_k - chi phi_c``.
 At time ``t`` the points are ``Gamma_k = [z + delta_k, x_d(t + s_j), psi(t + s_j - t1hat)]``:
-the current error moved by fixed offsets ``delta_k`` (``extrapolation_points`` of them,
-drawn once, seeded), at ``extrapolation_times`` times ``s_j`` ahead, evenly over
+the current error moved by offsets ``delta_k`` (``extrapolation_points`` of them,
+drawn once, seeded; fixed, or with ``extrapolation_follow`` scaled by the error's norm
+``max(|z|, floor)`` at each step, so that the points stay about the state as the error
+shrinks: the state-following points of Kamalapurkar, Rosenfeld and Dixon, *Efficient
+model-based reinforcement learning for approximate online optimal control*, Automatica
+74, 2016), at ``extrapolation_times`` times ``s_j`` ahead, evenly over
 ``[0, extrapolation_horizon]`` (the reference's course ahead; the delayed block is
 recorded up to ``t1hat`` ahead, so the horizon is at most ``t1hat - dt``).  Their rates
 are exact where the model is:
@@ -66,10 +70,13 @@ class ExtrapolationMixin:
     :meth:`~ftadp_torch.controller.FTADPController.reset`."""
 
     def _init_extrapolation(
-        self, points, spread, gain, rcond, seed, times, horizon, dt: float
-    ) -> None:
+        self, points, spread, gain, rcond, seed, times, horizon, dt: float, follow=False,
+        floor=1e-3,
+    ) -> None:  # fmt: skip
         """Check and keep the options: ``points`` (``>= 0``, 0 = off), ``spread`` (the
-        offsets' scale per state, units of the states: a scalar or ``n`` values, > 0),
+        offsets' scale per state, units of the states: a scalar or ``n`` values, > 0; with
+        ``follow`` per unit of the error's norm), ``follow`` (bool: the offsets scaled by
+        ``max(|z|, floor)`` at each step), ``floor`` (units of the states, finite, > 0),
         ``gain`` (1/s, ``0 < gain dt < 2``), ``rcond`` (``(0, 1)``), ``seed``, ``times``
         (``>= 1``) and ``horizon`` (s, ``[0, t1hat - dt]``: the delayed block is known
         that far ahead; any with ``t1hat = 0``)."""
@@ -114,6 +121,17 @@ class ExtrapolationMixin:
             raise ValueError(
                 f"extrapolation_times > 1 needs extrapolation_horizon > 0, got {horizon}"
             )
+        if not isinstance(follow, bool):
+            raise ValueError(f"extrapolation_follow must be true or false, got {follow!r}")
+        try:
+            floor_ok = math.isfinite(float(floor)) and float(floor) > 0
+        except (TypeError, ValueError):
+            floor_ok = False
+        if not floor_ok:
+            raise ValueError(
+                f"extrapolation_floor must be finite and > 0 (units of the states), got {floor}"
+            )
+        self.ex_follow, self.ex_floor = follow, float(floor)
         self.ex_times, self.ex_horizon = int(times), float(horizon)
         self.ex_points, self.ex_gain, self.ex_rcond = int(points), float(gain), float(rcond)
         self.ex_seed = int(seed)
@@ -178,7 +196,11 @@ class ExtrapolationMixin:
         nt = len(blocks)
         rest = torch.stack(blocks).unsqueeze(1).expand(nt, N, B, 3 * n)
         rest_rate = torch.stack(rates).unsqueeze(1).expand(nt, N, B, 3 * n)
-        z = (G[:, :n].unsqueeze(0) + self.ex_delta.unsqueeze(1)).expand(nt, N, B, n)
+        delta = self.ex_delta.unsqueeze(1)  # [N, 1, n]
+        if self.ex_follow:  # about the state at the error's own scale, [N, B, n]
+            scale = torch.linalg.vector_norm(G[:, :n], dim=-1).clamp(min=self.ex_floor)
+            delta = delta * scale.unsqueeze(-1)
+        z = (G[:, :n].unsqueeze(0) + delta).expand(nt, N, B, n)
         Gk = torch.cat((z, rest), -1).reshape(nt * N * B, 4 * n)
         K = nt * N
         if self.delay_estimate == 0:  # Gamma's delayed block is the point's own psi

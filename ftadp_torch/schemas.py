@@ -74,6 +74,8 @@ class ExtrapolationConfig:
     seed: int = 0  # the offsets' draw
     times: int = 1  # the points' times ahead of t, evenly over [0, horizon]
     horizon: float = 0.0  # s, at most t1hat - dt (the delayed block is known that far ahead)
+    follow: bool = False  # the offsets scaled by max(|z|, floor), spread per unit of |z|
+    floor: float = 1.0e-3  # with follow: the smallest scale, units of the states
 
 
 @dataclass

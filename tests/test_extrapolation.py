@@ -90,7 +90,8 @@ def test_extrapolation_refuses_bad_values_by_key(tmp_path):
     from test_learning import _lqr_run
 
     bad = (("points", -1), ("gain", 1.0e6), ("spread", 0.0), ("spread", "inf"), ("spread", "abc"),
-           ("rcond", 2.0), ("times", 0), ("horizon", -0.1))  # fmt: skip
+           ("rcond", 2.0), ("times", 0), ("horizon", -0.1), ("floor", 0.0),
+           ("floor", -1.0), ("floor", "inf"))  # fmt: skip
     for key, value in bad:
         with pytest.raises(ConfigError) as e:
             _lqr_run(tmp_path, "bad", f"controller.extrapolation.{key}={value}",
@@ -156,6 +157,39 @@ def test_the_blocks_ahead_are_those_gamma_will_have():
     # psi = [y - x_d, x_d]: the central difference is exact for y, O(dt^2) for the sinusoid
     # x_d (its third derivative 0.5 * 0.05^3: 1e-4 * 6e-5 / 6 ~ 1e-9)
     torch.testing.assert_close(rate[:, 2:], psi_rate, rtol=0, atol=1e-8)
+
+
+def test_following_points_are_the_fixed_points_at_the_error_s_scale():
+    """``extrapolation.follow``: the offsets scaled by ``max(|z|, floor)`` at each step,
+    per robot.  Two robots, one with ``|z| = 0.5`` (above the floor) and one at
+    ``|z| = 2e-4`` (below the floor 1e-3): each robot's equations are those of the fixed
+    offsets with the spread times its own scale (0.5, and the floor), to rounding (the
+    product ``xi * (s * c)`` against ``(xi * s) * c``: a few ulp of each point, carried
+    through the model and the features, well inside 1e-9 relative); and they differ from
+    the unscaled ones."""
+    from helpers import wmr_controller
+
+    from ftadp_torch.systems import SinusoidReference
+
+    def equations(B_rows, spread, follow):
+        _, ctrl = wmr_controller(batch=B_rows, extrapolation_points=6, dt=0.01,
+                                 extrapolation_spread=spread, extrapolation_follow=follow,
+                                 extrapolation_floor=1e-3)  # fmt: skip
+        ctrl.reset(B_rows)
+        for k in range(3):
+            G, _ = ctrl.gamma(0.01 * k, y[:B_rows])
+        return ctrl.extrapolation_equations(0.02, G, ctrl.actor.weight)
+
+    xd = SinusoidReference()(0.02).reshape(1, 2)
+    z = torch.tensor([[0.3, -0.4], [1.2e-4, 1.6e-4]], dtype=torch.float64)  # |z| 0.5, 2e-4
+    y = xd + z
+    omega, target = equations(2, 0.2, True)
+    for b, scale in ((0, 0.5), (1, 1e-3)):
+        om_b, tg_b = equations(2, 0.2 * scale, False)
+        torch.testing.assert_close(omega[:, b], om_b[:, b], rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(target[:, b], tg_b[:, b], rtol=1e-9, atol=1e-12)
+    om_fixed, _ = equations(2, 0.2, False)
+    assert (omega[:, 0] - om_fixed[:, 0]).abs().max() > 1e-3 * om_fixed[:, 0].abs().max()
 
 
 def _regressor_error(dt: float) -> float:

@@ -44,6 +44,8 @@ extrapolation:        # model-based Bellman-error extrapolation of the critic (K
   seed: 0             # the offsets' draw
   times: 1            # the points' times ahead of t, evenly over [0, horizon] (the reference's course ahead)
   horizon: 0.0        # s, at most t1hat - dt: the delayed block psi(t + s - t1hat) is recorded that far ahead
+  follow: false       # the offsets follow the error: scaled by max(|z|, floor), spread then per unit of |z|
+  floor: 1.0e-3       # with follow: the offsets' smallest scale (units of the states), > 0
 critic_init: {init: uniform, low: 0.0, high: 1.0, q_scale: 1.0}  # the paper's rand(1, l); q_scale: init lqr's Q1 factor
 actor_init: {init: uniform, low: 0.0, high: 1.0, q_scale: 1.0}
 nominal: {}           # overrides of the system config for the controller's model G_hat
