@@ -29,7 +29,9 @@ class DelaySystem(nn.Module):
     buffers (folded matrices, Python numbers for :meth:`f_rows`) makes them in
     :meth:`_fold`, calls it at the end of its ``__init__``, and the base class calls it
     again after every move or cast (``to``, ``double``, ...) and every
-    ``load_state_dict``: one rule, so a derived form never outlives its buffers.
+    ``load_state_dict``: one rule for the ways the library changes a plant's buffers.
+    A buffer changed in place by hand (``plant.A[0, 0] = ...``) is not seen: call
+    ``plant._fold()`` after it, or build the plant with the new values.
 
     Parameters
     ----------
