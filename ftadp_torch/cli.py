@@ -138,34 +138,41 @@ def _exit_now() -> None:
 def optimum_main() -> None:
     """``ftadp-optimum [overrides]``: ``J*`` of the run that ``ftadp-train`` with the same
     overrides would make (robot 0's initial state), printed and written to
-    ``optimum.json`` in the run directory; needs the extra ``[opt]`` (CasADi)."""
+    ``optimum.json`` in the run directory; needs the extra ``[opt]`` (CasADi).  With
+    ``trainer.optimum.hold=t_h`` (s) it runs that run up to ``t_h`` first (its outputs
+    in the same directory) and solves from where it is then
+    (:func:`~ftadp_torch.run_metrics.held_optimum`): ``held_optimal_cost``, the least
+    cost of any input that agrees with the run's until ``t_h``."""
     import hydra
 
     from .build import build
     from .config import validate
     from .optimum import MissingExtra
-    from .run_metrics import optimum_of
+    from .run_metrics import held_optimum, optimum_of
     from .train import run_dir_of
 
     @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
     def _main(cfg: DictConfig) -> float | None:
+        run_dir = run_dir_of(cfg)
         try:
             cfg = validate(cfg)
-            run = build(cfg)
-            sol = optimum_of(cfg, run.x0[0])
+            if float(cfg.trainer.optimum.hold) > 0:
+                held = held_optimum(cfg, run_dir)
+                out, sol = (None, None) if held is None else held
+            else:
+                sol = optimum_of(cfg, build(cfg).x0[0])
+                out = None if sol is None else sol.summary()
         except (ConfigError, MissingExtra) as e:
             print(str(e), file=sys.stderr)
             raise SystemExit(2) from None
         if sol is None:
             print("no start of the optimum converged", file=sys.stderr)
             raise SystemExit(3)
-        out = sol.summary()
-        run_dir = run_dir_of(cfg)
         run_dir.mkdir(parents=True, exist_ok=True)
         save_json(run_dir / "optimum.json", out)
         save_npz(run_dir / "optimum.npz", t=sol.t, x=sol.x, u=sol.u)
         print(json.dumps(out, indent=1))
-        return sol.cost
+        return out.get("held_optimal_cost", sol.cost)
 
     _main()
 

@@ -400,6 +400,24 @@ def validate(
     _num("trainer.value_check.horizon", vc.horizon, dt, None)
     _num("trainer.value_check.spread", vc.spread, 0)
     _num("trainer.optimum.h", t.optimum.h, dt, None)
+    hold = _num("trainer.optimum.hold", t.optimum.hold, 0, t.t_final, hi_open=True)
+    if hold > 0:
+        h = float(t.optimum.h)
+        if abs(hold / h - round(hold / h)) > 1e-9 * max(1.0, hold / h):
+            raise ConfigError(
+                "trainer.optimum.hold", hold, f"must be a whole number of trainer.optimum.h = {h} s"
+            )
+        window = cfg.controller.get("window") if is_adp(cfg) else None
+        if window is not None and hold < window:
+            raise ConfigError(
+                "trainer.optimum.hold", hold, f"must be >= controller.window = {window} s"
+            )
+        if abs(t.record_every * dt - h) > 1e-12 * h:
+            raise ConfigError(
+                "trainer.optimum.hold", hold,
+                "needs the trajectory sampled on the optimum's grid: trainer.record_every * "
+                f"trainer.dt = {t.record_every * dt} s, trainer.optimum.h = {h} s",
+            )  # fmt: skip
     if t.optimum.enabled and not t.optimum.starts:
         raise ConfigError("trainer.optimum.starts", [], "must list at least one guess gain")
     co = t.class_optimum

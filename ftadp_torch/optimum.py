@@ -149,15 +149,30 @@ def solve(
     tol: float = 1e-9,
     guess_gain: float = 5.0,
     verbose: bool = False,
+    t0: float = 0.0,
+    history=None,
 ) -> Optimum:
     r"""``J*`` of the problem in the module docstring, for one initial state.
 
-    ``x0``: the controlled state ``[n]`` at ``t = 0`` (the auxiliary states start at the
-    plant's :meth:`initial_aux`); ``horizon`` ``T`` and ``h`` in seconds (T a multiple of
-    h); ``Q1, Q2 [n, n]``, diagonal ``R [m, m]`` and ``eps`` as the controller's cost;
-    ``chi`` the discount (1/s).  The initial guess is the plant under a saturated
-    proportional law ``u = -eps tanh(guess_gain G^+ z / eps)`` (``G`` the plant's input
-    matrix), simulated on the same intervals.  A plant with a disturbance is refused (the
+    ``x0``: the controlled state ``[n]`` at ``t = t0`` (the auxiliary states start at the
+    plant's :meth:`initial_aux`), or the whole integrated state ``[N]``; ``horizon`` ``T``
+    and ``h`` in seconds (T a multiple of h); ``Q1, Q2 [n, n]``, diagonal ``R [m, m]`` and
+    ``eps`` as the controller's cost; ``chi`` the discount (1/s).
+
+    ``t0`` (s, default 0) starts the problem later on the same clock: the reference and
+    the discount ``e^{-chi t}`` are read at ``t0 + s``, so the result is the optimal
+    cost-to-go *in the units of the whole run's cost* (discounted to ``t = 0``), and
+    ``history [L, n]`` (``L >= D``, the plant's delay in intervals) is the controlled
+    state at the ``L`` nodes before ``t0`` on the grid of ``h``, oldest first (its last
+    ``D`` rows are read; default: ``x0`` held, the simulator's history before ``t = 0``).
+    With them the problem is the tail of a longer one from a given state and past: by
+    the principle of optimality, a run's cost up to ``t0`` plus this ``J*`` is the least
+    cost of any input that agrees with the run's up to ``t0``.  A ``Q2`` term with
+    ``t0 > 0`` is refused (it would need the error's own history).
+
+    The initial guess is the plant under a saturated proportional law
+    ``u = -eps tanh(guess_gain G^+ z / eps)`` (``G`` the plant's input matrix), simulated
+    on the same intervals.  A plant with a disturbance is refused (the
     optimum would need the disturbance known in advance).
     """
     ca = _casadi()
@@ -176,17 +191,39 @@ def solve(
     Q2 = np.zeros((n, n)) if Q2 is None else np.asarray(Q2, dtype=float).reshape(n, n)
     has_q2 = bool(np.any(Q2))
     Dh = _whole(delay_estimate, h, "delay_estimate") if has_q2 else 0
-    x0c = np.asarray(torch.as_tensor(x0, dtype=f64).reshape(n), dtype=float)
-    aux0 = plant.initial_aux(1, f64, torch.device("cpu"))[0].numpy()
-    xi0 = np.concatenate((x0c, aux0))
-    # the reference at every stage time k h / 2 (closed form, numbers), [2K + 1, n]
-    ts = torch.arange(2 * K + 1, dtype=f64) * (h / 2)
+    if not (np.isfinite(t0) and t0 >= 0):
+        raise ValueError(f"t0 must be finite and >= 0 (s), got {t0}")
+    if has_q2 and (t0 > 0 or history is not None):
+        raise ValueError("a Q2 term is solved from t = 0 only (no error history is taken)")
+    x0a = np.asarray(torch.as_tensor(x0, dtype=f64).reshape(-1), dtype=float)
+    if x0a.size == N:
+        xi0 = x0a
+    elif x0a.size == n:
+        aux0 = plant.initial_aux(1, f64, torch.device("cpu"))[0].numpy()
+        xi0 = np.concatenate((x0a, aux0))
+    else:
+        raise ValueError(
+            f"x0 must have {n} (controlled) or {N} (integrated) entries, got {x0a.size}"
+        )
+    x0c = xi0[:n]
+    if history is None:
+        hist = np.repeat(x0c[None], D, 0)
+    else:
+        hist = np.asarray(torch.as_tensor(history, dtype=f64), dtype=float)
+        if hist.ndim != 2 or hist.shape[1] != n or hist.shape[0] < D:
+            raise ValueError(
+                f"history must be [L >= {D}, {n}] (the delay's nodes before t0), "
+                f"got {list(hist.shape)}"
+            )
+        hist = hist[hist.shape[0] - D :]
+    # the reference at every stage time t0 + k h / 2 (closed form, numbers), [2K + 1, n]
+    ts = t0 + torch.arange(2 * K + 1, dtype=f64) * (h / 2)
     xd = np.stack([reference(float(s)).detach().to(f64).reshape(n).numpy() for s in ts])
 
     F = stage_function(plant, Q1=Q1, R=Rm, eps=eps, chi=chi, h=h, Q2=Q2 if has_q2 else None)
 
     # ---- the stage data of every interval, in the layout of F.map: [dim, K]
-    times = np.arange(K) * h
+    times = t0 + np.arange(K) * h
     r0, rm, r1 = xd[0:-1:2].T, xd[1::2].T, xd[2::2].T
     X = ca.MX.sym("X", N, K)  # nodes 1..K
     Uv = ca.MX.sym("U", m, K)
@@ -197,7 +234,8 @@ def solve(
         """The controlled state ``lag`` intervals back at each node 0..K, [n, K + 1]."""
         if lag == 0:
             return Y
-        head = ca.repmat(ca.DM(x0c), 1, min(lag, K + 1))
+        past = hist if lag == D else np.repeat(x0c[None], lag, 0)  # [lag, n], oldest first
+        head = ca.DM(past[: min(lag, K + 1)].T)
         return head if lag >= K + 1 else ca.horzcat(head, Y[:, : K + 1 - lag])
 
     Ld = lagged(D)
@@ -233,9 +271,9 @@ def solve(
     for k in range(K):
         zk = xs_g[k, :n] - xd[2 * k]
         us_g[k] = -eps * np.tanh(guess_gain * (Gp @ zk) / eps) * (1 - 1e-6)
-        dk0 = x0c if k - D < 0 else xs_g[k - D, :n]
-        dk1 = x0c if k + 1 - D < 0 else xs_g[k + 1 - D, :n]
-        out = F(xs_g[k], us_g[k], k * h, dk0, (dk0 + dk1) / 2, dk1,
+        dk0 = hist[k] if k - D < 0 else xs_g[k - D, :n]
+        dk1 = hist[k + 1] if k + 1 - D < 0 else xs_g[k + 1 - D, :n]
+        out = F(xs_g[k], us_g[k], t0 + k * h, dk0, (dk0 + dk1) / 2, dk1,
                 xd[2 * k], xd[2 * k + 1], xd[2 * k + 2], zero, zero, zero)  # fmt: skip
         xs_g[k + 1] = np.asarray(out[0]).reshape(-1)
     w0 = np.concatenate((xs_g[1:].T.reshape(-1, order="F"), us_g.T.reshape(-1, order="F")))
@@ -255,7 +293,7 @@ def solve(
     Xs = wv[: N * K].reshape(K, N)
     Us = wv[N * K :].reshape(K, m)
     x_all = np.concatenate((xi0[None], Xs), 0)
-    t = np.arange(K + 1) * h
+    t = t0 + np.arange(K + 1) * h
     err = np.linalg.norm(x_all[:, :n] - xd[0::2], axis=-1)
     k0 = int((K + 1) * (1 - tail_fraction))
     return Optimum(

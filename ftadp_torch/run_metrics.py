@@ -285,6 +285,78 @@ def optimum_of(cfg: DictConfig, x0: torch.Tensor):
     return best
 
 
+def held_optimum(cfg: DictConfig, run_dir: Path):
+    r"""The least cost of any input that agrees with the config's own run up to
+    ``trainer.optimum.hold`` (``t_h``, s): the run itself for ``t_h`` (``ftadp-train``
+    with ``trainer.t_final = t_h``, its outputs in ``run_dir``), whose realised cost
+    ``C(t_h)`` of (8) is exact, then :func:`~ftadp_torch.optimum.solve` from the
+    integrated state robot 0 reached, with ``t0 = t_h`` and the past the run recorded
+    (its trajectory on the optimum's grid; before ``t = 0`` the initial state), over
+    the rest of the horizon.  By the principle of optimality
+    ``J*(t_h) = C(t_h) + J*_{[t_h, T]}`` bounds from below the cost of every controller
+    that applies the run's input until ``t_h`` (on the input grid of
+    ``trainer.optimum.h``): how much of ``J*``'s saving is still open to one that has
+    not changed its input by then.  Returns ``hold``, ``prefix_cost``,
+    ``tail_optimal_cost``, ``held_optimal_cost`` and the tail solution's summary, with
+    the tail :class:`~ftadp_torch.optimum.Optimum`; None where no start converged."""
+    from .optimum import solve
+    from .train import train
+
+    t = cfg.trainer
+    hold = float(t.optimum.hold)
+    pre = OmegaConf.create(OmegaConf.to_container(cfg, resolve=False))
+    pre.trainer.t_final = hold
+    pre.trainer.optimum.hold = 0.0
+    pre.trainer.optimum.enabled = False
+    pre.trainer.class_optimum.enabled = False
+    pre.trainer.value_check.samples = 0
+    pre.trainer.figures = False
+    metrics = train(pre)
+    prefix = metrics["per_robot"]["cost"][0]
+    if prefix is None or not math.isfinite(prefix):
+        raise ConfigError("trainer.optimum.hold", hold, "robot 0's run diverged before it")
+    traj = np.load(Path(run_dir) / "trajectory.npz")
+    ts, xs = traj["t"], traj["x"][:, 0, :]  # [K1 + 1], [K1 + 1, N]
+    plant = instantiate_node(cfg.system, "system")
+    reference = instantiate_node(cfg.reference, "reference")
+    n, h = plant.state_dim, float(t.optimum.h)
+    k1 = round(hold / h)
+    if len(ts) != k1 + 1 or abs(ts[-1] - hold) > 1e-9 * max(1.0, hold):
+        raise RuntimeError(
+            f"the run recorded {len(ts)} samples up to {ts[-1]} s, not {k1 + 1} to {hold} s"
+        )
+    D = round(plant.delay / h)
+    past = xs[:k1, :n]
+    if D > k1:
+        past = np.concatenate((np.repeat(xs[:1, :n], D - k1, 0), past), 0)
+    spec = cost_spec(cfg, n, plant.input_dim, plant.delay)
+    if spec is None:
+        raise ConfigError("cost", None, "a baseline needs the root cost node for J*")
+    best = None
+    for gain in t.optimum.starts:
+        try:
+            sol = solve(
+                plant, reference, x0=xs[-1], horizon=float(t.t_final) - hold, t0=hold,
+                history=past[past.shape[0] - D :] if D else None, eps=spec.eps, Q1=spec.Q1,
+                Q2=spec.Q2, R=spec.R, chi=spec.chi, delay_estimate=spec.delay_estimate,
+                h=h, tail_fraction=float(t.tail_fraction), guess_gain=float(gain),
+            )  # fmt: skip
+        except ValueError as e:
+            raise ConfigError("trainer.optimum.hold", hold, str(e)) from None
+        if sol.success and (best is None or sol.cost < best.cost):
+            best = sol
+    if best is None:
+        return None
+    out = {k: v for k, v in best.summary().items() if k != "optimal_cost"}
+    return {
+        "hold": hold,
+        "prefix_cost": prefix,
+        "tail_optimal_cost": best.cost,
+        "held_optimal_cost": prefix + best.cost,
+        **out,
+    }, best
+
+
 def optimum_metrics(cfg: DictConfig, run: Run, metrics: dict) -> dict:
     """``optimal_cost`` (J* for robot 0's initial state) and ``optimality_gap``
     ``(cost - J*) / J*`` of robot 0, where ``trainer.optimum.enabled``."""

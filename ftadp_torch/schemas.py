@@ -184,6 +184,7 @@ class OptimumConfig:
     enabled: bool = False  # compute J* (CasADi, extra [opt]) for the run's x0 and horizon
     h: float = 0.01  # s, the optimum's interval
     starts: list = field(default_factory=lambda: [0.0, 5.0, 50.0])  # initial-guess gains
+    hold: float = 0.0  # s, ftadp-optimum only: the run's own input up to it, then the optimum
 
 
 @dataclass

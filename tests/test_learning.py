@@ -118,6 +118,131 @@ def test_optimum_refuses_a_delay_off_its_grid():
               Q1=np.eye(2), R=np.eye(1), h=0.01)  # fmt: skip
 
 
+def test_the_optimum_from_a_later_state_and_past_is_the_tail_of_the_whole_one():
+    """The principle of optimality on the discretised problem, which holds exactly: the
+    robot with a 50 ms delay (five intervals, so the past enters through ``history``)
+    and a reference that moves, solved over 0.6 s; then from its own node at 0.2 s, with
+    ``t0`` and the five nodes before it.  The whole optimum's cost over the first 20
+    intervals (the same stage function) plus the tail's ``J*`` is the whole ``J*``, and
+    the tail's input is the whole one's, to the solver's tolerance (1e-9 on the KKT
+    conditions; 1e-7 allows its scaling).  Without the history the past is ``x0`` held
+    (1.6e-3 off), without ``t0`` the reference and the discount start again (2.2e-2)."""
+    from ftadp_torch.optimum import solve, stage_function
+    from ftadp_torch.systems import SinusoidReference, WheeledMobileRobot
+
+    plant = WheeledMobileRobot(delay=0.05, D=[[-2.0, 0.0], [0.0, -2.0]])
+    ref = SinusoidReference(offset=[1.2, 0.0], amplitude=[0.5, 0.5], frequency=0.05,
+                            phase=[0.0, math.pi / 2])  # fmt: skip
+    h, D, k1, n = 0.01, 5, 20, 2
+    kw = dict(eps=10.0, Q1=np.diag([100.0, 100.0]), R=np.eye(2), chi=0.5, h=h)
+    whole = solve(plant, ref, x0=[0.0, 0.0], horizon=0.6, **kw)
+    assert whole.success
+    F = stage_function(plant.to(torch.float64), Q1=kw["Q1"], R=kw["R"], eps=10.0, chi=0.5, h=h)
+    x = whole.x
+
+    def xd(s):
+        return ref(float(s)).double().reshape(n).numpy()
+
+    prefix = 0.0
+    for k in range(k1):
+        d0, d1 = x[max(k - D, 0), :n], x[max(k + 1 - D, 0), :n]
+        out = F(x[k], whole.u[k], k * h, d0, (d0 + d1) / 2, d1,
+                xd(k * h), xd(k * h + h / 2), xd(k * h + h), *[np.zeros(n)] * 3)  # fmt: skip
+        prefix += float(out[1])
+    tail = solve(plant, ref, x0=x[k1], horizon=0.6 - k1 * h, t0=k1 * h,
+                 history=x[k1 - D : k1, :n], **kw)  # fmt: skip
+    assert tail.success
+    assert prefix + tail.cost == pytest.approx(whole.cost, rel=1e-7)
+    np.testing.assert_allclose(tail.u, whole.u[k1:], atol=1e-5)
+    np.testing.assert_allclose(tail.t, whole.t[k1:], rtol=1e-12)
+    with pytest.raises(ValueError, match="history must be"):
+        solve(plant, ref, x0=x[k1], horizon=0.1, t0=k1 * h, history=x[:2, :n], **kw)
+    with pytest.raises(ValueError, match="x0 must have 2"):
+        solve(plant, ref, x0=[0.0, 0.0, 0.0], horizon=0.1, **kw)
+
+
+LQR_RUN = [
+    "experiment=lqr_check", "controller.replay.size=0", "controller.probing.amplitude=0",
+    "trainer.x0=[1.0,0.5]", "trainer.record_every=2", "trainer.optimum.h=0.02",
+    "trainer.optimum.starts=[5.0]", "logger=none",
+]  # fmt: skip
+
+
+def _held(tmp_path, name, *overrides):
+    from hydra import compose, initialize_config_dir
+    from test_train import CONF, _with_defaults
+
+    from ftadp_torch.config import validate
+    from ftadp_torch.run_metrics import held_optimum
+
+    run = tmp_path / name
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("config", [*_with_defaults([*LQR_RUN, *overrides]), f"+run_dir={run}"])
+    cfg = validate(cfg)
+    out, sol = held_optimum(cfg, run)
+    traj = np.load(run / "trajectory.npz")
+    return cfg, out, sol, traj["x"][:, 0, :]
+
+
+def test_the_held_optimum_is_the_run_so_far_and_the_optimum_from_there(tmp_path):
+    """``trainer.optimum.hold = t_h``: the run itself up to ``t_h`` (its cost the run's
+    own: the same loop, to rounding), then ``J*`` from the state and past it reached.
+
+    On ``lqr_check``'s undelayed linear plant (chi = 0, eps = 100, 20 s left) that tail
+    is the Riccati value ``x(t_h)' P x(t_h)`` to the 1e-4 of the test above (h = 20 ms
+    here: O(h^2) relative, 4e-4 at most, which the decay of ``x`` keeps below 1e-4 of
+    the value).  With a delayed term (100 ms, five intervals) and ``t_h`` = 60 ms, the
+    past is the run's three recorded nodes after ``x0`` held twice: the tail is
+    :func:`~ftadp_torch.optimum.solve` with that past, and not with ``x0`` held."""
+    from test_train import train_here
+
+    from ftadp_torch.optimum import solve
+    from ftadp_torch.run_metrics import cost_spec
+
+    cfg, out, sol, x = _held(tmp_path, "held", "trainer.t_final=21.0",
+                             "trainer.optimum.hold=1.0")  # fmt: skip
+    ran = train_here(tmp_path / "ran", *LQR_RUN, "trainer.t_final=1.0")
+    assert out["prefix_cost"] == pytest.approx(ran["cost"], rel=1e-12)
+    assert x.shape[0] == 51  # 1 s on the 20 ms grid, both ends
+    spec = cost_spec(cfg, 2, 1, 0.0)
+    P = solve_continuous_are(np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]]),
+                             np.asarray(spec.Q1), np.asarray(spec.R))  # fmt: skip
+    assert out["tail_optimal_cost"] == pytest.approx(float(x[-1] @ P @ x[-1]), rel=1e-4)
+    assert out["held_optimal_cost"] == out["prefix_cost"] + out["tail_optimal_cost"]
+    assert sol.t[0] == pytest.approx(1.0) and sol.t[-1] == pytest.approx(21.0)
+
+    delayed = ["system.delay=0.1", "system.A_delay=[[0.0,0.0],[-2.0,0.0]]", "trainer.t_final=2.0",
+               "trainer.optimum.hold=0.06", "controller.window=0.06"]  # fmt: skip
+    cfg, out, sol, x = _held(tmp_path, "delayed", *delayed)
+    plant = LinearSystem([[0.0, 1.0], [-1.0, -2.0]], [[0.0], [1.0]], delay=0.1,
+                         A_delay=[[0.0, 0.0], [-2.0, 0.0]])  # fmt: skip
+    kw = dict(horizon=1.94, t0=0.06, eps=spec.eps, Q1=spec.Q1, R=spec.R, chi=0.0, h=0.02,
+              guess_gain=5.0)  # fmt: skip
+    past = np.concatenate((x[:1], x[:1], x[:3]), 0)
+    want = solve(plant, ConstantReference([0.0, 0.0]), x0=x[3], history=past, **kw)
+    assert out["tail_optimal_cost"] == pytest.approx(want.cost, rel=1e-9)
+    held_x0 = solve(plant, ConstantReference([0.0, 0.0]), x0=x[3], **kw)
+    assert abs(held_x0.cost - want.cost) > 1e-4 * want.cost  # the past matters here
+
+
+def test_the_held_optimum_refuses_a_hold_off_its_grid():
+    from hydra import compose, initialize_config_dir
+    from test_train import CONF
+
+    from ftadp_torch.config import ConfigError, validate
+
+    span = r"\[0, 100.0\)"
+    bad = {"trainer.optimum.hold=0.53": "whole number", "trainer.optimum.hold=100.0": span,
+           "trainer.optimum.hold=-0.02": span, "trainer.optimum.hold=0.2": "controller.window",
+           "trainer.record_every=3": "optimum's grid"}  # fmt: skip
+    for override, match in bad.items():
+        extra = [] if "hold" in override else ["trainer.optimum.hold=0.6"]
+        with initialize_config_dir(str(CONF), version_base="1.3"):
+            cfg = compose("config", [*LQR_RUN, override, *extra])
+        with pytest.raises(ConfigError, match=f"trainer.optimum.hold.*{match}"):
+            validate(cfg)
+
+
 def test_value_error_is_small_where_the_value_is_known(tmp_path):
     """The critic at the Riccati weights (``init: lqr`` with the ADP's own Q1 on the
     undelayed linear plant of ``experiment=lqr_check``), learning off: its value x'Px

@@ -45,6 +45,7 @@ optimum:              # J*, the numerical optimum of the run (CasADi, pip instal
   enabled: false
   h: 0.01             # s, the interval of the piecewise-constant input
   starts: [0.0, 5.0, 50.0]  # gains of the initial guesses (the best solution is kept)
+  hold: 0.0           # s, ftadp-optimum only: the config's own run up to it, then the optimum from the state and past it reached (the least cost of any input that agrees with the run's until then); 0 = J* itself
 class_optimum:        # ftadp-class-optimum: the lowest cost of the actor's policy class, by a cross-entropy search
   enabled: false      # also after each run of the ADP: metrics class_optimum, class_gap
   population: 128     # weight vectors per generation (the robots of one batch)
