@@ -407,6 +407,11 @@ def validate(
             raise ConfigError(
                 "trainer.optimum.hold", hold, f"must be a whole number of trainer.optimum.h = {h} s"
             )
+        if t.episodes != 1:
+            raise ConfigError(
+                "trainer.optimum.hold", hold,
+                f"needs trainer.episodes = 1 (the run up to it is one episode), got {t.episodes}",
+            )  # fmt: skip
         window = cfg.controller.get("window") if is_adp(cfg) else None
         if window is not None and hold < window:
             raise ConfigError(

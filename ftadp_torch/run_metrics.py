@@ -297,7 +297,9 @@ def held_optimum(cfg: DictConfig, run_dir: Path):
     that applies the run's input until ``t_h`` (on the input grid of
     ``trainer.optimum.h``): how much of ``J*``'s saving is still open to one that has
     not changed its input by then.  Returns ``hold``, ``prefix_cost``,
-    ``tail_optimal_cost``, ``held_optimal_cost`` and the tail solution's summary, with
+    ``tail_optimal_cost``, ``held_optimal_cost`` and the tail solution's summary (one
+    episode: ``trainer.episodes = 1``, ``t_h >= controller.window``, the trajectory
+    recorded on the optimum's grid; :func:`~ftadp_torch.config.validate` says so), with
     the tail :class:`~ftadp_torch.optimum.Optimum`; None where no start converged."""
     from .optimum import solve
     from .train import train

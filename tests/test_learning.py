@@ -234,7 +234,8 @@ def test_the_held_optimum_refuses_a_hold_off_its_grid():
     span = r"\[0, 100.0\)"
     bad = {"trainer.optimum.hold=0.53": "whole number", "trainer.optimum.hold=100.0": span,
            "trainer.optimum.hold=-0.02": span, "trainer.optimum.hold=0.2": "controller.window",
-           "trainer.record_every=3": "optimum's grid"}  # fmt: skip
+           "trainer.record_every=3": "optimum's grid",
+           "trainer.episodes=2": "episodes = 1"}  # fmt: skip
     for override, match in bad.items():
         extra = [] if "hold" in override else ["trainer.optimum.hold=0.6"]
         with initialize_config_dir(str(CONF), version_base="1.3"):
