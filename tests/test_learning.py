@@ -225,6 +225,46 @@ def test_the_held_optimum_is_the_run_so_far_and_the_optimum_from_there(tmp_path)
     assert abs(held_x0.cost - want.cost) > 1e-4 * want.cost  # the past matters here
 
 
+def test_ftadp_optimum_writes_j_star_and_the_held_optimum(tmp_path):
+    """The command line's two paths on ``lqr_check``'s plant (21 s, h = 20 ms): ``J*``
+    from ``x0`` is the Riccati value ``x0' P x0`` (to the 1e-4 of the test above), and
+    with ``trainer.optimum.hold`` the run's cost so far plus the optimum from where it
+    is, above ``J*`` (the run's policy, the LQR of 10 Q1, is not the optimum: 3.81
+    against 1.93), with the run's own outputs beside it; a bad hold exits 2 with one
+    line naming the key."""
+    import json
+    import subprocess
+    import sys
+
+    main = "from ftadp_torch.cli import optimum_main; optimum_main()"
+    base = [sys.executable, "-c", main, "trainer.progress=false", *LQR_RUN, "trainer.t_final=21.0"]
+
+    def optimum(name, *extra):
+        proc = subprocess.run([*base, f"hydra.run.dir={tmp_path / name}", *extra],
+                              capture_output=True, text=True)  # fmt: skip
+        return proc, tmp_path / name / "optimum.json"
+
+    proc, path = optimum("whole")
+    assert proc.returncode == 0, proc.stderr
+    whole = json.loads(path.read_text())
+    x0 = np.array([1.0, 0.5])
+    P = solve_continuous_are(np.array([[0.0, 1.0], [-1.0, -2.0]]), np.array([[0.0], [1.0]]),
+                             np.eye(2), np.eye(1))  # fmt: skip
+    assert whole["optimal_cost"] == pytest.approx(float(x0 @ P @ x0), rel=1e-4)
+    proc, path = optimum("held", "trainer.optimum.hold=1.0")
+    assert proc.returncode == 0, proc.stderr
+    held = json.loads(path.read_text())
+    assert held["held_optimal_cost"] == held["prefix_cost"] + held["tail_optimal_cost"]
+    assert held["held_optimal_cost"] > whole["optimal_cost"]
+    assert (tmp_path / "held" / "trajectory.npz").exists()  # the run up to t_h, beside it
+    proc, path = optimum("bad", "trainer.optimum.hold=0.99")
+    assert proc.returncode == 2 and not path.exists()
+    assert proc.stderr.strip().splitlines() == [
+        "config error: trainer.optimum.hold=0.99: must be a whole number of "
+        "trainer.optimum.h = 0.02 s"
+    ]
+
+
 def test_the_held_optimum_refuses_a_hold_off_its_grid():
     from hydra import compose, initialize_config_dir
     from test_train import CONF
