@@ -251,10 +251,12 @@ def judge(cfg: DictConfig, metrics: dict, rec: Recorder, status: str) -> str:
     return status
 
 
-def optimum_of(cfg: DictConfig, x0: torch.Tensor):
+def optimum_of(cfg: DictConfig, x0, *, t0: float = 0.0, history=None):
     """``J*`` (:func:`ftadp_torch.optimum.solve`) of a run's config from the controlled
-    initial state ``x0 [n]``: the true plant, the controller's cost (Q1, Q2, R, eps, chi,
-    the delay estimate), the run's horizon; the best of ``trainer.optimum.starts``."""
+    initial state ``x0 [n]`` (or the integrated ``[N]``): the true plant, the controller's
+    cost (Q1, Q2, R, eps, chi, the delay estimate), the run's horizon; the best of
+    ``trainer.optimum.starts``.  ``t0`` and ``history`` as ``solve`` takes them: the rest
+    of the horizon from ``t0`` (s) on, from that state and past."""
     from .optimum import solve
 
     t = cfg.trainer
@@ -263,13 +265,14 @@ def optimum_of(cfg: DictConfig, x0: torch.Tensor):
     spec = cost_spec(cfg, plant.state_dim, plant.input_dim, plant.delay)
     if spec is None:
         raise ConfigError("cost", None, "a baseline needs the root cost node for J*")
+    x0 = torch.as_tensor(x0).detach().cpu().to(torch.float64)
     best = None
     for gain in t.optimum.starts:
         sol = solve(
             plant,
             reference,
-            x0=x0.detach().cpu().to(torch.float64),
-            horizon=float(t.t_final),
+            x0=x0,
+            horizon=float(t.t_final) - t0,
             eps=spec.eps,
             Q1=spec.Q1,
             Q2=spec.Q2,
@@ -279,6 +282,8 @@ def optimum_of(cfg: DictConfig, x0: torch.Tensor):
             h=float(t.optimum.h),
             tail_fraction=float(t.tail_fraction),
             guess_gain=float(gain),
+            t0=t0,
+            history=history,
         )
         if sol.success and (best is None or sol.cost < best.cost):
             best = sol
@@ -301,7 +306,6 @@ def held_optimum(cfg: DictConfig, run_dir: Path):
     episode: ``trainer.episodes = 1``, ``t_h >= controller.window``, the trajectory
     recorded on the optimum's grid; :func:`~ftadp_torch.config.validate` says so), with
     the tail :class:`~ftadp_torch.optimum.Optimum`; None where no start converged."""
-    from .optimum import solve
     from .train import train
 
     t = cfg.trainer
@@ -320,7 +324,6 @@ def held_optimum(cfg: DictConfig, run_dir: Path):
     traj = np.load(Path(run_dir) / "trajectory.npz")
     ts, xs = traj["t"], traj["x"][:, 0, :]  # [K1 + 1], [K1 + 1, N]
     plant = instantiate_node(cfg.system, "system")
-    reference = instantiate_node(cfg.reference, "reference")
     n, h = plant.state_dim, float(t.optimum.h)
     k1 = round(hold / h)
     if len(ts) != k1 + 1 or abs(ts[-1] - hold) > 1e-9 * max(1.0, hold):
@@ -328,25 +331,13 @@ def held_optimum(cfg: DictConfig, run_dir: Path):
             f"the run recorded {len(ts)} samples up to {ts[-1]} s, not {k1 + 1} to {hold} s"
         )
     D = round(plant.delay / h)
-    past = xs[:k1, :n]
+    past = xs[:k1, :n]  # the nodes before t_h; before t = 0, the initial state
     if D > k1:
         past = np.concatenate((np.repeat(xs[:1, :n], D - k1, 0), past), 0)
-    spec = cost_spec(cfg, n, plant.input_dim, plant.delay)
-    if spec is None:
-        raise ConfigError("cost", None, "a baseline needs the root cost node for J*")
-    best = None
-    for gain in t.optimum.starts:
-        try:
-            sol = solve(
-                plant, reference, x0=xs[-1], horizon=float(t.t_final) - hold, t0=hold,
-                history=past[past.shape[0] - D :] if D else None, eps=spec.eps, Q1=spec.Q1,
-                Q2=spec.Q2, R=spec.R, chi=spec.chi, delay_estimate=spec.delay_estimate,
-                h=h, tail_fraction=float(t.tail_fraction), guess_gain=float(gain),
-            )  # fmt: skip
-        except ValueError as e:
-            raise ConfigError("trainer.optimum.hold", hold, str(e)) from None
-        if sol.success and (best is None or sol.cost < best.cost):
-            best = sol
+    try:
+        best = optimum_of(cfg, xs[-1], t0=hold, history=past[past.shape[0] - D :] if D else None)
+    except ValueError as e:
+        raise ConfigError("trainer.optimum.hold", hold, str(e)) from None
     if best is None:
         return None
     out = {k: v for k, v in best.summary().items() if k != "optimal_cost"}
