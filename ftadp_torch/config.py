@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import re
 from typing import Any
 
 import torch
@@ -123,6 +124,17 @@ def _num(
         rng = f"{left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{right}"
         raise ConfigError(key, value, f"must be in {rng}")
     return float(value)
+
+
+def _source(node: DictConfig, name: str) -> str:
+    """The key a bad value of ``cost.<name>`` is reported under: the key it interpolates
+    where it is one plain ``${a.b}`` (the tracking experiment's ``cost.Q:
+    ${controller.Q}``: the value the user set is ``controller.Q``), else ``cost.<name>``."""
+    if name in node and OmegaConf.is_interpolation(node, name):
+        m = re.fullmatch(r"\$\{([A-Za-z_][\w.]*)\}", str(node._get_node(name)._value()))
+        if m:
+            return m.group(1)
+    return f"cost.{name}"
 
 
 def _matrix(key: str, value: Any, n: int, kind: str) -> torch.Tensor:
@@ -443,10 +455,13 @@ def validate(
         except OmegaConfBaseException as e:
             raise ConfigError("cost", None, str(e).splitlines()[0]) from None
         cost = _merge(CostConfig, node, "cost")
-        _num("cost.chi", cost.chi, 0)
+        _num(_source(cfg.cost, "chi"), cost.chi, 0)
+        for name, kind in (("Q", "psd"), ("Q_delay", "psd"), ("R", "pd_diag")):
+            if isinstance(cost[name], (int, float)):  # a scalar's check needs no size: here,
+                _matrix(_source(cfg.cost, name), cost[name], 1, kind)  # before it is resolved
         if state_dim is not None:
-            _matrix("cost.Q", cost.Q, state_dim, "psd")
-            q2 = _matrix("cost.Q_delay", cost.Q_delay, state_dim, "psd")
+            _matrix(_source(cfg.cost, "Q"), cost.Q, state_dim, "psd")
+            q2 = _matrix(_source(cfg.cost, "Q_delay"), cost.Q_delay, state_dim, "psd")
             if target != ControllerConfig._target_ and bool(q2.any()):
                 raise ConfigError(
                     "cost.Q_delay",
@@ -456,7 +471,7 @@ def validate(
                     "must be 0 for a baseline (it is measured without the delayed term)",
                 )
         if input_dim is not None:
-            _matrix("cost.R", cost.R, input_dim, "pd_diag")
+            _matrix(_source(cfg.cost, "R"), cost.R, input_dim, "pd_diag")
         if target == ControllerConfig._target_:
             mine = (c.Q, c.R, c.chi, c.Q_delay)
             theirs = (cost.Q, cost.R, cost.chi, cost.Q_delay)

@@ -62,6 +62,37 @@ def test_random_invalid_values_get_a_clear_error(data):
     assert e.value.key == key and msg.startswith(f"config error: {key}=") and "\n" not in msg
 
 
+# A bad value of a basis, a baseline, the plant or the reference: caught by its
+# constructor (or the cost's check), reported under the key the user set.
+CONSTRUCTED = {
+    "critic_basis.degree": ["critic_basis.degree=0"],
+    "critic_basis.min_degree": ["critic_basis.min_degree=3"],
+    "critic_basis.per_dim": ["basis@critic_basis=rbf", "critic_basis.per_dim=20"],
+    "critic_basis.width": ["basis@critic_basis=rbf", "critic_basis.width=0"],
+    "critic_basis.hidden": ["basis@critic_basis=mlp", "critic_basis.hidden=[]"],
+    "reference.amplitude": ["reference.amplitude=[0.5,0.5,0.5]"],
+    "reference.offset": ["reference.offset=[1.2]"],
+    "system.mass": ["system.mass=0"],
+    # the tracking experiment's cost reads ${controller.Q} and ${controller.R}
+    "controller.Q": ["controller=lqr", "controller.Q=-1"],
+    "controller.R": ["controller=lqr", "controller.R=0"],
+    "controller.interval": ["controller=nmpc", "controller.interval=0.0001"],
+}
+
+
+@pytest.mark.parametrize("key", sorted(CONSTRUCTED))
+def test_a_constructor_s_bad_value_names_the_key_the_user_set(key):
+    """The key first on the one line, the value the user gave after it."""
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=[*CONSTRUCTED[key], "trainer.t_final=0.1"])
+    with pytest.raises(ConfigError) as e:
+        build(validate(cfg))
+    msg = str(e.value)
+    value = CONSTRUCTED[key][-1].split("=", 1)[1]
+    assert e.value.key == key and msg.startswith(f"config error: {key}=") and "\n" not in msg
+    assert str(e.value.value).replace(" ", "") == value.replace("'", ""), msg
+
+
 def test_unknown_key_lists_valid_ones():
     cfg = BASE.copy()
     OmegaConf.set_struct(cfg, False)

@@ -47,8 +47,10 @@ class PolynomialBasis(Basis):
     ):
         super().__init__()
         min_degree = degree if min_degree is None else min_degree
+        if degree < 1:
+            raise ValueError(f"degree must be >= 1, got {degree}")
         if not (1 <= min_degree <= degree):
-            raise ValueError(f"need 1 <= min_degree <= degree, got {min_degree}, {degree}")
+            raise ValueError(f"min_degree must be in [1, degree = {degree}], got {min_degree}")
         if in_features < 1:
             raise ValueError(f"in_features must be >= 1, got {in_features}")
         req = None if required is None else {int(i) for i in required}

@@ -38,7 +38,10 @@ class RBFBasis(Basis):
         if isinstance(centers, str):
             if centers == "grid":
                 if per_dim**d > 100_000:
-                    raise ValueError(f"a grid of {per_dim}^{d} centres is too large; sample them")
+                    raise ValueError(
+                        f"per_dim must give a grid of at most 100000 centres in {d} inputs, got "
+                        f"{per_dim} ({per_dim}^{d} centres); sample them (centers: sample)"
+                    )
                 axes = [
                     torch.linspace(float(lo[i]), float(hi[i]), per_dim, dtype=torch.float64)
                     for i in range(d)

@@ -67,10 +67,13 @@ class SinusoidReference(Reference):
         off = torch.as_tensor(offset, dtype=torch.float64).reshape(1, -1)
         amp = torch.as_tensor(amplitude, dtype=torch.float64).reshape(1, -1)
         ph = torch.as_tensor(phase, dtype=torch.float64).reshape(1, -1)
-        if not (off.shape == amp.shape == ph.shape):
+        sizes = {"offset": off.shape[1], "amplitude": amp.shape[1], "phase": ph.shape[1]}
+        if len(set(sizes.values())) > 1:  # name the one that differs from the two others
+            odd = [k for k, v in sizes.items() if list(sizes.values()).count(v) == 1]
+            given = ", ".join(f"{k} {v}" for k, v in sizes.items())
             raise ValueError(
-                "offset, amplitude and phase must have one value per state, got "
-                f"{off.shape[1]}, {amp.shape[1]}, {ph.shape[1]}"
+                f"{odd[0] if len(odd) == 1 else 'amplitude'} must have one value per state, "
+                f"as the others ({given})"
             )
         self.dim = off.shape[1]
         self.frequency = float(frequency)
