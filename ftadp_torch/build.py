@@ -4,6 +4,7 @@ and actor, the laws and the controller (:func:`build`), the initial weights of `
 from __future__ import annotations
 
 import contextlib
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,6 +18,7 @@ from .config import DTYPES, ConfigError, check_device, is_adp, validate
 from .controller import FTADPController, ProbingNoise
 from .networks import Actor, Critic
 from .sim import Simulator, n_steps
+from .sim.history import HistoryBuffer
 from .systems.references import spread_times
 
 
@@ -139,11 +141,40 @@ def build(cfg: DictConfig) -> Run:
     spread = float(t.get("reference_spread", 0.0))
     if spread > 0:  # robot b tracks x_d(t + b spread / B): the reference's course sampled
         reference.shift(spread_times(B, spread))
+    _check_rings(plant, ctrl if is_adp(cfg) else None, float(t.dt), B, dtype, device)
     plant.to(device=device, dtype=dtype)
     ctrl.to(device=device, dtype=dtype)
     x0 = initial_states(t, n, B, float(t.x0_spread)).to(device=device, dtype=dtype)
     sim = Simulator(plant, t.dt, method=t.method, history=x0, controller=ctrl)
     return Run(plant, ctrl, sim, n_steps(t.t_final, t.dt), x0)
+
+
+def _memory(device: torch.device) -> int:
+    """The device's memory in bytes (the machine's physical memory for the CPU)."""
+    if device.type == "cuda":
+        return int(torch.cuda.get_device_properties(device).total_memory)
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def _check_rings(plant, ctrl, dt: float, batch: int, dtype, device) -> None:
+    """Refuse a delay whose history ring cannot fit in the device's memory, before it is
+    allocated: the plant's ring holds ``delay / dt`` steps of each robot's state and its
+    rate (``2 n`` values), the learning controller's ``delay_estimate / dt`` steps of its
+    Gamma (``4 n``): at least that many bytes, as a :class:`ConfigError` on the key."""
+    item, have, n = torch.finfo(dtype).bits // 8, _memory(device), plant.state_dim
+    rings = [("system.delay", float(plant.delay), 2 * n)]
+    if ctrl is not None:
+        rings.append(("controller.delay_estimate", float(ctrl.delay_estimate), 4 * n))
+    for key, lag, width in rings:
+        rows = HistoryBuffer.capacity_for(max(lag, 0.0), dt)
+        need = rows * batch * width * item
+        if need > have:
+            raise ConfigError(
+                key, lag,
+                f"its history ring needs at least {need / 2**30:.3g} GiB ({rows} steps of "
+                f"trainer.dt = {dt} s for {batch} robots), more than the {have / 2**30:.3g} "
+                f"GiB of the {device.type} device",
+            )  # fmt: skip
 
 
 def _lqr_weights(
@@ -211,17 +242,21 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
             lqr[k] = _lqr_weights(cfg, nominal, reference, basis, inputs, n, key, node.q_scale)
         return lqr[k]
 
+    def network(cls, basis, inputs, init, seed, key):
+        with constructor_errors(key, init, {"init_high": "high"}):  # (e.g. init's length)
+            return cls(
+                basis,
+                n,
+                inputs=inputs,
+                batch_size=B,
+                init=init_of(init, basis, inputs, key),
+                init_low=init.low,
+                init_high=init.high,
+                seed=seed,
+            )
+
     critic, actor = (
-        cls(
-            basis,
-            n,
-            inputs=inputs,
-            batch_size=B,
-            init=init_of(init, basis, inputs, key),
-            init_low=init.low,
-            init_high=init.high,
-            seed=seed,
-        )
+        network(cls, basis, inputs, init, seed, key)
         for cls, basis, inputs, init, seed, key in (
             (Critic, critic_basis, c_inputs, c.critic_init, t.seed, "controller.critic_init"),
             (

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from helpers import wmr_controller
 from hydra import compose, initialize_config_dir
 from hypothesis import HealthCheck, given, settings
@@ -77,6 +78,10 @@ CONSTRUCTED = {
     "controller.Q": ["controller=lqr", "controller.Q=-1"],
     "controller.R": ["controller=lqr", "controller.R=0"],
     "controller.interval": ["controller=nmpc", "controller.interval=0.0001"],
+    "controller.critic_init.init": ["controller.critic_init.init=[1.0,2.0]"],  # 36 features
+    # a ring the machine cannot hold (10^12 steps of dt), refused before it is allocated
+    "system.delay": ["system.delay=1000000000.0"],
+    "controller.delay_estimate": ["controller.delay_estimate=1000000000.0"],
 }
 
 
@@ -88,9 +93,9 @@ def test_a_constructor_s_bad_value_names_the_key_the_user_set(key):
     with pytest.raises(ConfigError) as e:
         build(validate(cfg))
     msg = str(e.value)
-    value = CONSTRUCTED[key][-1].split("=", 1)[1]
+    value = yaml.safe_load(CONSTRUCTED[key][-1].split("=", 1)[1])
     assert e.value.key == key and msg.startswith(f"config error: {key}=") and "\n" not in msg
-    assert str(e.value.value).replace(" ", "") == value.replace("'", ""), msg
+    assert e.value.value == value, msg
 
 
 def test_unknown_key_lists_valid_ones():
