@@ -3,7 +3,9 @@
 configs shipped in the package (``pkg://ftadp_torch.conf``).
 
 Exit codes: 2 a bad value (one line naming the key) or a missing optional package (one
-line naming the extra), 3 a run whose every robot diverged.  In a multirun (``-m``) a
+line naming the extra), 3 a run whose every robot diverged (``ftadp-optimum``'s run up
+to ``trainer.optimum.hold``: robot 0's), 4 ``ftadp-optimum`` with no start of the
+optimal control problem converged.  In a multirun (``-m``) a
 refused, failed or diverged job is recorded instead and the sweep goes on.
 """
 
@@ -148,7 +150,7 @@ def optimum_main() -> None:
     from .build import build
     from .config import validate
     from .optimum import MissingExtra
-    from .run_metrics import held_optimum, optimum_of
+    from .run_metrics import RunDiverged, held_optimum, optimum_of
     from .train import run_dir_of
 
     @hydra.main(config_path=CONFIG_PATH, config_name="config", version_base="1.3")
@@ -165,9 +167,12 @@ def optimum_main() -> None:
         except (ConfigError, MissingExtra) as e:
             print(str(e), file=sys.stderr)
             raise SystemExit(2) from None
+        except RunDiverged as e:
+            print(str(e), file=sys.stderr)
+            raise SystemExit(3) from None
         if sol is None:
             print("no start of the optimum converged", file=sys.stderr)
-            raise SystemExit(3)
+            raise SystemExit(4)
         run_dir.mkdir(parents=True, exist_ok=True)
         save_json(run_dir / "optimum.json", out)
         save_npz(run_dir / "optimum.npz", t=sol.t, x=sol.x, u=sol.u)

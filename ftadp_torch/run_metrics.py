@@ -290,6 +290,11 @@ def optimum_of(cfg: DictConfig, x0, *, t0: float = 0.0, history=None):
     return best
 
 
+class RunDiverged(RuntimeError):
+    """The run up to ``trainer.optimum.hold`` diverged (robot 0's state is not finite
+    there), so there is no state to solve the optimum from (:func:`held_optimum`)."""
+
+
 def held_optimum(cfg: DictConfig, run_dir: Path):
     r"""The least cost of any input that agrees with the config's own run up to
     ``trainer.optimum.hold`` (``t_h``, s): the run itself for ``t_h`` (``ftadp-train``
@@ -305,7 +310,8 @@ def held_optimum(cfg: DictConfig, run_dir: Path):
     ``tail_optimal_cost``, ``held_optimal_cost`` and the tail solution's summary (one
     episode: ``trainer.episodes = 1``, ``t_h >= controller.window``, the trajectory
     recorded on the optimum's grid; :func:`~ftadp_torch.config.validate` says so), with
-    the tail :class:`~ftadp_torch.optimum.Optimum`; None where no start converged."""
+    the tail :class:`~ftadp_torch.optimum.Optimum`; None where no start converged.
+    Raises :class:`RunDiverged` where robot 0's run diverged before ``t_h``."""
     from .train import train
 
     t = cfg.trainer
@@ -317,10 +323,18 @@ def held_optimum(cfg: DictConfig, run_dir: Path):
     pre.trainer.class_optimum.enabled = False
     pre.trainer.value_check.samples = 0
     pre.trainer.figures = False
-    metrics = train(pre)
-    prefix = metrics["per_robot"]["cost"][0]
+    try:
+        metrics = train(pre)
+    except SystemExit as e:  # (train's exit 3: every robot diverged)
+        if e.code != 3:
+            raise
+        metrics = None
+    prefix = None if metrics is None else metrics["per_robot"]["cost"][0]
     if prefix is None or not math.isfinite(prefix):
-        raise ConfigError("trainer.optimum.hold", hold, "robot 0's run diverged before it")
+        raise RunDiverged(
+            f"robot 0's run diverged before trainer.optimum.hold={hold} s: no optimum from "
+            f"its state (its outputs are in {run_dir})"
+        )
     traj = np.load(Path(run_dir) / "trajectory.npz")
     ts, xs = traj["t"], traj["x"][:, 0, :]  # [K1 + 1], [K1 + 1, N]
     plant = instantiate_node(cfg.system, "system")

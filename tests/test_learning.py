@@ -3,6 +3,7 @@ drift, the Monte Carlo value check, experience replay, and the numerical optimum
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -263,6 +264,18 @@ def test_ftadp_optimum_writes_j_star_and_the_held_optimum(tmp_path):
         "config error: trainer.optimum.hold=0.99: must be a whole number of "
         "trainer.optimum.h = 0.02 s"
     ]
+
+
+def test_a_run_that_diverges_before_the_hold_is_no_start_for_the_optimum(tmp_path):
+    """Robot 0's run up to ``trainer.optimum.hold`` diverged (here by a threshold below
+    its own start, so at once): :class:`RunDiverged`, naming the hold and where the
+    run's outputs are, not a config error and not an optimum from a diverged state."""
+    from ftadp_torch.run_metrics import RunDiverged
+
+    with pytest.raises(RunDiverged, match=r"diverged before trainer.optimum.hold=0.6 s"):
+        _held(tmp_path, "div", "trainer.t_final=2.0", "trainer.optimum.hold=0.6",
+              "trainer.divergence_threshold=0.5")  # fmt: skip
+    assert json.loads((tmp_path / "div" / "metrics.json").read_text())["status"] == "diverged"
 
 
 def test_the_held_optimum_refuses_a_hold_off_its_grid():
