@@ -5,6 +5,7 @@ known optimal weights of the SPEC section 9 checks)."""
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -256,7 +257,11 @@ def optimum_of(cfg: DictConfig, x0, *, t0: float = 0.0, history=None):
     initial state ``x0 [n]`` (or the integrated ``[N]``): the true plant, the controller's
     cost (Q1, Q2, R, eps, chi, the delay estimate), the run's horizon; the best of
     ``trainer.optimum.starts``.  ``t0`` and ``history`` as ``solve`` takes them: the rest
-    of the horizon from ``t0`` (s) on, from that state and past."""
+    of the horizon from ``t0`` (s) on, from that state and past.  With
+    ``trainer.progress`` a bar on the standard error counts the starts (each an IPOPT
+    solve, up to a minute or two on the default run) and shows the best cost so far."""
+    from tqdm import tqdm
+
     from .optimum import solve
 
     t = cfg.trainer
@@ -267,7 +272,11 @@ def optimum_of(cfg: DictConfig, x0, *, t0: float = 0.0, history=None):
         raise ConfigError("cost", None, "a baseline needs the root cost node for J*")
     x0 = torch.as_tensor(x0).detach().cpu().to(torch.float64)
     best = None
-    for gain in t.optimum.starts:
+    bar = tqdm(
+        list(t.optimum.starts), desc="J* (starts)", unit="start", file=sys.stderr,
+        disable=not t.get("progress", False), dynamic_ncols=True,
+    )  # fmt: skip
+    for gain in bar:
         sol = solve(
             plant,
             reference,
@@ -287,6 +296,8 @@ def optimum_of(cfg: DictConfig, x0, *, t0: float = 0.0, history=None):
         )
         if sol.success and (best is None or sol.cost < best.cost):
             best = sol
+        bar.set_postfix_str("best: none" if best is None else f"best {best.cost:.6g}")
+    bar.close()
     return best
 
 

@@ -266,6 +266,28 @@ def test_ftadp_optimum_writes_j_star_and_the_held_optimum(tmp_path):
     ]
 
 
+@pytest.mark.parametrize("progress", [True, False])
+def test_the_optimum_counts_its_starts_on_a_bar_where_progress_is_on(progress, capsys):
+    """``trainer.progress``: the solves of ``trainer.optimum.starts`` on a bar on the
+    standard error, with the best cost so far; nothing there without it."""
+    from hydra import compose, initialize_config_dir
+    from test_train import CONF, _with_defaults
+
+    from ftadp_torch.config import validate
+    from ftadp_torch.run_metrics import optimum_of
+
+    over = [*LQR_RUN, "trainer.t_final=2.0", "trainer.optimum.starts=[5.0,0.0]",
+            f"trainer.progress={str(progress).lower()}"]  # fmt: skip
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = validate(compose("config", _with_defaults(over)))
+    sol = optimum_of(cfg, torch.tensor([1.0, 0.5]))
+    err = capsys.readouterr().err
+    if progress:
+        assert "J* (starts)" in err and "2/2" in err and f"best {sol.cost:.6g}" in err
+    else:
+        assert err == ""
+
+
 def test_a_run_that_diverges_before_the_hold_is_no_start_for_the_optimum(tmp_path):
     """Robot 0's run up to ``trainer.optimum.hold`` diverged (here by a threshold below
     its own start, so at once): :class:`RunDiverged`, naming the hold and where the
