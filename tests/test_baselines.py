@@ -404,6 +404,27 @@ def test_comparison_refuses_bad_jobs(capsys):
     assert e.value.code == 2 and "--jobs" in capsys.readouterr().err
 
 
+def test_a_comparison_whose_every_job_was_refused_says_why(tmp_path, capsys):
+    """A sweep whose jobs were all refused or failed (their ``metrics.json`` as the
+    trainer writes them) has nothing to tabulate: exit 2 with each reason once (sorted),
+    not a missing metric."""
+    from ftadp_torch.compare import main
+
+    bad = "config error: controller.eps=-1.0: must be in (0, inf]"
+    for i, (status, reason) in enumerate([("refused", bad), ("refused", bad),
+                                          ("failed", "RuntimeError: boom")]):  # fmt: skip
+        (tmp_path / str(i)).mkdir()
+        (tmp_path / str(i) / "metrics.json").write_text(
+            json.dumps({"status": status, "reason": reason})
+        )
+    with pytest.raises(SystemExit) as e:
+        main(["--table-only", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2
+    assert f"every job of the sweep (3) was refused or failed: RuntimeError: boom; {bad}" in err
+    assert err.count(bad) == 1
+
+
 @pytest.mark.parametrize("experiment", ["compare", "compare_tracking"])
 def test_comparison_end_to_end(tmp_path, capsys, experiment):
     """``ftadp-compare`` runs its sweep (two controllers, one seed, short runs) and
