@@ -82,17 +82,10 @@ def write(sweep: Path, metrics=None) -> str:
     """Table (md, csv) and plot of a comparison sweep; returns the markdown.  ``metrics``:
     ``metrics.json`` keys (each must be in some job); ``None``: those of :data:`METRICS`
     the jobs have (``optimality_gap`` only where the optimum was computed)."""
-    from .sweep import _number_keys, collect
-
-    jobs = collect(sweep)
-    ended = [m for _, m in jobs if m.get("status") in ("refused", "failed")]
-    if jobs and len(ended) == len(jobs):  # nothing to compare: say why, once per reason
-        reasons = sorted({str(m.get("reason", m["status"])) for m in ended})
-        raise ValueError(
-            f"every job of the sweep ({len(jobs)}) was refused or failed: " + "; ".join(reasons)
-        )
     if metrics is None:
-        known = {k for _, m in jobs for k in _number_keys(m)}
+        from .sweep import _number_keys, collect
+
+        known = {k for _, m in collect(sweep) for k in _number_keys(m)}
         metrics = tuple(k for k in METRICS if k in known)
     # (the plot's right panel is the tail RMS, whichever metrics the table shows)
     rows = tabulate(sweep, tuple(dict.fromkeys((*metrics, "rms_error_tail"))), ["controller"])

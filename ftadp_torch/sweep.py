@@ -90,10 +90,17 @@ def tabulate(sweep_dir: Path, metrics=None, group_by: list[str] | None = None):
     some job (a typo is an error that lists the keys there are).  ``None``: those of
     :data:`DEFAULT_METRICS` that the jobs have.  ``group_by``: override keys (``None``:
     those that vary across the jobs, the seed left out); each must be overridden in some
-    job."""
+    job.  A sweep whose every job was refused or failed is a ``ValueError`` with their
+    reasons."""
     jobs = collect(sweep_dir)
     if not jobs:
         raise FileNotFoundError(f"no metrics.json below {sweep_dir}")
+    ended = [m for _, m in jobs if m.get("status") in ("refused", "failed")]
+    if len(ended) == len(jobs):  # nothing to tabulate: say why, once per reason
+        reasons = sorted({str(m.get("reason", m["status"])) for m in ended})
+        raise ValueError(
+            f"every job of the sweep ({len(jobs)}) was refused or failed: " + "; ".join(reasons)
+        )
     # a key that no job has is a typo, not a column of n/a (a job may lack one: n/a)
     known = sorted({k for _, m in jobs for k in _number_keys(m)})
     if metrics is None:

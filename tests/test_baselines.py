@@ -406,8 +406,9 @@ def test_comparison_refuses_bad_jobs(capsys):
 
 def test_a_comparison_whose_every_job_was_refused_says_why(tmp_path, capsys):
     """A sweep whose jobs were all refused or failed (their ``metrics.json`` as the
-    trainer writes them) has nothing to tabulate: exit 2 with each reason once (sorted),
-    not a missing metric."""
+    trainer writes them) has nothing to tabulate: ``ftadp-compare`` and ``ftadp-table``
+    exit 2 with each reason once (sorted), not with a missing metric or a table of
+    job counts."""
     from ftadp_torch.compare import main
 
     bad = "config error: controller.eps=-1.0: must be in (0, inf]"
@@ -423,6 +424,11 @@ def test_a_comparison_whose_every_job_was_refused_says_why(tmp_path, capsys):
     assert e.value.code == 2
     assert f"every job of the sweep (3) was refused or failed: RuntimeError: boom; {bad}" in err
     assert err.count(bad) == 1
+    from ftadp_torch.sweep import main as table  # ftadp-table, the same check
+
+    with pytest.raises(SystemExit) as e:
+        table([str(tmp_path)])
+    assert e.value.code == 2 and "every job of the sweep (3) was refused" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("experiment", ["compare", "compare_tracking"])
