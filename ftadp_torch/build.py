@@ -45,6 +45,8 @@ def build_basis(
     its inputs and, with ``nuisance: true`` (the critic's), which of its monomials are the
     nuisance regressors of :class:`~ftadp_torch.networks.Critic` (those without a factor
     of ``z``; else ``None``)."""
+    if not OmegaConf.is_dict(cfg):
+        raise ConfigError(key, cfg, f"must be a basis config, e.g. +basis@{key}=rbf")
     node = OmegaConf.to_container(cfg, resolve=True)
     inputs = tuple(node.pop("inputs", ("z", "xd", "z_delayed", "xd_delayed")))
     from .networks import GAMMA_BLOCKS
@@ -269,6 +271,13 @@ def _build_adp(cfg: DictConfig, nominal, reference, n: int, B: int) -> FTADPCont
             ),
         )
     )
+    check = cfg.get("check")
+    if check is not None and check.optimum != "riccati":  # (the critic's weights, listed)
+        if len(check.optimum) != critic.n_features:
+            raise ConfigError(
+                "check.optimum", plain(check.optimum),
+                f"must have {critic.n_features} values (the critic's features)",
+            )  # fmt: skip
     if nuisance is not None:
         critic.set_nuisance(nuisance)
     probing = None

@@ -111,7 +111,7 @@ def _num(
     lo_open: bool = False,
     hi_open: bool = False,
 ) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+    if not _finite(value):
         raise ConfigError(key, value, "must be a finite number")
     ok = True
     if lo is not None:
@@ -126,12 +126,26 @@ def _num(
     return float(value)
 
 
+def _finite(value: Any) -> bool:
+    """Whether ``value`` is a finite number (not a bool)."""
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
+
+
+def _positive(value: Any) -> bool:
+    return _finite(value) and value > 0
+
+
 def _source(node: DictConfig, name: str) -> str:
     """The key a bad value of ``cost.<name>`` is reported under: the key it interpolates
-    where it is one plain ``${a.b}`` (the tracking experiment's ``cost.Q:
-    ${controller.Q}``: the value the user set is ``controller.Q``), else ``cost.<name>``."""
+    where it is one ``${a.b}`` or ``${oc.select:a.b,default}`` (the tracking experiment's
+    ``cost.Q: ${controller.Q}``: the value the user set is ``controller.Q``), else
+    ``cost.<name>``."""
     if name in node and OmegaConf.is_interpolation(node, name):
-        m = re.fullmatch(r"\$\{([A-Za-z_][\w.]*)\}", str(node._get_node(name)._value()))
+        # ${a.b}, or ${oc.select:a.b,default}
+        m = re.fullmatch(
+            r"\$\{(?:oc\.select:)?([A-Za-z_][\w.]*)(?:,[^}]*)?\}",
+            str(node._get_node(name)._value()),
+        )
         if m:
             return m.group(1)
     return f"cost.{name}"
@@ -173,6 +187,22 @@ def validate(
 ) -> DictConfig:
     """Check every ranged value of a composed config; returns the config with the
     controller, trainer and logger nodes merged onto their schemas."""
+    learning = cfg.get("learning", True)
+    if not isinstance(learning, bool):  # (read by the controller's learn_* interpolations)
+        raise ConfigError("learning", learning, "must be true or false")
+    check = cfg.get("check")
+    if check is not None and not (OmegaConf.is_dict(check) and "optimum" in check):
+        raise ConfigError(
+            "check",
+            OmegaConf.to_object(check) if OmegaConf.is_config(check) else check,
+            "must be null or {optimum: riccati | [weights]}",
+        )
+    if check is not None and check.optimum != "riccati":
+        known = check.optimum
+        if not OmegaConf.is_list(known) or not known:
+            raise ConfigError("check.optimum", known, "must be riccati or a list of weights")
+        for w in known:
+            _num("check.optimum", w)
     trainer = _merge(TrainerConfig, cfg.trainer, "trainer")
     target = cfg.controller.get("_target_", ControllerConfig._target_)
     if target not in CONTROLLER_SCHEMAS:
@@ -405,6 +435,8 @@ def validate(
             "the value's zeros)",
         )
     _num("trainer.tail_fraction", t.tail_fraction, 0, 1, lo_open=True)
+    if not all(_positive(d) for d in t.settle_deltas):  # (settling_time's bands, units of |z|)
+        raise ConfigError("trainer.settle_deltas", list(t.settle_deltas), "each must be > 0")
     _num("trainer.divergence_threshold", t.divergence_threshold, 0, None, lo_open=True)
     vc = t.value_check
     if vc.samples < 0:
@@ -449,6 +481,8 @@ def validate(
     if target == ControllerConfig._target_:  # (a baseline's fields: its constructor)
         _validate_adp(c, dt, t_final, state_dim, input_dim)
     cost = None
+    if cfg.get("cost") is not None and not OmegaConf.is_dict(cfg.cost):
+        raise ConfigError("cost", cfg.cost, "must be null or a node {Q, R, chi, Q_delay}")
     if cfg.get("cost") is not None:
         try:  # (resolved here: an interpolation such as ${controller.Q} reads the root)
             node = OmegaConf.to_container(cfg.cost, resolve=True)
@@ -510,6 +544,16 @@ def _validate_adp(
     _num("controller.window", c.window, dt, t_final)  # (a multiple of dt: the constructor)
     _num("controller.basis_lr", c.basis_lr, 0)
     _num("controller.probing.amplitude", c.probing.amplitude, 0)
+    t_off = c.probing.t_off
+    if not (isinstance(t_off, int | float) and t_off >= 0):  # (inf: on for the whole run)
+        raise ConfigError("controller.probing.t_off", t_off, "must be >= 0 s (inf: never off)")
+    if c.probing.decay is not None:
+        _num("controller.probing.decay", c.probing.decay, 0, None, lo_open=True)
+    if not all(_finite(f) for f in c.probing.frequencies):
+        raise ConfigError(
+            "controller.probing.frequencies", list(c.probing.frequencies),
+            "each must be a finite number (rad/s)",
+        )  # fmt: skip
     if state_dim is not None:  # (the LQR initial weights read them before the constructor)
         _matrix("controller.Q", c.Q, state_dim, "psd")
         _matrix("controller.Q_delay", c.Q_delay, state_dim, "psd")
@@ -522,6 +566,8 @@ def _validate_adp(
                 f"controller.{key}.init", node.init, "must be 'uniform', 'zeros', 'lqr' or a list"
             )
         _num(f"controller.{key}.q_scale", node.q_scale, 0, None, lo_open=True)
+        _num(f"controller.{key}.low", node.low)
+        _num(f"controller.{key}.high", node.high)
         if node.high < node.low:
             raise ConfigError(f"controller.{key}.high", node.high, f"must be >= low={node.low}")
 

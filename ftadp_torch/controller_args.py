@@ -4,6 +4,7 @@ layer turns it into a one-line error naming the key)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -34,7 +35,7 @@ def check_scalars(n: int, ref_dim: int, eps, b, mode, dt, window) -> int:
 def check_l1(l1, n: int) -> Tensor:
     """``l1 >= 0``, a scalar or one gain per state; ``[n]`` float64."""
     l1_t = torch.as_tensor(l1, dtype=torch.float64).reshape(-1)
-    if l1_t.numel() not in (1, n) or bool((l1_t < 0).any()):
+    if l1_t.numel() not in (1, n) or not bool((l1_t >= 0).all() and torch.isfinite(l1_t).all()):
         raise ValueError(f"l1 must be >= 0, a scalar or one value per state ({n}), got {l1}")
     return l1_t.expand(n).clone()
 
@@ -61,8 +62,8 @@ def check_weights(
 
 def check_options(delay_estimate, n_lkf, Q3, actor_leak_target) -> None:
     """``t1hat >= 0``, ``n_lkf`` an integer ``>= 1``, ``Q3 >= 0``, the leak's target."""
-    if delay_estimate < 0:
-        raise ValueError(f"delay_estimate must be >= 0, got {delay_estimate}")
+    if not delay_estimate >= 0 or math.isinf(delay_estimate):  # (NaN fails the first)
+        raise ValueError(f"delay_estimate must be a finite number >= 0, got {delay_estimate}")
     if isinstance(n_lkf, bool) or int(n_lkf) != n_lkf or n_lkf < 1:
         raise ValueError(f"n_lkf must be an integer >= 1, got {n_lkf}")
     if not float(Q3) >= 0:

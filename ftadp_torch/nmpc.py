@@ -20,6 +20,7 @@ plant).  ``solve_s`` (the mean wall time of a solve) is in :meth:`diagnostics`.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 
@@ -57,11 +58,12 @@ class NMPCController(FixedController):
         max_iter: int = 100,
     ):
         super().__init__(nominal, reference, dt=dt, eps=eps, Q=Q, R=R)
-        if not (horizon > 0 and interval > 0):
-            raise ValueError(f"horizon and interval must be > 0, got {horizon}, {interval}")
+        for name, v in (("interval", interval), ("horizon", horizon)):
+            if not (math.isfinite(float(v)) and float(v) > 0):
+                raise ValueError(f"{name} must be a finite number > 0 (s), got {v}")
         self.every = _whole(interval, dt, "interval")
         if self.every < 1:
-            raise ValueError(f"interval={interval} must be at least dt={dt}")
+            raise ValueError(f"interval must be at least dt = {dt} s, got {interval}")
         self.K = _whole(horizon, interval, "horizon")
         t1 = nominal.delay if delay_estimate is None else float(delay_estimate)
         if t1 < 0:

@@ -77,12 +77,30 @@ CONSTRUCTED = {
     # the tracking experiment's cost reads ${controller.Q} and ${controller.R}
     "controller.Q": ["controller=lqr", "controller.Q=-1"],
     "controller.R": ["controller=lqr", "controller.R=0"],
-    "controller.interval": ["controller=nmpc", "controller.interval=0.0001"],
+    "controller.interval": ["controller=nmpc", "controller.interval=-0.05"],
     "controller.critic_init.init": ["controller.critic_init.init=[1.0,2.0]"],  # 36 features
     # a ring the machine cannot hold (10^12 steps of dt), refused before it is allocated
     "system.delay": ["system.delay=1000000000.0"],
     "controller.delay_estimate": ["controller.delay_estimate=1000000000.0"],
-}
+    # values that are not numbers, or not the node a key reads (each ran, or crashed at
+    # the end of a run, before it was checked)
+    "system.slope": ["system.slope=nan"],
+    "system.disturbance": ["system.disturbance=bogus"],
+    "reference.frequency": ["reference.frequency=nan"],
+    "learning": ["learning=bogus"],
+    "check": ["check=bogus"],
+    "check.optimum": ["check={optimum:[1.0,2.0]}"],  # the critic has 36 features
+    "cost": ["cost=bogus"],
+    "controller.l1": ["experiment=paper_literal", "controller.l1=nan"],
+    "controller.critic_init.low": ["controller.critic_init.low=nan"],
+    "controller.probing.t_off": ["controller.probing.t_off=nan"],
+    "trainer.settle_deltas": ["trainer.settle_deltas=[0.1,-0.1]"],
+    "critic_basis.high": ["basis@critic_basis=rbf", "controller.critic_init.init=uniform",
+                          "controller.actor_init.init=uniform", "critic_basis.high=nan"],
+    "critic_basis.scale": ["basis@critic_basis=mlp", "controller.critic_init.init=uniform",
+                           "controller.actor_init.init=uniform", "critic_basis.scale=nan"],
+    "controller.horizon": ["controller=nmpc", "controller.horizon=nan"],
+}  # fmt: skip
 
 
 @pytest.mark.parametrize("key", sorted(CONSTRUCTED))
@@ -93,9 +111,15 @@ def test_a_constructor_s_bad_value_names_the_key_the_user_set(key):
     with pytest.raises(ConfigError) as e:
         build(validate(cfg))
     msg = str(e.value)
-    value = yaml.safe_load(CONSTRUCTED[key][-1].split("=", 1)[1])
+    given = CONSTRUCTED[key][-1].split("=", 1)[1]
+    value = math.nan if given == "nan" else yaml.safe_load(given)
     assert e.value.key == key and msg.startswith(f"config error: {key}=") and "\n" not in msg
-    assert e.value.value == value, msg
+    if key == "check.optimum":  # (an override of the node, the key one of its fields)
+        value = value["optimum"]
+    same = value == e.value.value or (
+        isinstance(value, float) and math.isnan(value) and math.isnan(e.value.value)
+    )
+    assert same, msg
 
 
 def test_unknown_key_lists_valid_ones():

@@ -35,6 +35,12 @@ class RBFBasis(Basis):
         d = int(in_features)
         lo = torch.as_tensor(low, dtype=torch.float64).expand(d)
         hi = torch.as_tensor(high, dtype=torch.float64).expand(d)
+        if not bool(torch.isfinite(lo).all()):
+            raise ValueError(f"low must be finite (units of Gamma), got {low}")
+        if not bool(torch.isfinite(hi).all() and (hi > lo).all()):
+            raise ValueError(f"high must be finite and above low = {low}, got {high}")
+        if isinstance(centers, str) and centers == "sample" and int(n_centers) < 1:
+            raise ValueError(f"n_centers must be >= 1, got {n_centers}")
         if isinstance(centers, str):
             if centers == "grid":
                 if per_dim**d > 100_000:
@@ -57,7 +63,7 @@ class RBFBasis(Basis):
         else:
             c = torch.as_tensor(centers, dtype=torch.float64).reshape(-1, d)
         sigma = torch.as_tensor(width, dtype=torch.float64).expand(c.shape[0]).clone()
-        if not bool((sigma > 0).all()):
+        if not bool((sigma > 0).all() and torch.isfinite(sigma).all()):
             raise ValueError(f"width must be > 0, got {width}")
         self.in_features, self.n_features = d, c.shape[0]
         self.register_buffer("centers", c)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Callable, Sequence
 
 import torch
@@ -75,6 +76,11 @@ class SinusoidReference(Reference):
                 f"{odd[0] if len(odd) == 1 else 'amplitude'} must have one value per state, "
                 f"as the others ({given})"
             )
+        for key, v in (("offset", off), ("amplitude", amp), ("phase", ph)):
+            if not bool(torch.isfinite(v).all()):
+                raise ValueError(f"{key} must be finite numbers, got {v.reshape(-1).tolist()}")
+        if not math.isfinite(float(frequency)):
+            raise ValueError(f"frequency must be a finite number (rad/s), got {frequency}")
         self.dim = off.shape[1]
         self.frequency = float(frequency)
         self.register_buffer("offset", off)
@@ -109,6 +115,8 @@ class ConstantReference(Reference):
     def __init__(self, value: Sequence[float] = (0.0, 0.0)):
         super().__init__()
         v = torch.as_tensor(value, dtype=torch.float64).reshape(1, -1)
+        if not bool(torch.isfinite(v).all()):
+            raise ValueError(f"value must be finite numbers, got {v.reshape(-1).tolist()}")
         self.dim = v.shape[1]
         self.register_buffer("value", v)
 

@@ -110,8 +110,26 @@ class WheeledMobileRobot(DelaySystem):
         for key, val in positive.items():
             if not float(val) > 0:
                 raise ValueError(f"{key} must be > 0, got {val}")
+        signed = {
+            "com_offset": com_offset,
+            "slip_angle": slip_angle,
+            "slip_angle_rate": slip_angle_rate,
+            "slope": slope,
+            "slope_direction": slope_direction,
+            "drawbar_resistance": drawbar_resistance,
+            "yaw_resistance": yaw_resistance,
+            "ripple_lugs": ripple_lugs,
+        }
+        for key, val in signed.items():
+            if not math.isfinite(float(val)):
+                raise ValueError(f"{key} must be a finite number, got {val}")
         if abs(float(slip_angle)) >= torch.pi / 2:
             raise ValueError(f"slip_angle must be in (-pi/2, pi/2) rad, got {slip_angle}")
+        if disturbance is not None and not callable(disturbance):
+            raise ValueError(
+                "disturbance must be null or a disturbance config (with _target_, e.g. "
+                f"ftadp_torch.systems.SinusoidDisturbance), got {disturbance!r}"
+            )
         self.params = dict(
             mass=float(mass),
             inertia=float(inertia),
@@ -163,8 +181,10 @@ class WheeledMobileRobot(DelaySystem):
         }
         for key, val in pair.items():
             t = torch.as_tensor(val, dtype=f64).reshape(-1)
-            if t.numel() != 2:
-                raise ValueError(f"{key} needs one value per wheel (2), got {list(val)}")
+            if t.numel() != 2 or not bool(torch.isfinite(t).all()):
+                raise ValueError(
+                    f"{key} needs one value per wheel (2), each finite, got {list(val)}"
+                )
             self.register_buffer(key, t)
         self.ripple_lugs = float(ripple_lugs)
         # constant part of T_De and its ripple amplitude, per wheel [2] (N m)
