@@ -151,19 +151,26 @@ def build(cfg: DictConfig) -> Run:
     return Run(plant, ctrl, sim, n_steps(t.t_final, t.dt), x0)
 
 
-def _memory(device: torch.device) -> int:
-    """The device's memory in bytes (the machine's physical memory for the CPU)."""
+def _memory(device: torch.device) -> int | None:
+    """The device's memory in bytes (the machine's physical memory for the CPU); None
+    where the platform does not say (``os.sysconf`` is POSIX's)."""
     if device.type == "cuda":
         return int(torch.cuda.get_device_properties(device).total_memory)
-    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
 
 
 def _check_rings(plant, ctrl, dt: float, batch: int, dtype, device) -> None:
     """Refuse a delay whose history ring cannot fit in the device's memory, before it is
     allocated: the plant's ring holds ``delay / dt`` steps of each robot's state and its
     rate (``2 n`` values), the learning controller's ``delay_estimate / dt`` steps of its
-    Gamma (``4 n``): at least that many bytes, as a :class:`ConfigError` on the key."""
+    Gamma (``4 n``): at least that many bytes, as a :class:`ConfigError` on the key (no
+    check where the memory is not known)."""
     item, have, n = torch.finfo(dtype).bits // 8, _memory(device), plant.state_dim
+    if have is None:
+        return
     rings = [("system.delay", float(plant.delay), 2 * n)]
     if ctrl is not None:
         rings.append(("controller.delay_estimate", float(ctrl.delay_estimate), 4 * n))

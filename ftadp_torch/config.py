@@ -132,6 +132,7 @@ def _finite(value: Any) -> bool:
 
 
 def _positive(value: Any) -> bool:
+    """Whether ``value`` is a finite number > 0 (not a bool)."""
     return _finite(value) and value > 0
 
 

@@ -122,6 +122,18 @@ def test_a_constructor_s_bad_value_names_the_key_the_user_set(key):
     assert same, msg
 
 
+def test_a_platform_that_does_not_tell_its_memory_builds_without_the_ring_check(monkeypatch):
+    """``os.sysconf`` is POSIX's: where it is missing the ring check is skipped, not a
+    crash of every run."""
+    from ftadp_torch.build import _memory
+
+    monkeypatch.delattr(os, "sysconf")
+    assert _memory(torch.device("cpu")) is None
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=["trainer.t_final=0.1"])
+    assert build(validate(cfg)).steps == 100
+
+
 def test_unknown_key_lists_valid_ones():
     cfg = BASE.copy()
     OmegaConf.set_struct(cfg, False)
