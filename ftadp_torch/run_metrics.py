@@ -272,32 +272,31 @@ def optimum_of(cfg: DictConfig, x0, *, t0: float = 0.0, history=None):
         raise ConfigError("cost", None, "a baseline needs the root cost node for J*")
     x0 = torch.as_tensor(x0).detach().cpu().to(torch.float64)
     best = None
-    bar = tqdm(
+    with tqdm(
         list(t.optimum.starts), desc="J* (starts)", unit="start", file=sys.stderr,
         disable=not t.get("progress", False), dynamic_ncols=True,
-    )  # fmt: skip
-    for gain in bar:
-        sol = solve(
-            plant,
-            reference,
-            x0=x0,
-            horizon=float(t.t_final) - t0,
-            eps=spec.eps,
-            Q1=spec.Q1,
-            Q2=spec.Q2,
-            R=spec.R,
-            chi=spec.chi,
-            delay_estimate=spec.delay_estimate,
-            h=float(t.optimum.h),
-            tail_fraction=float(t.tail_fraction),
-            guess_gain=float(gain),
-            t0=t0,
-            history=history,
-        )
-        if sol.success and (best is None or sol.cost < best.cost):
-            best = sol
-        bar.set_postfix_str("best: none" if best is None else f"best {best.cost:.6g}")
-    bar.close()
+    ) as bar:  # fmt: skip
+        for gain in bar:
+            sol = solve(
+                plant,
+                reference,
+                x0=x0,
+                horizon=float(t.t_final) - t0,
+                eps=spec.eps,
+                Q1=spec.Q1,
+                Q2=spec.Q2,
+                R=spec.R,
+                chi=spec.chi,
+                delay_estimate=spec.delay_estimate,
+                h=float(t.optimum.h),
+                tail_fraction=float(t.tail_fraction),
+                guess_gain=float(gain),
+                t0=t0,
+                history=history,
+            )
+            if sol.success and (best is None or sol.cost < best.cost):
+                best = sol
+            bar.set_postfix_str("best: none" if best is None else f"best {best.cost:.6g}")
     return best
 
 
